@@ -1,0 +1,381 @@
+//! Wire contract of the AutoRecon HTTP API v1: the request and response bodies, job states
+//! and stages, the stable error codes, and the webhook event body.
+//!
+//! Everything here is plain data with serde and OpenAPI schemas; no I/O.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+/// Lifecycle of a job: `queued` → `running` → `succeeded` | `failed` | `canceled`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum JobState {
+    Queued,
+    Running,
+    Succeeded,
+    Failed,
+    Canceled,
+}
+
+impl JobState {
+    pub const ALL: [JobState; 5] = [
+        JobState::Queued,
+        JobState::Running,
+        JobState::Succeeded,
+        JobState::Failed,
+        JobState::Canceled,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            JobState::Queued => "queued",
+            JobState::Running => "running",
+            JobState::Succeeded => "succeeded",
+            JobState::Failed => "failed",
+            JobState::Canceled => "canceled",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+
+    pub fn is_terminal(self) -> bool {
+        matches!(
+            self,
+            JobState::Succeeded | JobState::Failed | JobState::Canceled
+        )
+    }
+}
+
+/// Pipeline stages in execution order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    Ingest,
+    Sfm,
+    Features,
+    Decompose,
+    Reconstruct,
+    Extract,
+    Package,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 7] = [
+        Stage::Ingest,
+        Stage::Sfm,
+        Stage::Features,
+        Stage::Decompose,
+        Stage::Reconstruct,
+        Stage::Extract,
+        Stage::Package,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Stage::Ingest => "ingest",
+            Stage::Sfm => "sfm",
+            Stage::Features => "features",
+            Stage::Decompose => "decompose",
+            Stage::Reconstruct => "reconstruct",
+            Stage::Extract => "extract",
+            Stage::Package => "package",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|stage| stage.as_str() == s)
+    }
+}
+
+/// Stable, machine-readable error codes. Job failures use the first group; HTTP errors
+/// may use any.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum ErrorCode {
+    InvalidInput,
+    TooFewFrames,
+    SfmFailed,
+    NoObjectFound,
+    ReconstructionDiverged,
+    Internal,
+    Unauthorized,
+    NotFound,
+    Conflict,
+    PayloadTooLarge,
+    UnsupportedMediaType,
+    RateLimited,
+    Unavailable,
+}
+
+impl ErrorCode {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ErrorCode::InvalidInput => "invalid_input",
+            ErrorCode::TooFewFrames => "too_few_frames",
+            ErrorCode::SfmFailed => "sfm_failed",
+            ErrorCode::NoObjectFound => "no_object_found",
+            ErrorCode::ReconstructionDiverged => "reconstruction_diverged",
+            ErrorCode::Internal => "internal",
+            ErrorCode::Unauthorized => "unauthorized",
+            ErrorCode::NotFound => "not_found",
+            ErrorCode::Conflict => "conflict",
+            ErrorCode::PayloadTooLarge => "payload_too_large",
+            ErrorCode::UnsupportedMediaType => "unsupported_media_type",
+            ErrorCode::RateLimited => "rate_limited",
+            ErrorCode::Unavailable => "unavailable",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        [
+            ErrorCode::InvalidInput,
+            ErrorCode::TooFewFrames,
+            ErrorCode::SfmFailed,
+            ErrorCode::NoObjectFound,
+            ErrorCode::ReconstructionDiverged,
+            ErrorCode::Internal,
+            ErrorCode::Unauthorized,
+            ErrorCode::NotFound,
+            ErrorCode::Conflict,
+            ErrorCode::PayloadTooLarge,
+            ErrorCode::UnsupportedMediaType,
+            ErrorCode::RateLimited,
+            ErrorCode::Unavailable,
+        ]
+        .into_iter()
+        .find(|code| code.as_str() == s)
+    }
+}
+
+/// `{code, message}` of a failed job or a refused request.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct ErrorInfo {
+    pub code: ErrorCode,
+    pub message: String,
+}
+
+/// Body of every error response: `{"error": {"code": ..., "message": ...}}`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    pub error: ErrorInfo,
+}
+
+/// Quality/speed trade-off of the reconstruction.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum Preset {
+    Preview,
+    #[default]
+    Standard,
+    High,
+}
+
+impl Preset {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Preset::Preview => "preview",
+            Preset::Standard => "standard",
+            Preset::High => "high",
+        }
+    }
+}
+
+/// Which 2D feature backend the decomposition uses.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum FeatureBackend {
+    #[default]
+    Auto,
+    Dinov2,
+    Color,
+}
+
+pub const DEFAULT_MAX_FRAMES: u32 = 120;
+pub const MAX_MAX_FRAMES: u32 = 1000;
+pub const MIN_MAX_FRAMES: u32 = 3;
+
+/// The optional `options` part of `POST /v1/jobs`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JobOptions {
+    /// Where to POST `job.succeeded` / `job.failed` / `job.canceled`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub webhook_url: Option<String>,
+    #[serde(default)]
+    pub preset: Preset,
+    /// Frames kept from the video (default 120, between 3 and 1000).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_frames: Option<u32>,
+    #[serde(default)]
+    pub features: FeatureBackend,
+}
+
+impl JobOptions {
+    pub fn max_frames(&self) -> u32 {
+        self.max_frames.unwrap_or(DEFAULT_MAX_FRAMES)
+    }
+
+    /// Checks the values serde cannot; the message is meant for the person who sent them.
+    pub fn validate(&self) -> Result<(), String> {
+        if let Some(n) = self.max_frames
+            && !(MIN_MAX_FRAMES..=MAX_MAX_FRAMES).contains(&n)
+        {
+            return Err(format!(
+                "max_frames must be between {MIN_MAX_FRAMES} and {MAX_MAX_FRAMES}, got {n}"
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// What kind of upload the job was created from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum InputKind {
+    Video,
+    Images,
+}
+
+impl InputKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            InputKind::Video => "video",
+            InputKind::Images => "images",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "video" => Some(InputKind::Video),
+            "images" => Some(InputKind::Images),
+            _ => None,
+        }
+    }
+}
+
+/// One downloadable result file of a job.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub struct Artifact {
+    /// Name inside the job, may contain `/` (`masks/000.png`).
+    pub name: String,
+    pub size: u64,
+    pub content_type: String,
+    /// Path of the download route for this artifact.
+    pub url: String,
+}
+
+/// A job as the API shows it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Job {
+    pub id: String,
+    pub state: JobState,
+    pub stage: Option<Stage>,
+    /// Progress of the whole job in [0, 1].
+    pub progress: f64,
+    pub message: String,
+    pub input: InputKind,
+    pub options: JobOptions,
+    /// RFC 3339 timestamps.
+    pub created_at: String,
+    pub updated_at: String,
+    pub started_at: Option<String>,
+    pub finished_at: Option<String>,
+    pub attempts: u32,
+    pub error: Option<ErrorInfo>,
+    pub artifacts: Vec<Artifact>,
+}
+
+/// A page of `GET /v1/jobs`.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct JobList {
+    pub jobs: Vec<Job>,
+    /// Pass as `cursor` to get the next page; absent on the last page.
+    pub next_cursor: Option<String>,
+}
+
+/// Webhook event types.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+pub enum EventType {
+    #[serde(rename = "job.succeeded")]
+    JobSucceeded,
+    #[serde(rename = "job.failed")]
+    JobFailed,
+    #[serde(rename = "job.canceled")]
+    JobCanceled,
+}
+
+impl EventType {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            EventType::JobSucceeded => "job.succeeded",
+            EventType::JobFailed => "job.failed",
+            EventType::JobCanceled => "job.canceled",
+        }
+    }
+
+    pub fn for_state(state: JobState) -> Option<Self> {
+        match state {
+            JobState::Succeeded => Some(EventType::JobSucceeded),
+            JobState::Failed => Some(EventType::JobFailed),
+            JobState::Canceled => Some(EventType::JobCanceled),
+            JobState::Queued | JobState::Running => None,
+        }
+    }
+}
+
+/// Body of a webhook delivery (Standard Webhooks payload shape).
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct WebhookEvent {
+    #[serde(rename = "type")]
+    pub event_type: EventType,
+    /// RFC 3339 time of the event.
+    pub timestamp: String,
+    pub data: Job,
+}
+
+/// `GET /readyz` and `GET /healthz` body.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    pub status: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_reject_unknown_fields_and_presets() {
+        assert!(serde_json::from_str::<JobOptions>(r#"{"preset":"ultra"}"#).is_err());
+        assert!(serde_json::from_str::<JobOptions>(r#"{"colour":"red"}"#).is_err());
+        let opts: JobOptions =
+            serde_json::from_str(r#"{"preset":"preview","max_frames":48}"#).unwrap();
+        assert_eq!(opts.preset, Preset::Preview);
+        assert_eq!(opts.max_frames(), 48);
+        assert!(opts.validate().is_ok());
+        let too_many = JobOptions {
+            max_frames: Some(5000),
+            ..Default::default()
+        };
+        assert!(too_many.validate().unwrap_err().contains("max_frames"));
+    }
+
+    #[test]
+    fn names_round_trip() {
+        for state in JobState::ALL {
+            assert_eq!(JobState::parse(state.as_str()), Some(state));
+            let json = serde_json::to_string(&state).unwrap();
+            assert_eq!(json, format!("\"{}\"", state.as_str()));
+        }
+        for stage in Stage::ALL {
+            assert_eq!(Stage::parse(stage.as_str()), Some(stage));
+        }
+        let code = ErrorCode::TooFewFrames;
+        assert_eq!(ErrorCode::parse(code.as_str()), Some(code));
+        assert_eq!(
+            serde_json::to_string(&EventType::JobCanceled).unwrap(),
+            "\"job.canceled\""
+        );
+    }
+}

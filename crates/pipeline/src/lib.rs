@@ -1,0 +1,208 @@
+//! The stage graph: which stages exist, what each reads and writes, how much of a job's
+//! time each takes, and how to run one on local folders with progress and cancellation.
+//!
+//! Everything here is blocking and works on the local filesystem; the worker moves stage
+//! folders to and from the artifact store and runs stages off the async runtime.
+//!
+//! A job's work directory holds one folder per stage (`ingest/`, `package/`, ...), each
+//! complete on its own: a stage reads only the folder of the stage before it.
+
+mod ingest;
+mod package;
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use autorecon_api::{ErrorCode, InputKind, JobOptions, Stage};
+use serde::{Deserialize, Serialize};
+
+pub use package::{REPORT_FILE, StageTiming};
+
+/// Stages this build can run, in order. Stages of the full graph that are not listed here
+/// are not implemented yet; a job runs these and its report says which ran.
+pub const STAGES: &[Stage] = &[Stage::Ingest, Stage::Package];
+
+/// Expected share of a job's wall time per stage, for the job's overall progress.
+pub fn stage_weight(stage: Stage) -> f64 {
+    match stage {
+        Stage::Ingest => 0.05,
+        Stage::Sfm => 0.15,
+        Stage::Features => 0.05,
+        Stage::Decompose => 0.05,
+        Stage::Reconstruct => 0.6,
+        Stage::Extract => 0.08,
+        Stage::Package => 0.02,
+    }
+}
+
+/// Progress of the whole job when `stage` is `fraction` done.
+pub fn job_progress(stage: Stage, fraction: f64) -> f64 {
+    let total: f64 = STAGES.iter().map(|s| stage_weight(*s)).sum();
+    let before: f64 = STAGES
+        .iter()
+        .take_while(|s| **s != stage)
+        .map(|s| stage_weight(*s))
+        .sum();
+    ((before + stage_weight(stage) * fraction.clamp(0.0, 1.0)) / total).clamp(0.0, 1.0)
+}
+
+/// The stage whose folder `stage` reads, if any.
+pub fn previous_stage(stage: Stage) -> Option<Stage> {
+    let i = STAGES.iter().position(|s| *s == stage)?;
+    i.checked_sub(1).map(|j| STAGES[j])
+}
+
+/// Where a stage reports progress and learns that it should stop.
+pub trait StageProgress {
+    /// `fraction` of this stage is done; `message` is short and human-readable.
+    fn report(&mut self, fraction: f64, message: &str);
+    /// True once the job was canceled or the worker must stop.
+    fn should_stop(&self) -> bool;
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum StageError {
+    /// The input cannot give a result; the message tells a person what to do.
+    #[error("{message}")]
+    Input { code: ErrorCode, message: String },
+    #[error("stage stopped before it finished")]
+    Stopped,
+    #[error("{0}")]
+    Internal(String),
+}
+
+impl StageError {
+    pub fn code(&self) -> ErrorCode {
+        match self {
+            StageError::Input { code, .. } => *code,
+            StageError::Stopped | StageError::Internal(_) => ErrorCode::Internal,
+        }
+    }
+}
+
+impl From<std::io::Error> for StageError {
+    fn from(err: std::io::Error) -> Self {
+        StageError::Internal(format!("i/o error: {err}"))
+    }
+}
+
+/// What a stage run needs.
+pub struct StageContext<'a> {
+    pub job_id: &'a str,
+    pub input_kind: InputKind,
+    /// The uploaded video or zip, on local disk.
+    pub input: &'a Path,
+    pub options: &'a JobOptions,
+    /// The job's work directory: stage folders live in `work_dir/<stage>/`.
+    pub work_dir: &'a Path,
+    /// Per-stage wall times of the stages already done, for the report.
+    pub timings: &'a [StageTiming],
+    pub limits: &'a Limits,
+}
+
+impl StageContext<'_> {
+    pub fn stage_dir(&self, stage: Stage) -> PathBuf {
+        stage_dir(self.work_dir, stage)
+    }
+}
+
+pub fn stage_dir(work_dir: &Path, stage: Stage) -> PathBuf {
+    work_dir.join(stage.as_str())
+}
+
+/// Bounds on the work one job may cause.
+#[derive(Debug, Clone)]
+pub struct Limits {
+    /// Time limit of each external tool call.
+    pub tool_timeout: Duration,
+    /// Longest video accepted, in seconds.
+    pub max_duration_s: f64,
+    /// Largest frame side accepted, in pixels.
+    pub max_side: u32,
+    /// Pixels of a working-resolution frame.
+    pub working_pixels: u64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            tool_timeout: Duration::from_secs(600),
+            max_duration_s: 900.0,
+            max_side: 7680,
+            working_pixels: 720_000,
+        }
+    }
+}
+
+/// A stage output published as a job artifact.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Published {
+    /// Artifact name, e.g. `frames/000.png`.
+    pub name: String,
+    /// Path relative to the stage folder.
+    pub file: String,
+    pub content_type: String,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct StageOutput {
+    pub published: Vec<Published>,
+}
+
+/// Runs one stage; its outputs are in `ctx.stage_dir(stage)` when it returns Ok. On error the
+/// stage folder may hold partial files and must be discarded.
+pub fn run_stage(
+    stage: Stage,
+    ctx: &StageContext<'_>,
+    progress: &mut dyn StageProgress,
+) -> Result<StageOutput, StageError> {
+    let dir = ctx.stage_dir(stage);
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir)?;
+    }
+    std::fs::create_dir_all(&dir)?;
+    match stage {
+        Stage::Ingest => ingest::run(ctx, &dir, progress),
+        Stage::Package => package::run(ctx, &dir, progress),
+        other => Err(StageError::Internal(format!(
+            "stage {} is not part of this build",
+            other.as_str()
+        ))),
+    }
+}
+
+/// Content type by file name.
+pub fn content_type_for(name: &str) -> &'static str {
+    let ext = name.rsplit('.').next().unwrap_or("").to_ascii_lowercase();
+    match ext.as_str() {
+        "png" => "image/png",
+        "jpg" | "jpeg" => "image/jpeg",
+        "json" => "application/json",
+        "ply" => "application/x-ply",
+        "obj" => "model/obj",
+        "glb" => "model/gltf-binary",
+        "zip" => "application/zip",
+        "mp4" => "video/mp4",
+        _ => "application/octet-stream",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn progress_is_monotonic_and_ends_at_one() {
+        let mut last = 0.0;
+        for stage in STAGES {
+            for f in [0.0, 0.5, 1.0] {
+                let p = job_progress(*stage, f);
+                assert!(p >= last, "{p} after {last}");
+                last = p;
+            }
+        }
+        assert!((last - 1.0).abs() < 1e-12);
+        assert_eq!(previous_stage(Stage::Ingest), None);
+        assert_eq!(previous_stage(Stage::Package), Some(Stage::Ingest));
+    }
+}

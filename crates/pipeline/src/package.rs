@@ -1,0 +1,71 @@
+//! `package`: the job's `report.json`, saying which stages ran, how long each took and with
+//! which settings.
+
+use std::path::Path;
+
+use autorecon_api::Stage;
+use serde::{Deserialize, Serialize};
+
+use crate::{Published, STAGES, StageContext, StageError, StageOutput, StageProgress};
+
+pub const REPORT_FILE: &str = "report.json";
+
+/// Wall time of one completed stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StageTiming {
+    pub stage: Stage,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Report<'a> {
+    job_id: &'a str,
+    stages_run: Vec<Stage>,
+    stages_not_in_this_build: Vec<Stage>,
+    timings: &'a [StageTiming],
+    options: &'a autorecon_api::JobOptions,
+    input: autorecon_api::InputKind,
+    ingest: Option<serde_json::Value>,
+    warnings: Vec<String>,
+}
+
+pub(crate) fn run(
+    ctx: &StageContext<'_>,
+    dir: &Path,
+    progress: &mut dyn StageProgress,
+) -> Result<StageOutput, StageError> {
+    let ingest_file = ctx
+        .stage_dir(Stage::Ingest)
+        .join(crate::ingest::INGEST_FILE);
+    let ingest = std::fs::read(&ingest_file)
+        .ok()
+        .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok());
+    let mut warnings = Vec::new();
+    if ingest.is_none() {
+        warnings.push("ingest.json is missing from the ingest stage".to_string());
+    }
+    let report = Report {
+        job_id: ctx.job_id,
+        stages_run: STAGES.to_vec(),
+        stages_not_in_this_build: Stage::ALL
+            .into_iter()
+            .filter(|s| !STAGES.contains(s))
+            .collect(),
+        timings: ctx.timings,
+        options: ctx.options,
+        input: ctx.input_kind,
+        ingest,
+        warnings,
+    };
+    let json = serde_json::to_vec_pretty(&report)
+        .map_err(|e| StageError::Internal(format!("cannot encode the report: {e}")))?;
+    std::fs::write(dir.join(REPORT_FILE), json)?;
+    progress.report(1.0, "package: report written");
+    Ok(StageOutput {
+        published: vec![Published {
+            name: REPORT_FILE.into(),
+            file: REPORT_FILE.into(),
+            content_type: "application/json".into(),
+        }],
+    })
+}

@@ -1,0 +1,178 @@
+//! The AutoRecon HTTP API v1 on axum: uploads, job status, listing, cancel, delete,
+//! artifact downloads, OpenAPI, health and metrics, plus the server's background duties
+//! (webhook delivery, settling abandoned jobs, retention).
+//!
+//! The server talks to workers only through the job store and the artifact store; it never
+//! runs pipeline code.
+
+mod auth;
+mod background;
+mod error;
+mod metrics;
+mod openapi;
+mod routes;
+mod upload;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::Router;
+use axum::extract::DefaultBodyLimit;
+use axum::routing::{get, post};
+use tokio_util::sync::CancellationToken;
+use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::trace::TraceLayer;
+
+use autorecon_artifacts::ArtifactStore;
+use autorecon_jobs::{ApiKey, JobStore};
+use autorecon_webhooks::{Backoff, UrlPolicy};
+
+pub use auth::{KeyCache, RateLimiter};
+pub use error::ApiError;
+pub use openapi::openapi_json;
+
+/// Settings of the API server.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Where uploads are spooled while they are checked.
+    pub spool_dir: PathBuf,
+    /// Largest accepted upload body, in bytes.
+    pub max_upload_bytes: u64,
+    /// When false every request acts as the built-in `anonymous` key.
+    pub auth: bool,
+    /// Hosts or CIDRs a webhook may target besides public addresses.
+    pub webhook_allow: Vec<String>,
+    pub webhook_backoff: Backoff,
+    pub webhook_timeout: Duration,
+    /// How often the background tasks look for work.
+    pub poll_interval: Duration,
+    /// Runs of a job before it fails for good.
+    pub max_attempts: u32,
+    /// Finished jobs and their artifacts are removed after this long.
+    pub retention: Duration,
+    /// How long a looked-up API key is trusted without asking the database again.
+    pub key_cache_ttl: Duration,
+    /// Time limit of the upload check (ffprobe).
+    pub probe_timeout: Duration,
+    pub max_video_seconds: f64,
+    pub max_video_side: u32,
+}
+
+impl ServerConfig {
+    pub fn new(spool_dir: PathBuf) -> Self {
+        Self {
+            spool_dir,
+            max_upload_bytes: 2 * 1024 * 1024 * 1024,
+            auth: true,
+            webhook_allow: Vec::new(),
+            webhook_backoff: Backoff::default(),
+            webhook_timeout: Duration::from_secs(15),
+            poll_interval: Duration::from_millis(500),
+            max_attempts: 3,
+            retention: Duration::from_secs(30 * 24 * 3600),
+            key_cache_ttl: Duration::from_secs(5),
+            probe_timeout: Duration::from_secs(30),
+            max_video_seconds: 900.0,
+            max_video_side: 7680,
+        }
+    }
+}
+
+/// Shared state of the handlers.
+#[derive(Clone)]
+pub struct AppState {
+    pub(crate) store: JobStore,
+    pub(crate) artifacts: ArtifactStore,
+    pub(crate) config: Arc<ServerConfig>,
+    pub(crate) policy: Arc<UrlPolicy>,
+    pub(crate) anonymous: Option<Arc<ApiKey>>,
+    pub(crate) key_cache: Arc<KeyCache>,
+    pub(crate) rate_limiter: Arc<RateLimiter>,
+    pub(crate) metrics: Arc<metrics::Counters>,
+}
+
+impl AppState {
+    pub async fn new(
+        store: JobStore,
+        artifacts: ArtifactStore,
+        config: ServerConfig,
+    ) -> anyhow::Result<Self> {
+        use anyhow::Context;
+        let policy = UrlPolicy::new(&config.webhook_allow)
+            .context("invalid AUTORECON_WEBHOOK_ALLOW entry")?;
+        let anonymous = if config.auth {
+            None
+        } else {
+            Some(Arc::new(store.anonymous_key().await?))
+        };
+        tokio::fs::create_dir_all(&config.spool_dir)
+            .await
+            .with_context(|| format!("cannot create {}", config.spool_dir.display()))?;
+        Ok(Self {
+            store,
+            artifacts,
+            key_cache: Arc::new(KeyCache::new(config.key_cache_ttl)),
+            config: Arc::new(config),
+            policy: Arc::new(policy),
+            anonymous,
+            rate_limiter: Arc::new(RateLimiter::default()),
+            metrics: Arc::new(metrics::Counters::default()),
+        })
+    }
+}
+
+/// The API's routes.
+pub fn router(state: AppState) -> Router {
+    let upload_limit = usize::try_from(state.config.max_upload_bytes)
+        .unwrap_or(usize::MAX)
+        .saturating_add(1024 * 1024);
+    Router::new()
+        .route(
+            "/v1/jobs",
+            post(upload::create_job)
+                .layer(DefaultBodyLimit::max(upload_limit))
+                .get(routes::list_jobs),
+        )
+        .route(
+            "/v1/jobs/{id}",
+            get(routes::get_job).delete(routes::delete_job),
+        )
+        .route("/v1/jobs/{id}/cancel", post(routes::cancel_job))
+        .route(
+            "/v1/jobs/{id}/artifacts/{*name}",
+            get(routes::download_artifact),
+        )
+        .route("/v1/openapi.json", get(openapi::serve))
+        .route("/healthz", get(routes::healthz))
+        .route("/readyz", get(routes::readyz))
+        .route("/metrics", get(metrics::serve))
+        .fallback(routes::not_found)
+        .layer(CatchPanicLayer::custom(routes::panic_response))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}
+
+/// Serves the API on `listener` until `shutdown` fires, then stops accepting and finishes
+/// the requests in flight. Background tasks run alongside and stop with it.
+pub async fn serve(
+    state: AppState,
+    listener: tokio::net::TcpListener,
+    shutdown: CancellationToken,
+) -> anyhow::Result<()> {
+    let background = background::spawn(state.clone(), shutdown.clone());
+    let app = router(state);
+    let stop = shutdown.clone();
+    axum::serve(
+        listener,
+        app.into_make_service_with_connect_info::<SocketAddr>(),
+    )
+    .with_graceful_shutdown(async move { stop.cancelled().await })
+    .await?;
+    shutdown.cancel();
+    for task in background {
+        let _ = task.await;
+    }
+    Ok(())
+}

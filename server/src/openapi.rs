@@ -1,0 +1,73 @@
+//! The OpenAPI document, generated from the handlers and the wire types.
+
+use axum::Json;
+use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
+use utoipa::{Modify, OpenApi, ToSchema};
+
+/// Body of `POST /v1/jobs`: one file part and optional options.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct UploadForm {
+    /// A video in a container ffmpeg reads (mp4, mov, mkv, webm, avi).
+    #[schema(value_type = Option<String>, format = Binary)]
+    video: Option<Vec<u8>>,
+    /// A zip of JPEG or PNG frames, instead of a video.
+    #[schema(value_type = Option<String>, format = Binary)]
+    images: Option<Vec<u8>>,
+    /// JSON of `JobOptions`.
+    options: Option<autorecon_api::JobOptions>,
+}
+
+struct BearerAuth;
+
+impl Modify for BearerAuth {
+    fn modify(&self, openapi: &mut utoipa::openapi::OpenApi) {
+        let components = openapi.components.get_or_insert_with(Default::default);
+        components.add_security_scheme(
+            "bearer",
+            SecurityScheme::Http(HttpBuilder::new().scheme(HttpAuthScheme::Bearer).build()),
+        );
+    }
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "AutoRecon API", description = "Upload a video of an object, get its background-free 3D model."),
+    paths(
+        crate::upload::create_job,
+        crate::routes::list_jobs,
+        crate::routes::get_job,
+        crate::routes::cancel_job,
+        crate::routes::delete_job,
+        crate::routes::download_artifact,
+        crate::routes::healthz,
+        crate::routes::readyz,
+    ),
+    components(schemas(
+        autorecon_api::Job,
+        autorecon_api::JobList,
+        autorecon_api::JobOptions,
+        autorecon_api::Artifact,
+        autorecon_api::ErrorBody,
+        autorecon_api::ErrorInfo,
+        autorecon_api::ErrorCode,
+        autorecon_api::WebhookEvent,
+        autorecon_api::EventType,
+        autorecon_api::Health,
+        UploadForm,
+    )),
+    modifiers(&BearerAuth),
+    tags((name = "jobs", description = "reconstruction jobs"), (name = "service", description = "health"))
+)]
+struct ApiDoc;
+
+/// The document as JSON text.
+pub fn openapi_json() -> String {
+    ApiDoc::openapi()
+        .to_pretty_json()
+        .unwrap_or_else(|_| "{}".into())
+}
+
+pub async fn serve() -> Json<utoipa::openapi::OpenApi> {
+    Json(ApiDoc::openapi())
+}

@@ -1,0 +1,340 @@
+//! Job status, listing, cancel, delete, artifact download and health.
+
+use std::any::Any;
+
+use axum::Json;
+use axum::body::Body;
+use axum::extract::{Path, Query, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use base64::Engine;
+use base64::engine::general_purpose::URL_SAFE_NO_PAD;
+use futures::TryStreamExt;
+use serde::Deserialize;
+
+use autorecon_api::{ErrorCode, Health, Job, JobList, JobState};
+use autorecon_jobs::CancelOutcome;
+
+use crate::AppState;
+use crate::auth::Caller;
+use crate::error::ApiError;
+
+const DEFAULT_PAGE: u32 = 20;
+const MAX_PAGE: u32 = 100;
+
+fn validate_job_id(id: &str) -> Result<(), ApiError> {
+    uuid::Uuid::parse_str(id)
+        .map(|_| ())
+        .map_err(|_| ApiError::not_found("job"))
+}
+
+#[utoipa::path(
+    get, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses((status = 200, body = Job), (status = 404, body = autorecon_api::ErrorBody)),
+    security(("bearer" = []))
+)]
+pub async fn get_job(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> Result<Json<Job>, ApiError> {
+    validate_job_id(&id)?;
+    let job = state
+        .store
+        .get_job_for_key(&caller.key.id, &id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("job"))?;
+    let artifacts = state.store.artifacts(&id).await?;
+    Ok(Json(job.to_api(&artifacts)))
+}
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+pub struct ListQuery {
+    /// Only jobs in this state.
+    state: Option<String>,
+    /// Page size, 1 to 100 (default 20).
+    limit: Option<u32>,
+    /// `next_cursor` of the previous page.
+    cursor: Option<String>,
+}
+
+#[utoipa::path(
+    get, path = "/v1/jobs", tag = "jobs",
+    params(ListQuery),
+    responses((status = 200, body = JobList), (status = 400, body = autorecon_api::ErrorBody)),
+    security(("bearer" = []))
+)]
+pub async fn list_jobs(
+    State(state): State<AppState>,
+    caller: Caller,
+    Query(query): Query<ListQuery>,
+) -> Result<Json<JobList>, ApiError> {
+    let filter = match query.state.as_deref() {
+        None | Some("") => None,
+        Some(s) => Some(JobState::parse(s).ok_or_else(|| {
+            ApiError::bad_request(format!(
+                "unknown state {s:?}: use queued, running, succeeded, failed or canceled"
+            ))
+        })?),
+    };
+    let limit = query.limit.unwrap_or(DEFAULT_PAGE);
+    if !(1..=MAX_PAGE).contains(&limit) {
+        return Err(ApiError::bad_request(format!(
+            "limit must be between 1 and {MAX_PAGE}"
+        )));
+    }
+    let before = match query.cursor.as_deref() {
+        None | Some("") => None,
+        Some(cursor) => Some(decode_cursor(cursor)?),
+    };
+    let mut jobs = state
+        .store
+        .list_jobs(&caller.key.id, filter, before.as_deref(), limit + 1)
+        .await?;
+    let next_cursor = if jobs.len() > limit as usize {
+        jobs.truncate(limit as usize);
+        jobs.last().map(|job| URL_SAFE_NO_PAD.encode(job.id.as_bytes()))
+    } else {
+        None
+    };
+    let mut out = Vec::with_capacity(jobs.len());
+    for job in jobs {
+        let artifacts = state.store.artifacts(&job.id).await?;
+        out.push(job.to_api(&artifacts));
+    }
+    Ok(Json(JobList {
+        jobs: out,
+        next_cursor,
+    }))
+}
+
+fn decode_cursor(cursor: &str) -> Result<String, ApiError> {
+    URL_SAFE_NO_PAD
+        .decode(cursor)
+        .ok()
+        .and_then(|bytes| String::from_utf8(bytes).ok())
+        .filter(|id| uuid::Uuid::parse_str(id).is_ok())
+        .ok_or_else(|| ApiError::bad_request("invalid cursor: pass next_cursor as it was returned"))
+}
+
+#[utoipa::path(
+    post, path = "/v1/jobs/{id}/cancel", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses(
+        (status = 202, description = "canceled, or the worker was asked to stop", body = Job),
+        (status = 404, body = autorecon_api::ErrorBody),
+        (status = 409, description = "the job already finished", body = autorecon_api::ErrorBody)
+    ),
+    security(("bearer" = []))
+)]
+pub async fn cancel_job(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> Result<Response, ApiError> {
+    validate_job_id(&id)?;
+    let job = match state.store.request_cancel(&caller.key.id, &id).await? {
+        CancelOutcome::Canceled(job) | CancelOutcome::Requested(job) => job,
+        CancelOutcome::AlreadyFinished(job) => {
+            return Err(ApiError::conflict(format!(
+                "the job already finished ({}): there is nothing to cancel",
+                job.state.as_str()
+            )));
+        }
+        CancelOutcome::NotFound => return Err(ApiError::not_found("job")),
+    };
+    let artifacts = state.store.artifacts(&id).await?;
+    Ok((StatusCode::ACCEPTED, Json(job.to_api(&artifacts))).into_response())
+}
+
+#[utoipa::path(
+    delete, path = "/v1/jobs/{id}", tag = "jobs",
+    params(("id" = String, Path, description = "job id")),
+    responses((status = 204, description = "deleted with its artifacts"), (status = 404, body = autorecon_api::ErrorBody)),
+    security(("bearer" = []))
+)]
+pub async fn delete_job(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path(id): Path<String>,
+) -> Result<StatusCode, ApiError> {
+    validate_job_id(&id)?;
+    let job = state
+        .store
+        .mark_deleted(&caller.key.id, &id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("job"))?;
+    if job.state != JobState::Running {
+        crate::background::purge(&state, &id).await?;
+    }
+    tracing::info!(job_id = %id, "job deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[utoipa::path(
+    get, path = "/v1/jobs/{id}/artifacts/{name}", tag = "jobs",
+    params(
+        ("id" = String, Path, description = "job id"),
+        ("name" = String, Path, description = "artifact name, may contain /"),
+        ("Range" = Option<String>, Header, description = "bytes=START-END")
+    ),
+    responses(
+        (status = 200, description = "the file", content_type = "application/octet-stream"),
+        (status = 206, description = "the requested range"),
+        (status = 404, body = autorecon_api::ErrorBody),
+        (status = 416, description = "range outside the file", body = autorecon_api::ErrorBody)
+    ),
+    security(("bearer" = []))
+)]
+pub async fn download_artifact(
+    State(state): State<AppState>,
+    caller: Caller,
+    Path((id, name)): Path<(String, String)>,
+    headers: HeaderMap,
+) -> Result<Response, ApiError> {
+    validate_job_id(&id)?;
+    state
+        .store
+        .get_job_for_key(&caller.key.id, &id)
+        .await?
+        .ok_or_else(|| ApiError::not_found("job"))?;
+    let artifact = state
+        .store
+        .artifact(&id, &name)
+        .await?
+        .ok_or_else(|| ApiError::not_found("artifact"))?;
+    let size = artifact.size;
+    let range = match headers.get(header::RANGE).and_then(|v| v.to_str().ok()) {
+        Some(spec) => parse_range(spec, size)?,
+        None => None,
+    };
+    let (_, stream) = state
+        .artifacts
+        .get_stream(&artifact.object_key, range.clone())
+        .await
+        .map_err(|e| ApiError::internal("reading an artifact", e))?;
+    let body = Body::from_stream(stream.map_err(std::io::Error::other));
+    let mut response = Response::new(body);
+    let h = response.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_str(&artifact.content_type)
+            .unwrap_or(HeaderValue::from_static("application/octet-stream")),
+    );
+    h.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
+    match range {
+        Some(r) => {
+            *response.status_mut() = StatusCode::PARTIAL_CONTENT;
+            let h = response.headers_mut();
+            h.insert(header::CONTENT_LENGTH, HeaderValue::from(r.end - r.start));
+            if let Ok(v) =
+                HeaderValue::from_str(&format!("bytes {}-{}/{size}", r.start, r.end - 1))
+            {
+                h.insert(header::CONTENT_RANGE, v);
+            }
+        }
+        None => {
+            response
+                .headers_mut()
+                .insert(header::CONTENT_LENGTH, HeaderValue::from(size));
+        }
+    }
+    Ok(response)
+}
+
+/// One `bytes=` range as a half-open interval; None means the whole file.
+fn parse_range(spec: &str, size: u64) -> Result<Option<std::ops::Range<u64>>, ApiError> {
+    let unsatisfiable = || {
+        let mut err = ApiError::new(
+            StatusCode::RANGE_NOT_SATISFIABLE,
+            ErrorCode::InvalidInput,
+            format!("the range {spec:?} is outside the file of {size} bytes"),
+        );
+        err.retry_after = None;
+        err
+    };
+    let Some(ranges) = spec.trim().strip_prefix("bytes=") else {
+        return Ok(None);
+    };
+    if ranges.contains(',') {
+        // Several ranges would need multipart/byteranges; the whole file is a valid answer.
+        return Ok(None);
+    }
+    let (start, end) = ranges.split_once('-').ok_or_else(unsatisfiable)?;
+    let (start, end) = (start.trim(), end.trim());
+    let range = if start.is_empty() {
+        let suffix: u64 = end.parse().map_err(|_| unsatisfiable())?;
+        if suffix == 0 {
+            return Err(unsatisfiable());
+        }
+        size.saturating_sub(suffix)..size
+    } else {
+        let start: u64 = start.parse().map_err(|_| unsatisfiable())?;
+        let end: u64 = if end.is_empty() {
+            size.saturating_sub(1)
+        } else {
+            end.parse::<u64>()
+                .map_err(|_| unsatisfiable())?
+                .min(size.saturating_sub(1))
+        };
+        if start >= size || end < start {
+            return Err(unsatisfiable());
+        }
+        start..end + 1
+    };
+    Ok(Some(range))
+}
+
+#[utoipa::path(get, path = "/healthz", tag = "service", responses((status = 200, body = Health)))]
+pub async fn healthz() -> Json<Health> {
+    Json(Health {
+        status: "ok".into(),
+    })
+}
+
+#[utoipa::path(
+    get, path = "/readyz", tag = "service",
+    responses((status = 200, body = Health), (status = 503, body = autorecon_api::ErrorBody))
+)]
+pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
+    state
+        .store
+        .ping()
+        .await
+        .map_err(|_| ApiError::unavailable("the database does not answer"))?;
+    Ok(Json(Health {
+        status: "ready".into(),
+    }))
+}
+
+pub async fn not_found() -> ApiError {
+    ApiError::not_found("route")
+}
+
+pub fn panic_response(_err: Box<dyn Any + Send + 'static>) -> Response {
+    tracing::error!("a request handler panicked");
+    ApiError::new(
+        StatusCode::INTERNAL_SERVER_ERROR,
+        ErrorCode::Internal,
+        "internal error: try again later",
+    )
+    .into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges() {
+        assert_eq!(parse_range("bytes=0-9", 100).unwrap(), Some(0..10));
+        assert_eq!(parse_range("bytes=90-", 100).unwrap(), Some(90..100));
+        assert_eq!(parse_range("bytes=-5", 100).unwrap(), Some(95..100));
+        assert_eq!(parse_range("bytes=10-1000", 100).unwrap(), Some(10..100));
+        assert!(parse_range("bytes=100-", 100).is_err());
+        assert!(parse_range("bytes=5-2", 100).is_err());
+        assert_eq!(parse_range("bytes=0-1,5-6", 100).unwrap(), None);
+        assert_eq!(parse_range("items=0-1", 100).unwrap(), None);
+    }
+}

@@ -1,0 +1,336 @@
+//! `POST /v1/jobs`: stream the multipart body to a spool file, check it, store it, queue
+//! the job. Nothing is kept when any step fails.
+
+use std::path::Path;
+
+use axum::Json;
+use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
+use axum::extract::{FromRequest, Multipart, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use tokio::io::AsyncWriteExt;
+
+use autorecon_api::{InputKind, Job, JobOptions};
+use autorecon_jobs::NewJob;
+use autorecon_media as media;
+
+use crate::AppState;
+use crate::auth::Caller;
+use crate::error::ApiError;
+
+const MAX_OPTIONS_BYTES: usize = 64 * 1024;
+const MAX_IDEMPOTENCY_KEY: usize = 255;
+
+/// The file part of an upload, spooled to local disk; the file is removed on drop.
+struct Spooled {
+    kind: InputKind,
+    path: tempfile::TempPath,
+    size: u64,
+}
+
+#[utoipa::path(
+    post,
+    path = "/v1/jobs",
+    tag = "jobs",
+    request_body(content = crate::openapi::UploadForm, content_type = "multipart/form-data"),
+    params(("Idempotency-Key" = Option<String>, Header, description = "a retried upload with the same key returns the first job")),
+    responses(
+        (status = 201, description = "job queued", body = Job),
+        (status = 400, description = "malformed request", body = autorecon_api::ErrorBody),
+        (status = 401, description = "missing or wrong api key", body = autorecon_api::ErrorBody),
+        (status = 413, description = "upload over the size limit", body = autorecon_api::ErrorBody),
+        (status = 415, description = "not multipart/form-data", body = autorecon_api::ErrorBody),
+        (status = 422, description = "the upload or options cannot be used", body = autorecon_api::ErrorBody),
+        (status = 429, description = "rate or concurrent-job limit", body = autorecon_api::ErrorBody),
+    ),
+    security(("bearer" = []))
+)]
+pub async fn create_job(
+    State(state): State<AppState>,
+    caller: Caller,
+    headers: HeaderMap,
+    request: Request,
+) -> Result<Response, ApiError> {
+    let idempotency_key = idempotency_key(&headers)?;
+    if let Some(idem) = &idempotency_key
+        && let Some(job) = state
+            .store
+            .job_for_idempotency_key(&caller.key.id, idem)
+            .await?
+    {
+        return created(&state, job, true).await;
+    }
+    let limit = state.config.max_upload_bytes;
+    if let Some(length) = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+        && length > limit + 1024 * 1024
+    {
+        return Err(ApiError::too_large(limit));
+    }
+    check_active_jobs(&state, &caller).await?;
+
+    let mut multipart = Multipart::from_request(request, &state)
+        .await
+        .map_err(multipart_rejection)?;
+    let mut options: Option<JobOptions> = None;
+    let mut spooled: Option<Spooled> = None;
+    while let Some(field) = multipart.next_field().await.map_err(|e| multipart_error(e, limit))? {
+        let name = field.name().unwrap_or("").to_string();
+        match name.as_str() {
+            "options" => {
+                if options.is_some() {
+                    return Err(ApiError::bad_request("the options part appears twice"));
+                }
+                options = Some(parse_options(field, limit).await?);
+            }
+            "video" | "images" => {
+                if spooled.is_some() {
+                    return Err(ApiError::bad_request(
+                        "send exactly one file part, video or images",
+                    ));
+                }
+                let kind = if name == "video" {
+                    InputKind::Video
+                } else {
+                    InputKind::Images
+                };
+                spooled = Some(spool(&state, field, kind).await?);
+            }
+            other => {
+                return Err(ApiError::bad_request(format!(
+                    "unknown part {other:?}: expected video, images or options"
+                )));
+            }
+        }
+    }
+    let spooled = spooled.ok_or_else(|| {
+        ApiError::bad_request(
+            "missing file part: send the clip as a part named video, or a zip of frames as images",
+        )
+    })?;
+    if spooled.size == 0 {
+        return Err(ApiError::bad_request("the uploaded file is empty"));
+    }
+    let options = options.unwrap_or_default();
+    options.validate().map_err(ApiError::unprocessable)?;
+    if let Some(url) = &options.webhook_url {
+        let parsed = state
+            .policy
+            .check_syntax(url)
+            .map_err(|e| ApiError::unprocessable(format!("webhook_url: {e}")))?;
+        state
+            .policy
+            .resolve(&parsed)
+            .await
+            .map_err(|e| ApiError::unprocessable(format!("webhook_url: {e}")))?;
+    }
+    let extension = check_media(&state, &spooled).await?;
+
+    let job_id = uuid::Uuid::now_v7().to_string();
+    let input_key = format!("jobs/{job_id}/input/{}", extension);
+    let size = spooled.size;
+    let kind = spooled.kind;
+    let path = spooled
+        .path
+        .keep()
+        .map_err(|e| ApiError::internal("keeping the spooled upload", e))?;
+    if let Err(err) = state.artifacts.adopt_file(&input_key, &path).await {
+        let _ = tokio::fs::remove_file(&path).await;
+        return Err(ApiError::internal("storing the upload", err));
+    }
+    let created_job = state
+        .store
+        .create_job(NewJob {
+            id: job_id.clone(),
+            key_id: caller.key.id.clone(),
+            input_kind: kind,
+            input_key: input_key.clone(),
+            options,
+            max_attempts: state.config.max_attempts,
+            idempotency_key,
+        })
+        .await;
+    let created_job = match created_job {
+        Ok(created) => created,
+        Err(err) => {
+            let _ = state.artifacts.delete(&input_key).await;
+            return Err(err.into());
+        }
+    };
+    if created_job.existing {
+        // A concurrent request with the same idempotency key won: drop this copy.
+        let _ = state.artifacts.delete(&input_key).await;
+    } else {
+        state.metrics.record_upload(size);
+        tracing::info!(job_id = %job_id, key = %caller.key.name, bytes = size, input = kind.as_str(), "job created");
+    }
+    created(&state, created_job.job, created_job.existing).await
+}
+
+async fn created(
+    state: &AppState,
+    job: autorecon_jobs::JobRecord,
+    replayed: bool,
+) -> Result<Response, ApiError> {
+    let artifacts = state.store.artifacts(&job.id).await?;
+    let location = format!("/v1/jobs/{}", job.id);
+    let mut response = (StatusCode::CREATED, Json(job.to_api(&artifacts))).into_response();
+    if let Ok(value) = HeaderValue::from_str(&location) {
+        response.headers_mut().insert(header::LOCATION, value);
+    }
+    if replayed {
+        response
+            .headers_mut()
+            .insert("idempotent-replayed", HeaderValue::from_static("true"));
+    }
+    Ok(response)
+}
+
+fn idempotency_key(headers: &HeaderMap) -> Result<Option<String>, ApiError> {
+    let Some(value) = headers.get("idempotency-key") else {
+        return Ok(None);
+    };
+    let value = value
+        .to_str()
+        .map_err(|_| ApiError::bad_request("the Idempotency-Key header must be printable text"))?
+        .trim();
+    if value.is_empty() || value.len() > MAX_IDEMPOTENCY_KEY {
+        return Err(ApiError::bad_request(format!(
+            "the Idempotency-Key header must have 1 to {MAX_IDEMPOTENCY_KEY} characters"
+        )));
+    }
+    Ok(Some(value.to_string()))
+}
+
+async fn check_active_jobs(state: &AppState, caller: &Caller) -> Result<(), ApiError> {
+    let limit = caller.key.limits.max_active_jobs;
+    if limit == 0 {
+        return Ok(());
+    }
+    let active = state.store.count_active_jobs(&caller.key.id).await?;
+    if active >= u64::from(limit) {
+        return Err(ApiError::rate_limited(
+            format!(
+                "this key already has {active} jobs queued or running, its limit is {limit}: wait for one to finish"
+            ),
+            30,
+        ));
+    }
+    Ok(())
+}
+
+fn multipart_rejection(rejection: MultipartRejection) -> ApiError {
+    ApiError::new(
+        StatusCode::UNSUPPORTED_MEDIA_TYPE,
+        autorecon_api::ErrorCode::UnsupportedMediaType,
+        format!(
+            "the body must be multipart/form-data with a video or images part: {}",
+            rejection.body_text().to_lowercase()
+        ),
+    )
+}
+
+fn multipart_error(err: MultipartError, limit: u64) -> ApiError {
+    if err.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        return ApiError::too_large(limit);
+    }
+    ApiError::bad_request(format!(
+        "the multipart body could not be read: {}",
+        err.body_text().to_lowercase()
+    ))
+}
+
+async fn parse_options(mut field: Field<'_>, limit: u64) -> Result<JobOptions, ApiError> {
+    let mut bytes = Vec::new();
+    while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, limit))? {
+        bytes.extend_from_slice(&chunk);
+        if bytes.len() > MAX_OPTIONS_BYTES {
+            return Err(ApiError::bad_request(format!(
+                "the options part is larger than {MAX_OPTIONS_BYTES} bytes"
+            )));
+        }
+    }
+    serde_json::from_slice::<JobOptions>(&bytes).map_err(|err| {
+        let message = format!("options: {err}");
+        if err.is_data() {
+            ApiError::unprocessable(message)
+        } else {
+            ApiError::bad_request(format!("{message}: the options part must be a JSON object"))
+        }
+    })
+}
+
+async fn spool(
+    state: &AppState,
+    mut field: Field<'_>,
+    kind: InputKind,
+) -> Result<Spooled, ApiError> {
+    let limit = state.config.max_upload_bytes;
+    let temp = tempfile::Builder::new()
+        .prefix("upload-")
+        .suffix(".part")
+        .tempfile_in(&state.config.spool_dir)
+        .map_err(|e| ApiError::internal("creating the spool file", e))?;
+    let (file, path) = temp.into_parts();
+    let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(file));
+    let mut size: u64 = 0;
+    while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, limit))? {
+        size += chunk.len() as u64;
+        if size > limit {
+            return Err(ApiError::too_large(limit));
+        }
+        file.write_all(&chunk)
+            .await
+            .map_err(|e| ApiError::internal("writing the spool file", e))?;
+    }
+    file.flush()
+        .await
+        .map_err(|e| ApiError::internal("writing the spool file", e))?;
+    Ok(Spooled { kind, path, size })
+}
+
+/// Probes the spooled file; returns the file name it is stored under.
+async fn check_media(state: &AppState, spooled: &Spooled) -> Result<String, ApiError> {
+    let path: &Path = &spooled.path;
+    let path = path.to_path_buf();
+    let config = state.config.clone();
+    let kind = spooled.kind;
+    let checked = tokio::task::spawn_blocking(move || match kind {
+        InputKind::Video => {
+            let limits = media::ProbeLimits {
+                max_duration_s: config.max_video_seconds,
+                max_width: config.max_video_side,
+                max_height: config.max_video_side,
+                timeout: config.probe_timeout,
+                ..Default::default()
+            };
+            media::probe_video(&path, &limits).map(|info| video_file_name(&info.container))
+        }
+        InputKind::Images => media::inspect_zip(&path, &media::ZipLimits::default())
+            .map(|_| "images.zip".to_string()),
+    })
+    .await
+    .map_err(|e| ApiError::internal("checking the upload", e))?;
+    checked.map_err(|err| {
+        if err.is_user_error() {
+            ApiError::unprocessable(err.to_string())
+        } else {
+            ApiError::internal("checking the upload", err)
+        }
+    })
+}
+
+fn video_file_name(container: &str) -> String {
+    let ext = if container.contains("mp4") || container.contains("mov") {
+        "mp4"
+    } else if container.contains("matroska") || container.contains("webm") {
+        "mkv"
+    } else if container.contains("avi") {
+        "avi"
+    } else {
+        "bin"
+    };
+    format!("video.{ext}")
+}
