@@ -1,1 +1,393 @@
-fn main() {}
+//! `autorecon`: the service's one binary. `serve` runs the embedded default (API and an
+//! in-process worker on SQLite and local files); `server` and `worker` run the two roles
+//! apart for scale; `keys` manages API keys.
+
+mod config;
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Args, Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+
+use autorecon_artifacts::ArtifactStore;
+use autorecon_jobs::{JobStore, KeyLimits};
+use autorecon_server::{AppState, ServerConfig};
+use autorecon_webhooks::Backoff;
+
+use config::{Config, LogFormat, Overrides};
+
+#[derive(Debug, Parser)]
+#[command(name = "autorecon", version, about = "A casual video of an object in, its clean 3D model out")]
+struct Cli {
+    /// TOML configuration file (also AUTORECON_CONFIG).
+    #[arg(long, global = true, env = "AUTORECON_CONFIG")]
+    config: Option<PathBuf>,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Args, Default)]
+struct Common {
+    /// Home of the embedded default (database, artifacts, scratch).
+    #[arg(long, global = true)]
+    data_dir: Option<PathBuf>,
+    /// Database url: sqlite://PATH or postgres://...
+    #[arg(long, global = true)]
+    database_url: Option<String>,
+    /// Artifact store url: file:///DIR or s3://bucket/prefix.
+    #[arg(long, global = true)]
+    store_url: Option<String>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// API and an in-process worker, on SQLite and local files by default.
+    Serve {
+        #[command(flatten)]
+        common: Common,
+        /// Address to listen on, e.g. 127.0.0.1:8080 (port 0 picks a free one).
+        #[arg(long)]
+        bind: Option<String>,
+        /// Accept requests without an API key; only allowed on a loopback address.
+        #[arg(long)]
+        no_auth: bool,
+    },
+    /// The HTTP API alone, for deployments with separate workers.
+    Server {
+        #[command(flatten)]
+        common: Common,
+        #[arg(long)]
+        bind: Option<String>,
+        #[arg(long)]
+        no_auth: bool,
+    },
+    /// A job runner; start as many as there are machines for them.
+    Worker {
+        #[command(flatten)]
+        common: Common,
+        /// Local scratch space for jobs in progress.
+        #[arg(long)]
+        work_dir: Option<PathBuf>,
+    },
+    /// Manage API keys.
+    Keys {
+        #[command(flatten)]
+        common: Common,
+        #[command(subcommand)]
+        command: KeysCommand,
+    },
+    /// Print the OpenAPI document.
+    Openapi,
+}
+
+#[derive(Debug, Subcommand)]
+enum KeysCommand {
+    /// Create a key; prints its webhook secret, then the key alone on the last line.
+    Create {
+        #[arg(long)]
+        name: String,
+        /// Requests per second (0: unlimited).
+        #[arg(long, default_value_t = KeyLimits::default().rate_per_second)]
+        rate: u32,
+        /// Jobs queued or running at once (0: unlimited).
+        #[arg(long, default_value_t = KeyLimits::default().max_active_jobs)]
+        max_active_jobs: u32,
+    },
+    /// List keys (never their secrets).
+    List,
+    /// Revoke a key by id or name.
+    Revoke { key: String },
+    /// Replace a key's webhook signing secret and print the new one.
+    RotateSecret { key: String },
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")?;
+    runtime.block_on(run(cli))
+}
+
+async fn run(cli: Cli) -> anyhow::Result<()> {
+    let file = cli.config.as_deref();
+    match cli.command {
+        Command::Serve {
+            common,
+            bind,
+            no_auth,
+        } => {
+            let config = load(file, &common, bind, no_auth.then_some(false), None)?;
+            init_logging(&config);
+            serve(config, true).await
+        }
+        Command::Server {
+            common,
+            bind,
+            no_auth,
+        } => {
+            let config = load(file, &common, bind, no_auth.then_some(false), None)?;
+            init_logging(&config);
+            serve(config, false).await
+        }
+        Command::Worker { common, work_dir } => {
+            let config = load(file, &common, None, None, work_dir)?;
+            init_logging(&config);
+            worker(config).await
+        }
+        Command::Keys { common, command } => {
+            let config = load(file, &common, None, None, None)?;
+            keys(config, command).await
+        }
+        Command::Openapi => {
+            println!("{}", autorecon_server::openapi_json());
+            Ok(())
+        }
+    }
+}
+
+fn load(
+    file: Option<&std::path::Path>,
+    common: &Common,
+    bind: Option<String>,
+    auth: Option<bool>,
+    work_dir: Option<PathBuf>,
+) -> anyhow::Result<Config> {
+    Config::load(
+        file,
+        &Overrides {
+            data_dir: common.data_dir.clone(),
+            bind,
+            database_url: common.database_url.clone(),
+            store_url: common.store_url.clone(),
+            auth,
+            work_dir,
+        },
+    )
+}
+
+fn init_logging(config: &Config) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("AUTORECON_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,sqlx=warn"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
+    match config.log_format {
+        LogFormat::Json => builder.json().init(),
+        LogFormat::Text => builder.init(),
+    }
+}
+
+async fn open_stores(config: &Config) -> anyhow::Result<(JobStore, ArtifactStore)> {
+    let database_url = config.database_url()?;
+    let store = JobStore::connect(&database_url)
+        .await
+        .with_context(|| format!("cannot open the database {}", redact(&database_url)))?;
+    let store_url = config.store_url()?;
+    let artifacts = ArtifactStore::from_url(&store_url)
+        .with_context(|| format!("cannot open the artifact store {store_url}"))?;
+    Ok((store, artifacts))
+}
+
+fn redact(url: &str) -> String {
+    match url::Url::parse(url) {
+        Ok(mut parsed) if parsed.password().is_some() => {
+            let _ = parsed.set_password(Some("***"));
+            parsed.to_string()
+        }
+        _ => url.to_string(),
+    }
+}
+
+/// Fires on SIGTERM or Ctrl-C.
+fn shutdown_signal() -> CancellationToken {
+    let token = CancellationToken::new();
+    let fire = token.clone();
+    tokio::spawn(async move {
+        let ctrl_c = tokio::signal::ctrl_c();
+        #[cfg(unix)]
+        {
+            let mut term =
+                match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+                    Ok(term) => term,
+                    Err(err) => {
+                        tracing::error!(error = %err, "cannot listen for SIGTERM");
+                        let _ = ctrl_c.await;
+                        fire.cancel();
+                        return;
+                    }
+                };
+            tokio::select! {
+                _ = ctrl_c => {}
+                _ = term.recv() => {}
+            }
+        }
+        #[cfg(not(unix))]
+        let _ = ctrl_c.await;
+        tracing::info!("shutting down");
+        fire.cancel();
+    });
+    token
+}
+
+fn server_config(config: &Config) -> anyhow::Result<ServerConfig> {
+    let mut server = ServerConfig::new(config.data_dir.join("spool"));
+    server.max_upload_bytes = config.max_upload_bytes;
+    server.auth = config.auth;
+    server.webhook_allow = config.webhook_allow();
+    server.webhook_backoff = Backoff::parse(&config.webhook_backoff)
+        .with_context(|| format!("invalid webhook_backoff {:?}", config.webhook_backoff))?;
+    server.webhook_timeout = Config::seconds(config.webhook_timeout_seconds);
+    server.poll_interval = Config::seconds(config.poll_seconds);
+    server.max_attempts = config.max_attempts;
+    server.retention = Config::seconds(config.retention_hours * 3600.0);
+    server.key_cache_ttl = Config::seconds(config.key_cache_seconds);
+    Ok(server)
+}
+
+async fn serve(config: Config, with_worker: bool) -> anyhow::Result<()> {
+    autorecon_media::check_tools().context("the server checks uploads with ffprobe")?;
+    let bind: SocketAddr = config
+        .bind
+        .parse()
+        .with_context(|| format!("invalid bind address {:?}", config.bind))?;
+    if !config.auth && !bind.ip().is_loopback() {
+        bail!(
+            "authentication can only be turned off on a loopback address, not {bind}: bind 127.0.0.1 or keep auth on"
+        );
+    }
+    let (store, artifacts) = open_stores(&config).await?;
+    let state = AppState::new(store.clone(), artifacts.clone(), server_config(&config)?).await?;
+    let listener = tokio::net::TcpListener::bind(bind)
+        .await
+        .with_context(|| format!("cannot listen on {bind}"))?;
+    let local = listener.local_addr()?;
+    let shutdown = shutdown_signal();
+    let mut workers = Vec::new();
+    if with_worker {
+        workers = spawn_workers(&config, store.clone(), artifacts.clone(), &shutdown)?;
+    }
+    tracing::info!(address = %local, auth = config.auth, workers = workers.len(), "listening");
+    println!("listening on http://{local}");
+    let served = autorecon_server::serve(state, listener, shutdown.clone()).await;
+    shutdown.cancel();
+    for worker in workers {
+        worker.await.context("worker task")??;
+    }
+    store.close().await;
+    served
+}
+
+#[cfg(feature = "worker")]
+fn worker_config(config: &Config) -> autorecon_worker::WorkerConfig {
+    let mut worker = autorecon_worker::WorkerConfig::new(config.work_dir());
+    worker.lease = Config::seconds(config.lease_seconds);
+    worker.heartbeat = Config::seconds(config.heartbeat_seconds);
+    worker.poll_interval = Config::seconds(config.poll_seconds);
+    worker
+}
+
+#[cfg(feature = "worker")]
+fn spawn_workers(
+    config: &Config,
+    store: JobStore,
+    artifacts: ArtifactStore,
+    shutdown: &CancellationToken,
+) -> anyhow::Result<Vec<tokio::task::JoinHandle<anyhow::Result<()>>>> {
+    autorecon_media::check_tools().context("the worker decodes videos with ffmpeg")?;
+    let mut handles = Vec::new();
+    for _ in 0..config.workers.max(1) {
+        let worker =
+            autorecon_worker::Worker::new(store.clone(), artifacts.clone(), worker_config(config));
+        let shutdown = shutdown.clone();
+        handles.push(tokio::spawn(async move { worker.run(shutdown).await }));
+    }
+    Ok(handles)
+}
+
+#[cfg(not(feature = "worker"))]
+fn spawn_workers(
+    _config: &Config,
+    _store: JobStore,
+    _artifacts: ArtifactStore,
+    _shutdown: &CancellationToken,
+) -> anyhow::Result<Vec<tokio::task::JoinHandle<anyhow::Result<()>>>> {
+    bail!("this build has no worker: run `autorecon server` and separate workers")
+}
+
+#[cfg(feature = "worker")]
+async fn worker(config: Config) -> anyhow::Result<()> {
+    autorecon_media::check_tools().context("the worker decodes videos with ffmpeg")?;
+    let (store, artifacts) = open_stores(&config).await?;
+    let shutdown = shutdown_signal();
+    let worker = autorecon_worker::Worker::new(store.clone(), artifacts, worker_config(&config));
+    let result = worker.run(shutdown).await;
+    store.close().await;
+    result
+}
+
+#[cfg(not(feature = "worker"))]
+async fn worker(_config: Config) -> anyhow::Result<()> {
+    bail!("this build has no worker: build autorecon with the worker feature")
+}
+
+async fn keys(config: Config, command: KeysCommand) -> anyhow::Result<()> {
+    let database_url = config.database_url()?;
+    let store = JobStore::connect(&database_url)
+        .await
+        .with_context(|| format!("cannot open the database {}", redact(&database_url)))?;
+    match command {
+        KeysCommand::Create {
+            name,
+            rate,
+            max_active_jobs,
+        } => {
+            let created = store
+                .create_key(
+                    &name,
+                    KeyLimits {
+                        rate_per_second: rate,
+                        max_active_jobs,
+                    },
+                )
+                .await?;
+            eprintln!(
+                "created key {} ({}); the key is shown once: keep it",
+                created.key.name, created.key.id
+            );
+            println!("webhook_secret: {}", created.key.webhook_secret);
+            println!("{}", created.secret);
+        }
+        KeysCommand::List => {
+            println!("id\tname\tprefix\trate\tmax_active_jobs\tcreated\trevoked");
+            for key in store.list_keys().await? {
+                println!(
+                    "{}\t{}\t{}…\t{}\t{}\t{}\t{}",
+                    key.id,
+                    key.name,
+                    key.key_prefix,
+                    key.limits.rate_per_second,
+                    key.limits.max_active_jobs,
+                    autorecon_jobs::format_time(key.created_at),
+                    key.revoked_at
+                        .map(autorecon_jobs::format_time)
+                        .unwrap_or_else(|| "-".into())
+                );
+            }
+        }
+        KeysCommand::Revoke { key } => {
+            let revoked = store.revoke_key(&key).await?;
+            println!("revoked {} ({})", revoked.name, revoked.id);
+        }
+        KeysCommand::RotateSecret { key } => {
+            let rotated = store.rotate_webhook_secret(&key).await?;
+            println!("webhook_secret: {}", rotated.webhook_secret);
+        }
+    }
+    store.close().await;
+    Ok(())
+}

@@ -189,6 +189,26 @@ impl JobStore {
         Ok(names.iter().filter_map(|s| api::Stage::parse(s)).collect())
     }
 
+    /// Wall time of each completed stage of a job, in completion order.
+    pub async fn stage_timings(&self, job_id: &str) -> Result<Vec<(api::Stage, Duration)>> {
+        let rows = sqlx::query(
+            "SELECT stage, finished_at - started_at AS ms FROM stage_runs \
+             WHERE job_id = $1 AND outcome = 'succeeded' ORDER BY finished_at",
+        )
+        .bind(job_id)
+        .fetch_all(&self.pool)
+        .await?;
+        let mut out = Vec::with_capacity(rows.len());
+        for row in rows {
+            let stage: String = row.try_get("stage")?;
+            let ms: i64 = row.try_get("ms")?;
+            if let Some(stage) = api::Stage::parse(&stage) {
+                out.push((stage, Duration::from_millis(ms.max(0) as u64)));
+            }
+        }
+        Ok(out)
+    }
+
     /// Marks the start of a stage run.
     pub async fn begin_stage(
         &self,

@@ -1,0 +1,177 @@
+//! Settings from defaults, an optional TOML file, `AUTORECON_*` variables and flags, in
+//! that order of precedence.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use figment::Figment;
+use figment::providers::{Env, Format, Serialized, Toml};
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// Home of the embedded default: SQLite file, artifacts, spool and work folders.
+    pub data_dir: PathBuf,
+    pub bind: String,
+    /// `sqlite://PATH` or `postgres://...`; default: SQLite in the data dir.
+    pub database_url: Option<String>,
+    /// `file:///DIR` or `s3://bucket/prefix`; default: the data dir's `artifacts/`.
+    pub store_url: Option<String>,
+    /// Comma-separated hosts or CIDRs a webhook may target besides public addresses.
+    pub webhook_allow: String,
+    /// Webhook retry delays, e.g. "5s,5m,30m,2h,5h,10h,10h".
+    pub webhook_backoff: String,
+    pub webhook_timeout_seconds: f64,
+    pub auth: bool,
+    pub max_upload_bytes: u64,
+    pub max_attempts: u32,
+    pub lease_seconds: f64,
+    pub heartbeat_seconds: f64,
+    pub poll_seconds: f64,
+    /// Finished jobs are removed after this many hours.
+    pub retention_hours: f64,
+    pub key_cache_seconds: f64,
+    /// Local scratch space of workers; default: the data dir's `work/`.
+    pub work_dir: Option<PathBuf>,
+    /// Jobs run at once by the in-process worker pool of `serve`.
+    pub workers: u32,
+    pub log_format: LogFormat,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self {
+            data_dir: PathBuf::from("data"),
+            bind: "127.0.0.1:8080".into(),
+            database_url: None,
+            store_url: None,
+            webhook_allow: String::new(),
+            webhook_backoff: "5s,5m,30m,2h,5h,10h,10h".into(),
+            webhook_timeout_seconds: 15.0,
+            auth: true,
+            max_upload_bytes: 2 * 1024 * 1024 * 1024,
+            max_attempts: 3,
+            lease_seconds: 30.0,
+            heartbeat_seconds: 2.0,
+            poll_seconds: 1.0,
+            retention_hours: 24.0 * 30.0,
+            key_cache_seconds: 5.0,
+            work_dir: None,
+            workers: 1,
+            log_format: LogFormat::Text,
+        }
+    }
+}
+
+/// Values given on the command line, which win over everything else.
+#[derive(Debug, Default, Serialize)]
+pub struct Overrides {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub data_dir: Option<PathBuf>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bind: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub database_url: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub store_url: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub auth: Option<bool>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub work_dir: Option<PathBuf>,
+}
+
+impl Config {
+    pub fn load(file: Option<&std::path::Path>, overrides: &Overrides) -> anyhow::Result<Self> {
+        let mut figment = Figment::from(Serialized::defaults(Config::default()));
+        if let Some(file) = file {
+            if !file.exists() {
+                bail!("config file {} does not exist", file.display());
+            }
+            figment = figment.merge(Toml::file(file));
+        }
+        let config: Config = figment
+            .merge(Env::prefixed("AUTORECON_").ignore(&["config"]))
+            .merge(Serialized::defaults(overrides))
+            .extract()
+            .context("invalid configuration")?;
+        config.check()?;
+        Ok(config)
+    }
+
+    fn check(&self) -> anyhow::Result<()> {
+        for (name, value) in [
+            ("lease_seconds", self.lease_seconds),
+            ("heartbeat_seconds", self.heartbeat_seconds),
+            ("poll_seconds", self.poll_seconds),
+            ("webhook_timeout_seconds", self.webhook_timeout_seconds),
+        ] {
+            if !(value.is_finite() && value > 0.0) {
+                bail!("{name} must be a positive number of seconds, got {value}");
+            }
+        }
+        if self.heartbeat_seconds >= self.lease_seconds {
+            bail!(
+                "heartbeat_seconds ({}) must be shorter than lease_seconds ({})",
+                self.heartbeat_seconds,
+                self.lease_seconds
+            );
+        }
+        if self.max_attempts == 0 {
+            bail!("max_attempts must be at least 1");
+        }
+        Ok(())
+    }
+
+    pub fn database_url(&self) -> anyhow::Result<String> {
+        match &self.database_url {
+            Some(url) => Ok(url.clone()),
+            None => Ok(format!(
+                "sqlite://{}",
+                absolute(&self.data_dir)?.join("autorecon.db").display()
+            )),
+        }
+    }
+
+    pub fn store_url(&self) -> anyhow::Result<String> {
+        match &self.store_url {
+            Some(url) => Ok(url.clone()),
+            None => Ok(format!(
+                "file://{}",
+                absolute(&self.data_dir)?.join("artifacts").display()
+            )),
+        }
+    }
+
+    pub fn work_dir(&self) -> PathBuf {
+        self.work_dir
+            .clone()
+            .unwrap_or_else(|| self.data_dir.join("work"))
+    }
+
+    pub fn webhook_allow(&self) -> Vec<String> {
+        self.webhook_allow
+            .split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(str::to_string)
+            .collect()
+    }
+
+    pub fn seconds(value: f64) -> Duration {
+        Duration::from_secs_f64(value)
+    }
+}
+
+fn absolute(path: &std::path::Path) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(path).with_context(|| format!("cannot create {}", path.display()))?;
+    std::fs::canonicalize(path).with_context(|| format!("cannot resolve {}", path.display()))
+}
