@@ -47,6 +47,29 @@ pub enum LogFormat {
     Json,
 }
 
+/// Settings read from `AUTORECON_<NAME>`; other `AUTORECON_*` variables (`AUTORECON_LOG`,
+/// `AUTORECON_CONFIG`, the tests' own) are not settings.
+const FIELDS: &[&str] = &[
+    "data_dir",
+    "bind",
+    "database_url",
+    "store_url",
+    "webhook_allow",
+    "webhook_backoff",
+    "webhook_timeout_seconds",
+    "auth",
+    "max_upload_bytes",
+    "max_attempts",
+    "lease_seconds",
+    "heartbeat_seconds",
+    "poll_seconds",
+    "retention_hours",
+    "key_cache_seconds",
+    "work_dir",
+    "workers",
+    "log_format",
+];
+
 impl Default for Config {
     fn default() -> Self {
         Self {
@@ -99,7 +122,7 @@ impl Config {
             figment = figment.merge(Toml::file(file));
         }
         let config: Config = figment
-            .merge(Env::prefixed("AUTORECON_").ignore(&["config"]))
+            .merge(Env::prefixed("AUTORECON_").only(FIELDS))
             .merge(Serialized::defaults(overrides))
             .extract()
             .context("invalid configuration")?;
@@ -174,4 +197,29 @@ impl Config {
 fn absolute(path: &std::path::Path) -> anyhow::Result<PathBuf> {
     std::fs::create_dir_all(path).with_context(|| format!("cannot create {}", path.display()))?;
     std::fs::canonicalize(path).with_context(|| format!("cannot resolve {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_field_can_come_from_the_environment() {
+        let value = serde_json::to_value(Config::default()).unwrap();
+        let mut names: Vec<_> = value.as_object().unwrap().keys().cloned().collect();
+        names.sort();
+        let mut listed: Vec<_> = FIELDS.iter().map(|s| s.to_string()).collect();
+        listed.sort();
+        assert_eq!(names, listed);
+    }
+
+    #[test]
+    fn rejects_a_heartbeat_longer_than_the_lease() {
+        let config = Config {
+            lease_seconds: 1.0,
+            heartbeat_seconds: 2.0,
+            ..Config::default()
+        };
+        assert!(config.check().unwrap_err().to_string().contains("heartbeat"));
+    }
 }

@@ -252,14 +252,24 @@ async fn parse_options(mut field: Field<'_>, limit: u64) -> Result<JobOptions, A
             )));
         }
     }
-    serde_json::from_slice::<JobOptions>(&bytes).map_err(|err| {
-        let message = format!("options: {err}");
-        if err.is_data() {
-            ApiError::unprocessable(message)
-        } else {
-            ApiError::bad_request(format!("{message}: the options part must be a JSON object"))
-        }
-    })
+    let mut deserializer = serde_json::Deserializer::from_slice(&bytes);
+    let options: JobOptions =
+        serde_path_to_error::deserialize(&mut deserializer).map_err(|err| {
+            let path = err.path().to_string();
+            let inner = err.into_inner();
+            if inner.is_data() {
+                let field = if path == "." { String::new() } else { format!(".{path}") };
+                ApiError::unprocessable(format!("options{field}: {inner}"))
+            } else {
+                ApiError::bad_request(format!(
+                    "options: {inner}: the options part must be a JSON object"
+                ))
+            }
+        })?;
+    deserializer.end().map_err(|err| {
+        ApiError::bad_request(format!("options: {err}: the options part must be one JSON object"))
+    })?;
+    Ok(options)
 }
 
 async fn spool(

@@ -1,0 +1,373 @@
+//! A job's life through the real binary: upload, ingest, artifacts, webhooks, cancel,
+//! takeover after a crash, restart, delete and retention.
+
+mod common;
+
+use std::collections::HashSet;
+use std::time::{Duration, Instant};
+
+use reqwest::StatusCode;
+use serde_json::Value;
+
+use common::{Receiver, Service, count_rows, files_under, make_long_video, make_video, verify_signature};
+
+fn artifact_names(job: &Value) -> Vec<String> {
+    job["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["name"].as_str().unwrap().to_string())
+        .collect()
+}
+
+#[tokio::test]
+async fn upload_is_ingested_and_the_signed_webhook_arrives() {
+    let receiver = Receiver::start(&[200]).await;
+    let service = Service::start("serve", &[("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1")]);
+    let clip = make_video(service.data(), "clip.mp4", "320x240", 2);
+    let options = format!(r#"{{"webhook_url":"{}","max_frames":12}}"#, receiver.url);
+    let response = service.upload("video", &clip, Some(&options)).await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let location = response.headers()["location"].to_str().unwrap().to_string();
+    let created: Value = response.json().await.unwrap();
+    let id = created["id"].as_str().unwrap().to_string();
+    assert_eq!(location, format!("/v1/jobs/{id}"));
+    assert_eq!(created["state"], "queued");
+
+    let job = service
+        .wait_state(&id, "succeeded", Duration::from_secs(60))
+        .await;
+    assert_eq!(job["progress"], 1.0);
+    assert!(job["finished_at"].is_string());
+    let names = artifact_names(&job);
+    let frames: Vec<_> = names.iter().filter(|n| n.starts_with("frames/")).collect();
+    assert_eq!(frames.len(), 12, "12 of 60 frames kept: {names:?}");
+    assert!(names.contains(&"report.json".to_string()));
+    assert!(names.contains(&"ingest.json".to_string()));
+
+    // A frame downloads whole and in part.
+    let frame = job["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["name"] == "frames/000.png")
+        .unwrap()
+        .clone();
+    let url = frame["url"].as_str().unwrap();
+    let whole = service.get(url).await;
+    assert_eq!(whole.status(), StatusCode::OK);
+    assert_eq!(whole.headers()["content-type"], "image/png");
+    let bytes = whole.bytes().await.unwrap();
+    assert_eq!(bytes.len() as u64, frame["size"].as_u64().unwrap());
+    assert_eq!(&bytes[1..4], b"PNG");
+    let part = service
+        .client
+        .get(service.url(url))
+        .bearer_auth(&service.key)
+        .header("range", "bytes=1-3")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(part.status(), StatusCode::PARTIAL_CONTENT);
+    assert_eq!(
+        part.headers()["content-range"],
+        format!("bytes 1-3/{}", bytes.len()).as_str()
+    );
+    assert_eq!(&part.bytes().await.unwrap()[..], b"PNG");
+
+    let report: Value = service
+        .get(&format!("/v1/jobs/{id}/artifacts/report.json"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(report["stages_run"], serde_json::json!(["ingest", "package"]));
+    assert_eq!(report["ingest"]["frames"].as_array().unwrap().len(), 12);
+
+    let hooks = receiver.wait_for(1, Duration::from_secs(20)).await;
+    verify_signature(&service.webhook_secret, &hooks[0]);
+    let event: Value = serde_json::from_slice(&hooks[0].body).unwrap();
+    assert_eq!(event["type"], "job.succeeded");
+    assert_eq!(event["data"]["id"], id.as_str());
+    assert_eq!(event["data"]["artifacts"].as_array().unwrap().len(), names.len());
+
+    // The listing shows it, another key does not see it.
+    let list = service.get_json("/v1/jobs?state=succeeded").await;
+    assert_eq!(list["jobs"][0]["id"], id.as_str());
+    let (other, _) = common::create_key(service.data(), &service.env, "other", &[]);
+    let foreign = service
+        .client
+        .get(service.url(&format!("/v1/jobs/{id}")))
+        .bearer_auth(&other)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(foreign.status(), StatusCode::NOT_FOUND);
+
+    let metrics = service.get("/metrics").await.text().await.unwrap();
+    assert!(metrics.contains("autorecon_jobs{state=\"succeeded\"} 1"), "{metrics}");
+    assert!(metrics.contains("autorecon_stage_duration_seconds_count{stage=\"ingest\"} 1"));
+    assert!(metrics.contains("autorecon_upload_bytes_total"));
+    let openapi: Value = service.get_json("/v1/openapi.json").await;
+    assert!(openapi["paths"]["/v1/jobs"]["post"].is_object());
+    assert_eq!(service.get("/readyz").await.status(), StatusCode::OK);
+}
+
+#[tokio::test]
+async fn cancel_stops_a_running_stage_within_seconds() {
+    let receiver = Receiver::start(&[204]).await;
+    let service = Service::start("serve", &[("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1")]);
+    let clip = make_long_video(service.data());
+    let id = service
+        .submit(&clip, &format!(r#"{{"webhook_url":"{}"}}"#, receiver.url))
+        .await;
+    service
+        .wait_for(&id, Duration::from_secs(60), |job| {
+            job["state"] == "running" && job["stage"] == "ingest"
+        })
+        .await;
+    let asked = Instant::now();
+    let response = service
+        .client
+        .post(service.url(&format!("/v1/jobs/{id}/cancel")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::ACCEPTED);
+    let job = service
+        .wait_state(&id, "canceled", Duration::from_secs(10))
+        .await;
+    let took = asked.elapsed();
+    assert!(took < Duration::from_secs(5), "cancel took {took:?}");
+    assert!(
+        artifact_names(&job).is_empty(),
+        "a canceled ingest publishes nothing"
+    );
+    let hooks = receiver.wait_for(1, Duration::from_secs(20)).await;
+    let event: Value = serde_json::from_slice(&hooks[0].body).unwrap();
+    assert_eq!(event["type"], "job.canceled");
+    verify_signature(&service.webhook_secret, &hooks[0]);
+
+    let again = service
+        .client
+        .post(service.url(&format!("/v1/jobs/{id}/cancel")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(again.status(), StatusCode::CONFLICT);
+}
+
+#[tokio::test]
+async fn a_killed_worker_is_taken_over_without_duplicate_artifacts() {
+    let mut service = Service::start("server", &[]);
+    let clip = make_long_video(service.data());
+    let id = service.submit(&clip, "{}").await;
+    let mut first = service.spawn_worker("worker-1");
+    service
+        .wait_for(&id, Duration::from_secs(60), |job| {
+            job["state"] == "running" && job["stage"] == "ingest"
+        })
+        .await;
+    first.kill();
+    let killed_at = Instant::now();
+    let _second = service.spawn_worker("worker-2");
+    let job = service
+        .wait_state(&id, "succeeded", Duration::from_secs(120))
+        .await;
+    assert!(
+        killed_at.elapsed() >= Duration::from_secs(1),
+        "the job was not finished by the killed worker"
+    );
+    assert_eq!(job["attempts"], 2, "the second worker took the job over");
+    let names = artifact_names(&job);
+    let unique: HashSet<_> = names.iter().collect();
+    assert_eq!(unique.len(), names.len(), "duplicate artifacts: {names:?}");
+    assert_eq!(names.iter().filter(|n| n.starts_with("frames/")).count(), 120);
+    for artifact in job["artifacts"].as_array().unwrap().iter().step_by(17) {
+        let bytes = service
+            .get(artifact["url"].as_str().unwrap())
+            .await
+            .bytes()
+            .await
+            .unwrap();
+        assert_eq!(bytes.len() as u64, artifact["size"].as_u64().unwrap());
+    }
+    // What the store holds for the job is the upload and exactly the listed stage files.
+    let stored = files_under(&service.data().join("artifacts/jobs").join(&id));
+    let stage_files: Vec<_> = stored.iter().filter(|f| f.starts_with("stages/")).collect();
+    assert!(
+        stage_files.iter().all(|f| !f.contains('#')),
+        "partial objects left: {stage_files:?}"
+    );
+    let events = count_rows(service.data(), "job_events").await;
+    assert!(events >= 4);
+    service.process.terminate();
+}
+
+#[tokio::test]
+async fn queued_jobs_and_webhook_retries_survive_a_restart() {
+    let receiver = Receiver::start(&[503]).await;
+    let mut service = Service::start(
+        "server",
+        &[
+            ("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1"),
+            ("AUTORECON_WEBHOOK_BACKOFF", "4s,1s"),
+        ],
+    );
+    let clip = make_video(service.data(), "clip.mp4", "320x240", 1);
+    let options = format!(r#"{{"webhook_url":"{}","max_frames":5}}"#, receiver.url);
+
+    // First job runs on a worker; its webhook fails and is scheduled for a retry.
+    let mut worker = service.spawn_worker("worker-1");
+    let first = service.submit(&clip, &options).await;
+    service
+        .wait_state(&first, "succeeded", Duration::from_secs(60))
+        .await;
+    receiver.wait_for(1, Duration::from_secs(20)).await;
+    assert!(worker.terminate().success(), "worker exits cleanly on SIGTERM");
+
+    // Second job stays queued: no worker runs.
+    let second = service.submit(&clip, &options).await;
+    assert!(service.process.terminate().success(), "server exits cleanly on SIGTERM");
+    receiver.set_status(200);
+    let restarted = Instant::now();
+
+    service.restart("serve");
+    service
+        .wait_state(&second, "succeeded", Duration::from_secs(60))
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let (first_hooks, second_hooks) = loop {
+        let all = receiver.all();
+        let of = |id: &str| {
+            all.iter()
+                .filter(|r| {
+                    serde_json::from_slice::<Value>(&r.body).unwrap()["data"]["id"] == id
+                })
+                .cloned()
+                .collect::<Vec<_>>()
+        };
+        let (a, b) = (of(&first), of(&second));
+        if a.iter().any(|r| r.at > restarted) && !b.is_empty() {
+            break (a, b);
+        }
+        assert!(Instant::now() < deadline, "retries did not arrive: {} requests", all.len());
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    };
+    // The retry is the same message, signed afresh.
+    let ids: HashSet<_> = first_hooks
+        .iter()
+        .map(|r| r.headers["webhook-id"].to_str().unwrap().to_string())
+        .collect();
+    assert_eq!(ids.len(), 1, "one message id across attempts");
+    for hook in first_hooks.iter().chain(&second_hooks) {
+        verify_signature(&service.webhook_secret, hook);
+    }
+}
+
+#[tokio::test]
+async fn idempotency_key_returns_the_first_job() {
+    let service = Service::start("server", &[]);
+    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
+    let first = service
+        .upload_with("video", &clip, None, &service.key, Some("retry-42"))
+        .await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let first: Value = first.json().await.unwrap();
+    let again = service
+        .upload_with("video", &clip, None, &service.key, Some("retry-42"))
+        .await;
+    assert_eq!(again.headers()["idempotent-replayed"], "true");
+    let again: Value = again.json().await.unwrap();
+    assert_eq!(first["id"], again["id"]);
+    let list = service.get_json("/v1/jobs").await;
+    assert_eq!(list["jobs"].as_array().unwrap().len(), 1);
+    assert_eq!(count_rows(service.data(), "jobs").await, 1);
+    let inputs = files_under(&service.data().join("artifacts/jobs"));
+    assert_eq!(inputs.len(), 1, "one stored upload: {inputs:?}");
+}
+
+#[tokio::test]
+async fn rate_and_concurrent_job_limits_answer_429() {
+    let service = Service::start("server", &[]);
+    let (limited, _) = common::create_key(
+        service.data(),
+        &service.env,
+        "limited",
+        &["--rate", "1", "--max-active-jobs", "1"],
+    );
+    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
+    let first = service
+        .upload_with("video", &clip, None, &limited, None)
+        .await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    tokio::time::sleep(Duration::from_millis(1100)).await;
+    let second = service
+        .upload_with("video", &clip, None, &limited, None)
+        .await;
+    assert_eq!(second.status(), StatusCode::TOO_MANY_REQUESTS);
+    assert!(second.headers().contains_key("retry-after"));
+    let body: Value = second.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "rate_limited");
+    assert!(body["error"]["message"].as_str().unwrap().contains("limit is 1"));
+
+    let mut throttled = 0;
+    for _ in 0..6 {
+        let response = service
+            .client
+            .get(service.url("/v1/jobs"))
+            .bearer_auth(&limited)
+            .send()
+            .await
+            .unwrap();
+        if response.status() == StatusCode::TOO_MANY_REQUESTS {
+            assert!(response.headers().contains_key("retry-after"));
+            throttled += 1;
+        }
+    }
+    assert!(throttled > 0, "a burst over the rate is refused");
+}
+
+#[tokio::test]
+async fn delete_removes_the_job_and_its_objects() {
+    let service = Service::start("serve", &[]);
+    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
+    let id = service.submit(&clip, r#"{"max_frames":4}"#).await;
+    service
+        .wait_state(&id, "succeeded", Duration::from_secs(60))
+        .await;
+    assert!(!files_under(&service.data().join("artifacts/jobs").join(&id)).is_empty());
+    let response = service
+        .client
+        .delete(service.url(&format!("/v1/jobs/{id}")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::NO_CONTENT);
+    assert_eq!(
+        service.get(&format!("/v1/jobs/{id}")).await.status(),
+        StatusCode::NOT_FOUND
+    );
+    assert!(files_under(&service.data().join("artifacts/jobs").join(&id)).is_empty());
+    assert_eq!(count_rows(service.data(), "jobs").await, 0);
+    assert_eq!(count_rows(service.data(), "artifacts").await, 0);
+}
+
+#[tokio::test]
+async fn finished_jobs_expire_after_the_retention_period() {
+    let service = Service::start("serve", &[("AUTORECON_RETENTION_HOURS", "0.0005")]);
+    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
+    let id = service.submit(&clip, r#"{"max_frames":3}"#).await;
+    service
+        .wait_state(&id, "succeeded", Duration::from_secs(60))
+        .await;
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while service.get(&format!("/v1/jobs/{id}")).await.status() != StatusCode::NOT_FOUND {
+        assert!(Instant::now() < deadline, "the job was not removed");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    assert!(files_under(&service.data().join("artifacts/jobs").join(&id)).is_empty());
+}
