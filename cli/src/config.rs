@@ -220,6 +220,12 @@ mod tests {
             heartbeat_seconds: 2.0,
             ..Config::default()
         };
-        assert!(config.check().unwrap_err().to_string().contains("heartbeat"));
+        assert!(
+            config
+                .check()
+                .unwrap_err()
+                .to_string()
+                .contains("heartbeat")
+        );
     }
 }

@@ -19,7 +19,11 @@ use autorecon_webhooks::Backoff;
 use config::{Config, LogFormat, Overrides};
 
 #[derive(Debug, Parser)]
-#[command(name = "autorecon", version, about = "A casual video of an object in, its clean 3D model out")]
+#[command(
+    name = "autorecon",
+    version,
+    about = "A casual video of an object in, its clean 3D model out"
+)]
 struct Cli {
     /// TOML configuration file (also AUTORECON_CONFIG).
     #[arg(long, global = true, env = "AUTORECON_CONFIG")]

@@ -99,8 +99,13 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
 
     // Random bytes named .mp4, and a truncated mp4.
     let random = dir.join("random.mp4");
-    std::fs::write(&random, (0..200_000u32).map(|i| (i * 7919 % 251) as u8).collect::<Vec<_>>())
-        .unwrap();
+    std::fs::write(
+        &random,
+        (0..200_000u32)
+            .map(|i| (i * 7919 % 251) as u8)
+            .collect::<Vec<_>>(),
+    )
+    .unwrap();
     expect_error(
         service.upload("video", &random, None).await,
         StatusCode::UNPROCESSABLE_ENTITY,
@@ -121,7 +126,10 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
 
     // A zip that climbs out of its folder.
     let evil = dir.join("evil.zip");
-    zip_with(&evil, &[("frames/000.png", b"x"), ("../../etc/passwd.png", b"x")]);
+    zip_with(
+        &evil,
+        &[("frames/000.png", b"x"), ("../../etc/passwd.png", b"x")],
+    );
     expect_error(
         service.upload("images", &evil, None).await,
         StatusCode::UNPROCESSABLE_ENTITY,
@@ -196,7 +204,13 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
         .await
         .unwrap();
     assert_eq!(anonymous.headers()["www-authenticate"], "Bearer");
-    expect_error(anonymous, StatusCode::UNAUTHORIZED, "unauthorized", "api key").await;
+    expect_error(
+        anonymous,
+        StatusCode::UNAUTHORIZED,
+        "unauthorized",
+        "api key",
+    )
+    .await;
     expect_error(
         service
             .upload_with("video", &good, None, "ark_not-a-real-key", None)
@@ -252,7 +266,14 @@ async fn auth_can_only_be_turned_off_on_loopback() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().display().to_string();
     let output = std::process::Command::new(common::BIN)
-        .args(["serve", "--no-auth", "--bind", "0.0.0.0:0", "--data-dir", &data])
+        .args([
+            "serve",
+            "--no-auth",
+            "--bind",
+            "0.0.0.0:0",
+            "--data-dir",
+            &data,
+        ])
         .output()
         .unwrap();
     assert!(!output.status.success());
@@ -261,7 +282,14 @@ async fn auth_can_only_be_turned_off_on_loopback() {
 
     let mut process = common::Process::spawn(
         "serve",
-        &["serve", "--no-auth", "--bind", "127.0.0.1:0", "--data-dir", &data],
+        &[
+            "serve",
+            "--no-auth",
+            "--bind",
+            "127.0.0.1:0",
+            "--data-dir",
+            &data,
+        ],
         dir.path(),
         &common::fast_env(),
     );

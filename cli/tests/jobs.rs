@@ -9,7 +9,9 @@ use std::time::{Duration, Instant};
 use reqwest::StatusCode;
 use serde_json::Value;
 
-use common::{Receiver, Service, count_rows, files_under, make_long_video, make_video, verify_signature};
+use common::{
+    Receiver, Service, count_rows, files_under, make_long_video, make_video, verify_signature,
+};
 
 fn artifact_names(job: &Value) -> Vec<String> {
     job["artifacts"]
@@ -81,7 +83,10 @@ async fn upload_is_ingested_and_the_signed_webhook_arrives() {
         .json()
         .await
         .unwrap();
-    assert_eq!(report["stages_run"], serde_json::json!(["ingest", "package"]));
+    assert_eq!(
+        report["stages_run"],
+        serde_json::json!(["ingest", "package"])
+    );
     assert_eq!(report["ingest"]["frames"].as_array().unwrap().len(), 12);
 
     let hooks = receiver.wait_for(1, Duration::from_secs(20)).await;
@@ -89,7 +94,10 @@ async fn upload_is_ingested_and_the_signed_webhook_arrives() {
     let event: Value = serde_json::from_slice(&hooks[0].body).unwrap();
     assert_eq!(event["type"], "job.succeeded");
     assert_eq!(event["data"]["id"], id.as_str());
-    assert_eq!(event["data"]["artifacts"].as_array().unwrap().len(), names.len());
+    assert_eq!(
+        event["data"]["artifacts"].as_array().unwrap().len(),
+        names.len()
+    );
 
     // The listing shows it, another key does not see it.
     let list = service.get_json("/v1/jobs?state=succeeded").await;
@@ -105,7 +113,10 @@ async fn upload_is_ingested_and_the_signed_webhook_arrives() {
     assert_eq!(foreign.status(), StatusCode::NOT_FOUND);
 
     let metrics = service.get("/metrics").await.text().await.unwrap();
-    assert!(metrics.contains("autorecon_jobs{state=\"succeeded\"} 1"), "{metrics}");
+    assert!(
+        metrics.contains("autorecon_jobs{state=\"succeeded\"} 1"),
+        "{metrics}"
+    );
     assert!(metrics.contains("autorecon_stage_duration_seconds_count{stage=\"ingest\"} 1"));
     assert!(metrics.contains("autorecon_upload_bytes_total"));
     let openapi: Value = service.get_json("/v1/openapi.json").await;
@@ -184,7 +195,10 @@ async fn a_killed_worker_is_taken_over_without_duplicate_artifacts() {
     let names = artifact_names(&job);
     let unique: HashSet<_> = names.iter().collect();
     assert_eq!(unique.len(), names.len(), "duplicate artifacts: {names:?}");
-    assert_eq!(names.iter().filter(|n| n.starts_with("frames/")).count(), 120);
+    assert_eq!(
+        names.iter().filter(|n| n.starts_with("frames/")).count(),
+        120
+    );
     for artifact in job["artifacts"].as_array().unwrap().iter().step_by(17) {
         let bytes = service
             .get(artifact["url"].as_str().unwrap())
@@ -226,11 +240,17 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
         .wait_state(&first, "succeeded", Duration::from_secs(60))
         .await;
     receiver.wait_for(1, Duration::from_secs(20)).await;
-    assert!(worker.terminate().success(), "worker exits cleanly on SIGTERM");
+    assert!(
+        worker.terminate().success(),
+        "worker exits cleanly on SIGTERM"
+    );
 
     // Second job stays queued: no worker runs.
     let second = service.submit(&clip, &options).await;
-    assert!(service.process.terminate().success(), "server exits cleanly on SIGTERM");
+    assert!(
+        service.process.terminate().success(),
+        "server exits cleanly on SIGTERM"
+    );
     receiver.set_status(200);
     let restarted = Instant::now();
 
@@ -243,9 +263,7 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
         let all = receiver.all();
         let of = |id: &str| {
             all.iter()
-                .filter(|r| {
-                    serde_json::from_slice::<Value>(&r.body).unwrap()["data"]["id"] == id
-                })
+                .filter(|r| serde_json::from_slice::<Value>(&r.body).unwrap()["data"]["id"] == id)
                 .cloned()
                 .collect::<Vec<_>>()
         };
@@ -253,7 +271,11 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
         if a.iter().any(|r| r.at > restarted) && !b.is_empty() {
             break (a, b);
         }
-        assert!(Instant::now() < deadline, "retries did not arrive: {} requests", all.len());
+        assert!(
+            Instant::now() < deadline,
+            "retries did not arrive: {} requests",
+            all.len()
+        );
         tokio::time::sleep(Duration::from_millis(100)).await;
     };
     // The retry is the same message, signed afresh.
@@ -311,7 +333,12 @@ async fn rate_and_concurrent_job_limits_answer_429() {
     assert!(second.headers().contains_key("retry-after"));
     let body: Value = second.json().await.unwrap();
     assert_eq!(body["error"]["code"], "rate_limited");
-    assert!(body["error"]["message"].as_str().unwrap().contains("limit is 1"));
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("limit is 1")
+    );
 
     let mut throttled = 0;
     for _ in 0..6 {

@@ -114,9 +114,7 @@ async fn attempt(state: &AppState, deliverer: &Deliverer, owner: &str, delivery:
                 DeliveryResult::Gone
             } else {
                 match state.config.webhook_backoff.delay_after(made) {
-                    Some(delay) => {
-                        DeliveryResult::RetryAt(now_ms() + delay.as_millis() as i64)
-                    }
+                    Some(delay) => DeliveryResult::RetryAt(now_ms() + delay.as_millis() as i64),
                     None => DeliveryResult::GiveUp,
                 }
             };

@@ -1,6 +1,6 @@
+use axum::Json;
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::Json;
 
 use autorecon_api::{ErrorBody, ErrorCode, ErrorInfo};
 

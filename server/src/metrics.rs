@@ -35,12 +35,19 @@ pub async fn serve(State(state): State<AppState>) -> Result<Response, ApiError> 
     let _ = writeln!(out, "# TYPE autorecon_jobs gauge");
     let mut queued = 0;
     for (job_state, n) in &counts {
-        let _ = writeln!(out, "autorecon_jobs{{state=\"{}\"}} {n}", job_state.as_str());
+        let _ = writeln!(
+            out,
+            "autorecon_jobs{{state=\"{}\"}} {n}",
+            job_state.as_str()
+        );
         if *job_state == autorecon_api::JobState::Queued {
             queued = *n;
         }
     }
-    let _ = writeln!(out, "# HELP autorecon_queue_depth Jobs waiting for a worker.");
+    let _ = writeln!(
+        out,
+        "# HELP autorecon_queue_depth Jobs waiting for a worker."
+    );
     let _ = writeln!(out, "# TYPE autorecon_queue_depth gauge");
     let _ = writeln!(out, "autorecon_queue_depth {queued}");
     let _ = writeln!(

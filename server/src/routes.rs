@@ -94,7 +94,8 @@ pub async fn list_jobs(
         .await?;
     let next_cursor = if jobs.len() > limit as usize {
         jobs.truncate(limit as usize);
-        jobs.last().map(|job| URL_SAFE_NO_PAD.encode(job.id.as_bytes()))
+        jobs.last()
+            .map(|job| URL_SAFE_NO_PAD.encode(job.id.as_bytes()))
     } else {
         None
     };
@@ -228,8 +229,7 @@ pub async fn download_artifact(
             *response.status_mut() = StatusCode::PARTIAL_CONTENT;
             let h = response.headers_mut();
             h.insert(header::CONTENT_LENGTH, HeaderValue::from(r.end - r.start));
-            if let Ok(v) =
-                HeaderValue::from_str(&format!("bytes {}-{}/{size}", r.start, r.end - 1))
+            if let Ok(v) = HeaderValue::from_str(&format!("bytes {}-{}/{size}", r.start, r.end - 1))
             {
                 h.insert(header::CONTENT_RANGE, v);
             }

@@ -76,7 +76,11 @@ pub async fn create_job(
         .map_err(multipart_rejection)?;
     let mut options: Option<JobOptions> = None;
     let mut spooled: Option<Spooled> = None;
-    while let Some(field) = multipart.next_field().await.map_err(|e| multipart_error(e, limit))? {
+    while let Some(field) = multipart
+        .next_field()
+        .await
+        .map_err(|e| multipart_error(e, limit))?
+    {
         let name = field.name().unwrap_or("").to_string();
         match name.as_str() {
             "options" => {
@@ -258,7 +262,11 @@ async fn parse_options(mut field: Field<'_>, limit: u64) -> Result<JobOptions, A
             let path = err.path().to_string();
             let inner = err.into_inner();
             if inner.is_data() {
-                let field = if path == "." { String::new() } else { format!(".{path}") };
+                let field = if path == "." {
+                    String::new()
+                } else {
+                    format!(".{path}")
+                };
                 ApiError::unprocessable(format!("options{field}: {inner}"))
             } else {
                 ApiError::bad_request(format!(
@@ -267,7 +275,9 @@ async fn parse_options(mut field: Field<'_>, limit: u64) -> Result<JobOptions, A
             }
         })?;
     deserializer.end().map_err(|err| {
-        ApiError::bad_request(format!("options: {err}: the options part must be one JSON object"))
+        ApiError::bad_request(format!(
+            "options: {err}: the options part must be one JSON object"
+        ))
     })?;
     Ok(options)
 }

@@ -173,7 +173,12 @@ impl Service {
 
     pub fn spawn_worker(&self, name: &str) -> Process {
         let data = self.data().display().to_string();
-        Process::spawn(name, &["worker", "--data-dir", &data], self.data(), &self.env)
+        Process::spawn(
+            name,
+            &["worker", "--data-dir", &data],
+            self.data(),
+            &self.env,
+        )
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -195,7 +200,12 @@ impl Service {
         response.json().await.expect("json")
     }
 
-    pub async fn upload(&self, part: &str, file: &Path, options: Option<&str>) -> reqwest::Response {
+    pub async fn upload(
+        &self,
+        part: &str,
+        file: &Path,
+        options: Option<&str>,
+    ) -> reqwest::Response {
         self.upload_with(part, file, options, &self.key, None).await
     }
 
@@ -213,8 +223,15 @@ impl Service {
         if let Some(options) = options {
             form = form.text("options", options.to_string());
         }
-        form = form.part(part.to_string(), reqwest::multipart::Part::bytes(bytes).file_name(name));
-        let mut request = self.client.post(self.url("/v1/jobs")).bearer_auth(key).multipart(form);
+        form = form.part(
+            part.to_string(),
+            reqwest::multipart::Part::bytes(bytes).file_name(name),
+        );
+        let mut request = self
+            .client
+            .post(self.url("/v1/jobs"))
+            .bearer_auth(key)
+            .multipart(form);
         if let Some(idem) = idempotency_key {
             request = request.header("idempotency-key", idem);
         }
@@ -254,7 +271,8 @@ impl Service {
     }
 
     pub async fn wait_state(&self, id: &str, state: &str, timeout: Duration) -> Value {
-        self.wait_for(id, timeout, |job| job["state"] == state).await
+        self.wait_for(id, timeout, |job| job["state"] == state)
+            .await
     }
 }
 
@@ -305,7 +323,14 @@ pub fn make_video(dir: &Path, name: &str, size: &str, seconds: u32) -> PathBuf {
         .args(["-v", "error", "-y", "-f", "lavfi", "-i"])
         .arg(format!("testsrc2=size={size}:rate=30"))
         .args(["-t", &seconds.to_string()])
-        .args(["-c:v", "libx264", "-preset", "ultrafast", "-pix_fmt", "yuv420p"])
+        .args([
+            "-c:v",
+            "libx264",
+            "-preset",
+            "ultrafast",
+            "-pix_fmt",
+            "yuv420p",
+        ])
         .arg(&path)
         .status()
         .expect("ffmpeg");

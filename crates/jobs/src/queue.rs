@@ -26,8 +26,13 @@ pub enum HeartbeatOutcome {
 /// How a job ends.
 #[derive(Debug, Clone)]
 pub enum Finish {
-    Succeeded { message: String },
-    Failed { code: api::ErrorCode, message: String },
+    Succeeded {
+        message: String,
+    },
+    Failed {
+        code: api::ErrorCode,
+        message: String,
+    },
     Canceled,
 }
 
@@ -325,7 +330,12 @@ impl JobStore {
 
     /// Ends a job the worker holds and, when the job has a webhook, queues its event in the
     /// same transaction.
-    pub async fn finish_job(&self, job_id: &str, worker: &str, finish: Finish) -> Result<JobRecord> {
+    pub async fn finish_job(
+        &self,
+        job_id: &str,
+        worker: &str,
+        finish: Finish,
+    ) -> Result<JobRecord> {
         let now = now_ms();
         let state = finish.state();
         let (code, error_message, message) = match &finish {
@@ -362,7 +372,16 @@ impl JobStore {
             return Err(StoreError::LeaseLost(job_id.to_string()));
         };
         let job = job_from_row(&row)?;
-        insert_event(&mut tx, job_id, now, state, job.stage, &message, Some(worker)).await?;
+        insert_event(
+            &mut tx,
+            job_id,
+            now,
+            state,
+            job.stage,
+            &message,
+            Some(worker),
+        )
+        .await?;
         enqueue_event(&mut tx, &job, now).await?;
         tx.commit().await?;
         Ok(job)
@@ -416,8 +435,16 @@ impl JobStore {
         .await?;
         if let Some(row) = canceled {
             let job = job_from_row(&row)?;
-            insert_event(&mut tx, job_id, now, api::JobState::Canceled, None, "canceled", None)
-                .await?;
+            insert_event(
+                &mut tx,
+                job_id,
+                now,
+                api::JobState::Canceled,
+                None,
+                "canceled",
+                None,
+            )
+            .await?;
             enqueue_event(&mut tx, &job, now).await?;
             tx.commit().await?;
             return Ok(CancelOutcome::Canceled(job));
@@ -464,7 +491,16 @@ impl JobStore {
         .await?;
         let jobs = rows.iter().map(job_from_row).collect::<Result<Vec<_>>>()?;
         for job in &jobs {
-            insert_event(&mut tx, &job.id, now, job.state, job.stage, &job.message, None).await?;
+            insert_event(
+                &mut tx,
+                &job.id,
+                now,
+                job.state,
+                job.stage,
+                &job.message,
+                None,
+            )
+            .await?;
             if job.deleted_at.is_none() {
                 enqueue_event(&mut tx, job, now).await?;
             }

@@ -231,8 +231,16 @@ impl JobStore {
         .bind(now)
         .execute(&mut *tx)
         .await?;
-        insert_event(&mut tx, &new.id, now, api::JobState::Queued, None, "job created", None)
-            .await?;
+        insert_event(
+            &mut tx,
+            &new.id,
+            now,
+            api::JobState::Queued,
+            None,
+            "job created",
+            None,
+        )
+        .await?;
         tx.commit().await?;
         let job = self
             .get_job(&new.id)
@@ -245,7 +253,11 @@ impl JobStore {
     }
 
     /// The job an earlier request with this idempotency key created, if any.
-    pub async fn job_for_idempotency_key(&self, key_id: &str, idem: &str) -> Result<Option<JobRecord>> {
+    pub async fn job_for_idempotency_key(
+        &self,
+        key_id: &str,
+        idem: &str,
+    ) -> Result<Option<JobRecord>> {
         let row = sqlx::query(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLUMNS} FROM jobs WHERE id = (SELECT job_id FROM idempotency \
              WHERE key_id = $1 AND idem_key = $2) AND deleted_at IS NULL"
@@ -402,10 +414,12 @@ impl JobStore {
             .execute(&mut *tx)
             .await?;
         for table in ["artifacts", "job_events", "stage_runs", "idempotency"] {
-            sqlx::query(sqlx::AssertSqlSafe(format!("DELETE FROM {table} WHERE job_id = $1")))
-                .bind(id)
-                .execute(&mut *tx)
-                .await?;
+            sqlx::query(sqlx::AssertSqlSafe(format!(
+                "DELETE FROM {table} WHERE job_id = $1"
+            )))
+            .bind(id)
+            .execute(&mut *tx)
+            .await?;
         }
         tx.commit().await?;
         Ok(())

@@ -33,10 +33,44 @@ fn new_job(key_id: &str, webhook: Option<&str>) -> NewJob {
 
 const LEASE: Duration = Duration::from_secs(30);
 
-#[tokio::test]
-async fn keys_are_stored_hashed_and_revocable() {
-    let (store, _dir) = sqlite_store().await;
-    let created = store.create_key("tools", KeyLimits::default()).await.unwrap();
+/// Runs a test body on SQLite and, when `AUTORECON_TEST_POSTGRES_URL` is set, on PostgreSQL.
+macro_rules! on_both_backends {
+    ($($name:ident),* $(,)?) => {$(
+        mod $name {
+            #[tokio::test]
+            async fn sqlite() {
+                let (store, _dir) = super::sqlite_store().await;
+                super::$name(store).await;
+            }
+
+            #[tokio::test]
+            async fn postgres() {
+                let Some(url) = autorecon_jobs::testing::fresh_postgres_url(concat!(stringify!($name), "::postgres")).await else {
+                    return;
+                };
+                let store = autorecon_jobs::JobStore::connect(&url).await.unwrap();
+                super::$name(store).await;
+            }
+        }
+    )*};
+}
+
+on_both_backends!(
+    keys_are_stored_hashed_and_revocable,
+    idempotency_key_returns_the_first_job,
+    claim_run_and_finish_with_webhook_outbox,
+    expired_lease_is_taken_over_and_attempts_are_bounded,
+    cancel_queued_running_and_finished,
+    listing_is_newest_first_with_a_cursor_and_per_key,
+    deleted_jobs_disappear_and_are_purged,
+    delivery_attempts_are_recorded_and_rescheduled,
+);
+
+async fn keys_are_stored_hashed_and_revocable(store: JobStore) {
+    let created = store
+        .create_key("tools", KeyLimits::default())
+        .await
+        .unwrap();
     assert!(created.secret.starts_with("ark_"));
     assert!(created.key.webhook_secret.starts_with("whsec_"));
     assert_ne!(created.key.key_hash, created.secret);
@@ -46,7 +80,12 @@ async fn keys_are_stored_hashed_and_revocable() {
         .unwrap()
         .expect("key found by hash");
     assert_eq!(found.id, created.key.id);
-    assert!(store.create_key("tools", KeyLimits::default()).await.is_err());
+    assert!(
+        store
+            .create_key("tools", KeyLimits::default())
+            .await
+            .is_err()
+    );
 
     let rotated = store.rotate_webhook_secret("tools").await.unwrap();
     assert_ne!(rotated.webhook_secret, created.key.webhook_secret);
@@ -61,10 +100,12 @@ async fn keys_are_stored_hashed_and_revocable() {
     );
 }
 
-#[tokio::test]
-async fn idempotency_key_returns_the_first_job() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
+async fn idempotency_key_returns_the_first_job(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let mut first = new_job(&key.id, None);
     first.idempotency_key = Some("upload-1".into());
     let mut second = new_job(&key.id, None);
@@ -77,10 +118,12 @@ async fn idempotency_key_returns_the_first_job() {
     assert_eq!(store.count_active_jobs(&key.id).await.unwrap(), 1);
 }
 
-#[tokio::test]
-async fn claim_run_and_finish_with_webhook_outbox() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
+async fn claim_run_and_finish_with_webhook_outbox(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let created = store
         .create_job(new_job(&key.id, Some("https://hooks.example.com/x")))
         .await
@@ -136,6 +179,14 @@ async fn claim_run_and_finish_with_webhook_outbox() {
         .unwrap();
     assert_eq!(job.state, api::JobState::Succeeded);
     assert_eq!(job.progress, 1.0);
+    let durations = store.stage_durations().await.unwrap();
+    assert_eq!(durations.len(), 1);
+    assert_eq!(durations[0].stage, "ingest");
+    assert_eq!(durations[0].count, 1);
+    assert_eq!(durations[0].buckets.last(), Some(&1));
+    let counts = store.count_by_state().await.unwrap();
+    assert!(counts.contains(&(api::JobState::Succeeded, 1)));
+    assert_eq!(store.stage_timings(id).await.unwrap().len(), 1);
 
     let deliveries = store.deliveries_for_job(id).await.unwrap();
     assert_eq!(deliveries.len(), 1);
@@ -153,10 +204,12 @@ async fn claim_run_and_finish_with_webhook_outbox() {
     assert_eq!(states.last(), Some(&api::JobState::Succeeded));
 }
 
-#[tokio::test]
-async fn expired_lease_is_taken_over_and_attempts_are_bounded() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
+async fn expired_lease_is_taken_over_and_attempts_are_bounded(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let mut job = new_job(&key.id, None);
     job.max_attempts = 2;
     store.create_job(job).await.unwrap();
@@ -192,11 +245,17 @@ async fn sqlx_expire(store: &JobStore, id: &str, worker: &str) {
     tokio::time::sleep(Duration::from_millis(5)).await;
 }
 
-#[tokio::test]
-async fn cancel_queued_running_and_finished() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
-    let other = store.create_key("other", KeyLimits::default()).await.unwrap().key;
+async fn cancel_queued_running_and_finished(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
+    let other = store
+        .create_key("other", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let queued = store
         .create_job(new_job(&key.id, Some("https://h.example.com/")))
         .await
@@ -231,14 +290,27 @@ async fn cancel_queued_running_and_finished() {
     );
 }
 
-#[tokio::test]
-async fn listing_is_newest_first_with_a_cursor_and_per_key() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
-    let other = store.create_key("other", KeyLimits::default()).await.unwrap().key;
+async fn listing_is_newest_first_with_a_cursor_and_per_key(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
+    let other = store
+        .create_key("other", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let mut ids = Vec::new();
     for _ in 0..5 {
-        ids.push(store.create_job(new_job(&key.id, None)).await.unwrap().job.id);
+        ids.push(
+            store
+                .create_job(new_job(&key.id, None))
+                .await
+                .unwrap()
+                .job
+                .id,
+        );
     }
     store.create_job(new_job(&other.id, None)).await.unwrap();
     let page1 = store.list_jobs(&key.id, None, None, 2).await.unwrap();
@@ -266,12 +338,20 @@ async fn listing_is_newest_first_with_a_cursor_and_per_key() {
     );
 }
 
-#[tokio::test]
-async fn deleted_jobs_disappear_and_are_purged() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
+async fn deleted_jobs_disappear_and_are_purged(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let job = store.create_job(new_job(&key.id, None)).await.unwrap().job;
-    assert!(store.mark_deleted(&key.id, &job.id).await.unwrap().is_some());
+    assert!(
+        store
+            .mark_deleted(&key.id, &job.id)
+            .await
+            .unwrap()
+            .is_some()
+    );
     assert!(store.get_job(&job.id).await.unwrap().is_none());
     assert!(store.claim("w", LEASE).await.unwrap().is_none());
     let purgeable = store.purgeable_jobs(0, 10).await.unwrap();
@@ -280,10 +360,12 @@ async fn deleted_jobs_disappear_and_are_purged() {
     assert!(store.events(&job.id).await.unwrap().is_empty());
 }
 
-#[tokio::test]
-async fn delivery_attempts_are_recorded_and_rescheduled() {
-    let (store, _dir) = sqlite_store().await;
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
+async fn delivery_attempts_are_recorded_and_rescheduled(store: JobStore) {
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let job = store
         .create_job(new_job(&key.id, Some("https://h.example.com/")))
         .await
@@ -311,7 +393,10 @@ async fn delivery_attempts_are_recorded_and_rescheduled() {
     let stored = &store.deliveries_for_job(&job.id).await.unwrap()[0];
     assert_eq!(stored.attempts, 1);
     assert_eq!(stored.next_attempt_at, later);
-    assert_eq!(store.delivery_attempts(&delivery.id).await.unwrap().len(), 1);
+    assert_eq!(
+        store.delivery_attempts(&delivery.id).await.unwrap().len(),
+        1
+    );
 }
 
 #[tokio::test]
@@ -321,10 +406,21 @@ async fn postgres_four_workers_claim_each_of_200_jobs_once() {
         return;
     };
     let store = JobStore::connect(&url).await.unwrap();
-    let key = store.create_key("k", KeyLimits::default()).await.unwrap().key;
+    let key = store
+        .create_key("k", KeyLimits::default())
+        .await
+        .unwrap()
+        .key;
     let mut all = HashSet::new();
     for _ in 0..200 {
-        all.insert(store.create_job(new_job(&key.id, None)).await.unwrap().job.id);
+        all.insert(
+            store
+                .create_job(new_job(&key.id, None))
+                .await
+                .unwrap()
+                .job
+                .id,
+        );
     }
     let claimed = Arc::new(tokio::sync::Mutex::new(Vec::new()));
     let mut workers = Vec::new();

@@ -1,0 +1,102 @@
+//! The scale deployment: `autorecon server` and two `autorecon worker` processes on
+//! PostgreSQL and an S3-compatible store. Runs when `AUTORECON_TEST_POSTGRES_URL` and
+//! `AUTORECON_TEST_S3_ENDPOINT` point at servers (CI starts both), and says why it skips
+//! otherwise.
+
+mod common;
+
+use std::time::Duration;
+
+use reqwest::StatusCode;
+
+use autorecon_artifacts::{ArtifactStore, S3Settings};
+use common::{Process, Service, make_video};
+
+#[tokio::test]
+async fn server_and_workers_on_postgres_and_s3() {
+    let Some(database_url) =
+        autorecon_jobs::testing::fresh_postgres_url("server_and_workers_on_postgres_and_s3").await
+    else {
+        return;
+    };
+    let Ok(endpoint) = std::env::var("AUTORECON_TEST_S3_ENDPOINT") else {
+        eprintln!(
+            "skipping server_and_workers_on_postgres_and_s3: AUTORECON_TEST_S3_ENDPOINT is not set"
+        );
+        return;
+    };
+    let bucket = format!("autorecon-e2e-{}", uuid::Uuid::new_v4().simple());
+    let created = reqwest::Client::new()
+        .put(format!("{endpoint}/{bucket}"))
+        .send()
+        .await
+        .expect("create bucket");
+    assert!(
+        created.status().is_success(),
+        "bucket: {}",
+        created.status()
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut env = common::fast_env();
+    for (k, v) in [
+        ("AUTORECON_DATABASE_URL", database_url.clone()),
+        ("AUTORECON_STORE_URL", format!("s3://{bucket}/artifacts")),
+        ("AWS_ENDPOINT_URL", endpoint.clone()),
+        ("AWS_ACCESS_KEY_ID", "test".into()),
+        ("AWS_SECRET_ACCESS_KEY", "test".into()),
+        ("AWS_REGION", "us-east-1".into()),
+        ("AWS_ALLOW_HTTP", "true".into()),
+    ] {
+        env.push((k.to_string(), v));
+    }
+    let service = Service::start_in(dir, env, "server");
+    let workers: Vec<Process> = (0..2)
+        .map(|i| service.spawn_worker(&format!("worker-{i}")))
+        .collect();
+
+    let clip = make_video(service.data(), "clip.mp4", "320x240", 1);
+    let mut ids = Vec::new();
+    for _ in 0..3 {
+        ids.push(service.submit(&clip, r#"{"max_frames":6}"#).await);
+    }
+    for id in &ids {
+        let job = service
+            .wait_state(id, "succeeded", Duration::from_secs(90))
+            .await;
+        let frame = service
+            .get(&format!("/v1/jobs/{id}/artifacts/frames/005.png"))
+            .await;
+        assert_eq!(frame.status(), StatusCode::OK, "{job}");
+        assert_eq!(&frame.bytes().await.unwrap()[1..4], b"PNG");
+    }
+
+    let store = ArtifactStore::s3(
+        &bucket,
+        "artifacts",
+        S3Settings {
+            endpoint: Some(endpoint.clone()),
+            region: Some("us-east-1".into()),
+            access_key: Some("test".into()),
+            secret_key: Some("test".into()),
+            session_token: None,
+            allow_http: true,
+        },
+    )
+    .unwrap();
+    let prefix = format!("jobs/{}/", ids[0]);
+    assert!(!store.list(&prefix).await.unwrap().is_empty());
+    let deleted = service
+        .client
+        .delete(service.url(&format!("/v1/jobs/{}", ids[0])))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
+    assert!(
+        store.list(&prefix).await.unwrap().is_empty(),
+        "objects removed from s3"
+    );
+    drop(workers);
+}
