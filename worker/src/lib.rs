@@ -234,7 +234,12 @@ impl Worker {
         Ok(format!("ran {}", ran.join(", ")))
     }
 
-    async fn fetch_stage(&self, job: &JobRecord, stage: Stage, work_dir: &Path) -> Result<(), Ended> {
+    async fn fetch_stage(
+        &self,
+        job: &JobRecord,
+        stage: Stage,
+        work_dir: &Path,
+    ) -> Result<(), Ended> {
         let dir = pipeline::stage_dir(work_dir, stage);
         if tokio::fs::try_exists(&dir).await.unwrap_or(false) {
             return Ok(());
@@ -257,7 +262,13 @@ impl Worker {
     ) -> Result<(), Ended> {
         let worker = &self.config.id;
         self.store
-            .begin_stage(&job.id, worker, attempt, stage, pipeline::job_progress(stage, 0.0))
+            .begin_stage(
+                &job.id,
+                worker,
+                attempt,
+                stage,
+                pipeline::job_progress(stage, 0.0),
+            )
             .await
             .map_err(|e| lease_or_internal(e, flags))?;
         let timings = self
@@ -272,7 +283,10 @@ impl Worker {
             })
             .collect::<Vec<_>>();
 
-        let (tx, rx) = watch::channel((pipeline::job_progress(stage, 0.0), format!("{}: starting", stage.as_str())));
+        let (tx, rx) = watch::channel((
+            pipeline::job_progress(stage, 0.0),
+            format!("{}: starting", stage.as_str()),
+        ));
         let reporter = tokio::spawn(report_progress(
             self.store.clone(),
             job.id.clone(),
@@ -392,7 +406,9 @@ impl Ended {
         tracing::error!(error = %err, context, "job failed");
         Ended::Failed {
             code: ErrorCode::Internal,
-            message: format!("internal error while {context}: try again, and report it if it keeps happening"),
+            message: format!(
+                "internal error while {context}: try again, and report it if it keeps happening"
+            ),
         }
     }
 }

@@ -1,0 +1,1 @@
+//! The SfM stage on COLMAP.

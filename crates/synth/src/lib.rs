@@ -1,0 +1,1 @@
+//! Procedural object-centric test scenes with exact ground truth.
