@@ -174,6 +174,7 @@ impl Config {
         }
     }
 
+    #[cfg_attr(not(feature = "worker"), allow(dead_code))]
     pub fn work_dir(&self) -> PathBuf {
         self.work_dir
             .clone()

@@ -1,0 +1,140 @@
+#!/usr/bin/env bash
+# Installs what AutoRecon needs on Debian/Ubuntu, then builds the release binary.
+#
+#   scripts/setup.sh             install what is missing, then cargo build --release -p autorecon-cli
+#   scripts/setup.sh --no-build  install what is missing only
+#
+# Idempotent: everything already present is left alone, and apt-get update runs (once) only
+# when a package is missing. Runs as root (CI) or through sudo when not root.
+set -euo pipefail
+
+usage() {
+    sed -n '2,8p' "$0" | sed 's/^# \{0,1\}//'
+}
+
+build=1
+for arg in "$@"; do
+    case "$arg" in
+        --no-build) build=0 ;;
+        -h | --help)
+            usage
+            exit 0
+            ;;
+        *)
+            echo "setup.sh: unknown argument $arg" >&2
+            usage >&2
+            exit 2
+            ;;
+    esac
+done
+
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+say() { printf 'setup: %s\n' "$*" >&2; }
+
+as_root() {
+    if [ "$(id -u)" -eq 0 ]; then
+        "$@"
+    elif command -v sudo >/dev/null 2>&1; then
+        sudo "$@"
+    else
+        say "need root to run: $*"
+        say "run this script as root or install sudo"
+        exit 1
+    fi
+}
+
+# Debian packages, each installed only when `dpkg -s` says it is missing.
+#   ffmpeg, ffprobe      upload checks and frame extraction
+#   colmap               structure from motion (CPU)
+#   mesa-vulkan-drivers  lavapipe, a Vulkan CPU adapter for wgpu rendering
+#   wrk                  HTTP benchmarks
+#   curl, jq             scripts/demo.sh
+#   pkg-config, build-essential, cmake
+#                        native build needs; aws-lc-sys (rustls' crypto) builds with cc
+#                        on Linux, cmake is kept for its fallback builder
+packages=(
+    ca-certificates
+    curl
+    jq
+    ffmpeg
+    colmap
+    mesa-vulkan-drivers
+    wrk
+    pkg-config
+    build-essential
+    cmake
+)
+
+have_pkg() {
+    dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q '^install ok installed$'
+}
+
+missing=()
+if command -v dpkg-query >/dev/null 2>&1; then
+    for pkg in "${packages[@]}"; do
+        have_pkg "$pkg" || missing+=("$pkg")
+    done
+    if ! command -v python3 >/dev/null 2>&1; then
+        missing+=(python3)
+    fi
+    if ! python3 -m pip --version >/dev/null 2>&1 && ! have_pkg python3-pip; then
+        missing+=(python3-pip)
+    fi
+else
+    # Not Debian: check the commands and let the person install them.
+    for tool in ffmpeg ffprobe colmap curl jq python3 pkg-config cc; do
+        if ! command -v "$tool" >/dev/null 2>&1; then
+            say "missing $tool and no dpkg here: install it with your package manager"
+            exit 1
+        fi
+    done
+fi
+
+if [ "${#missing[@]}" -gt 0 ]; then
+    say "installing ${missing[*]}"
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    as_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
+else
+    say "debian packages present"
+fi
+
+# moto_server: an S3-compatible server for the S3 tests (.ci/run starts it).
+if ! command -v moto_server >/dev/null 2>&1; then
+    say "installing moto[server] with pip"
+    pip_install() { python3 -m pip install --quiet "$@" 'moto[server]'; }
+    if [ "$(id -u)" -eq 0 ] || [ -n "${VIRTUAL_ENV:-}" ] || [ -n "${PYENV_ROOT:-}" ]; then
+        # Debian's own python refuses system-wide installs (PEP 668) unless told otherwise.
+        pip_install || pip_install --break-system-packages
+    else
+        pip_install --user || pip_install --user --break-system-packages
+    fi
+    if command -v pyenv >/dev/null 2>&1; then
+        pyenv rehash || true
+    fi
+    hash -r
+    if ! command -v moto_server >/dev/null 2>&1; then
+        say "moto is installed but moto_server is not on PATH (add ~/.local/bin?); .ci/run falls back to python3 -m moto.server"
+    fi
+else
+    say "moto_server present"
+fi
+
+# Rust toolchain: not installed here (rustup is not a package registry); say what to do.
+if ! command -v cargo >/dev/null 2>&1; then
+    say "cargo not found: install Rust 1.95 or newer (https://rustup.rs) and run this again"
+    exit 1
+fi
+
+if ! cargo nextest --version >/dev/null 2>&1; then
+    say "installing cargo-nextest (a few minutes)"
+    cargo install --locked cargo-nextest
+else
+    say "cargo-nextest present"
+fi
+
+if [ "$build" -eq 1 ]; then
+    say "building target/release/autorecon"
+    cargo build --release -p autorecon-cli
+    say "built target/release/autorecon"
+fi
