@@ -3,6 +3,8 @@
 //! apart for scale; `keys` manages API keys.
 
 mod config;
+#[cfg(feature = "worker")]
+mod science;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -84,6 +86,49 @@ enum Command {
     },
     /// Print the OpenAPI document.
     Openapi,
+    /// Calibrated cameras and a sparse point cloud from a video, a zip or a folder of images.
+    #[cfg(feature = "worker")]
+    Sfm {
+        /// A video (mp4, mov, mkv, webm, avi), a zip of frames or a folder of frames.
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Known intrinsics and poses (cameras.json): triangulate instead of estimating poses.
+        #[arg(long)]
+        cameras: Option<PathBuf>,
+        /// Frames kept from a longer clip (the sharpest of each time bin).
+        #[arg(long, default_value_t = autorecon_api::DEFAULT_MAX_FRAMES as usize)]
+        max_frames: usize,
+    },
+    /// Score a result folder against a scene with ground truth.
+    #[cfg(feature = "worker")]
+    Eval {
+        #[arg(long)]
+        scene: PathBuf,
+        #[arg(long)]
+        result: PathBuf,
+        /// Also write the scores as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Generate a test scene with exact ground truth.
+    #[cfg(feature = "worker")]
+    Synth {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long, default_value_t = 48)]
+        frames: usize,
+        #[arg(long, default_value = "320x240")]
+        size: String,
+        /// Use this PLY or OBJ mesh as the salient object instead of a procedural one.
+        #[arg(long)]
+        mesh: Option<PathBuf>,
+        /// Skip encoding video.mp4.
+        #[arg(long)]
+        no_video: bool,
+    },
 }
 
 #[derive(Debug, Subcommand)]
@@ -150,6 +195,42 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             println!("{}", autorecon_server::openapi_json());
             Ok(())
         }
+        #[cfg(feature = "worker")]
+        Command::Sfm {
+            input,
+            out,
+            cameras,
+            max_frames,
+        } => {
+            init_cli_logging();
+            tokio::task::spawn_blocking(move || {
+                science::sfm(&input, &out, cameras.as_deref(), max_frames)
+            })
+            .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Eval {
+            scene,
+            result,
+            json,
+        } => {
+            tokio::task::spawn_blocking(move || science::eval(&scene, &result, json.as_deref()))
+                .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Synth {
+            out,
+            seed,
+            frames,
+            size,
+            mesh,
+            no_video,
+        } => {
+            tokio::task::spawn_blocking(move || {
+                science::synth(&out, seed, frames, &size, mesh, !no_video)
+            })
+            .await?
+        }
     }
 }
 
@@ -184,6 +265,17 @@ fn init_logging(config: &Config) {
         LogFormat::Json => builder.json().init(),
         LogFormat::Text => builder.init(),
     }
+}
+
+/// Warnings and errors only, for the one-shot commands that print their own progress.
+#[cfg(feature = "worker")]
+fn init_cli_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("AUTORECON_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
 }
 
 async fn open_stores(config: &Config) -> anyhow::Result<(JobStore, ArtifactStore)> {
@@ -286,6 +378,14 @@ async fn serve(config: Config, with_worker: bool) -> anyhow::Result<()> {
     served
 }
 
+/// The external tools the pipeline runs, checked before any job is claimed.
+#[cfg(feature = "worker")]
+fn check_worker_tools() -> anyhow::Result<()> {
+    autorecon_media::check_tools().context("the worker decodes videos with ffmpeg")?;
+    autorecon_sfm::check_colmap().context("the worker runs structure from motion with colmap")?;
+    Ok(())
+}
+
 #[cfg(feature = "worker")]
 fn worker_config(config: &Config) -> autorecon_worker::WorkerConfig {
     let mut worker = autorecon_worker::WorkerConfig::new(config.work_dir());
@@ -302,7 +402,7 @@ fn spawn_workers(
     artifacts: ArtifactStore,
     shutdown: &CancellationToken,
 ) -> anyhow::Result<Vec<tokio::task::JoinHandle<anyhow::Result<()>>>> {
-    autorecon_media::check_tools().context("the worker decodes videos with ffmpeg")?;
+    check_worker_tools()?;
     let mut handles = Vec::new();
     for _ in 0..config.workers.max(1) {
         let worker =
@@ -325,7 +425,7 @@ fn spawn_workers(
 
 #[cfg(feature = "worker")]
 async fn worker(config: Config) -> anyhow::Result<()> {
-    autorecon_media::check_tools().context("the worker decodes videos with ffmpeg")?;
+    check_worker_tools()?;
     let (store, artifacts) = open_stores(&config).await?;
     let shutdown = shutdown_signal();
     let worker = autorecon_worker::Worker::new(store.clone(), artifacts, worker_config(&config));

@@ -10,7 +10,8 @@ use reqwest::StatusCode;
 use serde_json::Value;
 
 use common::{
-    Receiver, Service, count_rows, files_under, make_long_video, make_video, verify_signature,
+    Receiver, Service, count_rows, files_under, make_blank_video, make_long_video,
+    make_scene_video, make_video, verify_signature,
 };
 
 fn artifact_names(job: &Value) -> Vec<String> {
@@ -23,11 +24,11 @@ fn artifact_names(job: &Value) -> Vec<String> {
 }
 
 #[tokio::test]
-async fn upload_is_ingested_and_the_signed_webhook_arrives() {
+async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() {
     let receiver = Receiver::start(&[200]).await;
     let service = Service::start("serve", &[("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1")]);
-    let clip = make_video(service.data(), "clip.mp4", "320x240", 2);
-    let options = format!(r#"{{"webhook_url":"{}","max_frames":12}}"#, receiver.url);
+    let clip = make_scene_video(service.data(), 3, 30);
+    let options = format!(r#"{{"webhook_url":"{}","max_frames":24}}"#, receiver.url);
     let response = service.upload("video", &clip, Some(&options)).await;
     assert_eq!(response.status(), StatusCode::CREATED);
     let location = response.headers()["location"].to_str().unwrap().to_string();
@@ -37,14 +38,24 @@ async fn upload_is_ingested_and_the_signed_webhook_arrives() {
     assert_eq!(created["state"], "queued");
 
     let job = service
-        .wait_state(&id, "succeeded", Duration::from_secs(60))
+        .wait_state(&id, "succeeded", Duration::from_secs(240))
         .await;
     assert_eq!(job["progress"], 1.0);
     assert!(job["finished_at"].is_string());
     let names = artifact_names(&job);
     let frames: Vec<_> = names.iter().filter(|n| n.starts_with("frames/")).collect();
-    assert_eq!(frames.len(), 12, "12 of 60 frames kept: {names:?}");
+    assert_eq!(frames.len(), 24, "24 of 30 frames kept: {names:?}");
     assert!(names.contains(&"report.json".to_string()));
+    assert!(names.contains(&"cameras.json".to_string()));
+    assert!(names.contains(&"points.ply".to_string()));
+    let cameras: Value = service
+        .get(&format!("/v1/jobs/{id}/artifacts/cameras.json"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let registered = cameras["frames"].as_array().unwrap().len();
+    assert!(registered >= 22, "{registered} of 24 frames registered");
     assert!(names.contains(&"ingest.json".to_string()));
 
     // A frame downloads whole and in part.
@@ -85,9 +96,10 @@ async fn upload_is_ingested_and_the_signed_webhook_arrives() {
         .unwrap();
     assert_eq!(
         report["stages_run"],
-        serde_json::json!(["ingest", "package"])
+        serde_json::json!(["ingest", "sfm", "package"])
     );
-    assert_eq!(report["ingest"]["frames"].as_array().unwrap().len(), 12);
+    assert_eq!(report["sfm"]["frames_registered"], registered);
+    assert_eq!(report["ingest"]["frames"].as_array().unwrap().len(), 24);
 
     let hooks = receiver.wait_for(1, Duration::from_secs(20)).await;
     verify_signature(&service.webhook_secret, &hooks[0]);
@@ -117,7 +129,7 @@ async fn upload_is_ingested_and_the_signed_webhook_arrives() {
         metrics.contains("autorecon_jobs{state=\"succeeded\"} 1"),
         "{metrics}"
     );
-    assert!(metrics.contains("autorecon_stage_duration_seconds_count{stage=\"ingest\"} 1"));
+    assert!(metrics.contains("autorecon_stage_duration_seconds_count{stage=\"sfm\"} 1"));
     assert!(metrics.contains("autorecon_upload_bytes_total"));
     let openapi: Value = service.get_json("/v1/openapi.json").await;
     assert!(openapi["paths"]["/v1/jobs"]["post"].is_object());
@@ -171,35 +183,31 @@ async fn cancel_stops_a_running_stage_within_seconds() {
 }
 
 #[tokio::test]
-async fn a_killed_worker_is_taken_over_without_duplicate_artifacts() {
+async fn a_killed_worker_is_taken_over_and_resumes_at_the_unfinished_stage() {
     let mut service = Service::start("server", &[]);
-    let clip = make_long_video(service.data());
+    let clip = make_scene_video(service.data(), 5, 20);
     let id = service.submit(&clip, "{}").await;
     let mut first = service.spawn_worker("worker-1");
     service
-        .wait_for(&id, Duration::from_secs(60), |job| {
-            job["state"] == "running" && job["stage"] == "ingest"
+        .wait_for(&id, Duration::from_secs(120), |job| {
+            job["state"] == "running" && job["stage"] == "sfm"
         })
         .await;
     first.kill();
-    let killed_at = Instant::now();
     let _second = service.spawn_worker("worker-2");
     let job = service
-        .wait_state(&id, "succeeded", Duration::from_secs(120))
+        .wait_state(&id, "succeeded", Duration::from_secs(240))
         .await;
-    assert!(
-        killed_at.elapsed() >= Duration::from_secs(1),
-        "the job was not finished by the killed worker"
-    );
     assert_eq!(job["attempts"], 2, "the second worker took the job over");
     let names = artifact_names(&job);
     let unique: HashSet<_> = names.iter().collect();
     assert_eq!(unique.len(), names.len(), "duplicate artifacts: {names:?}");
     assert_eq!(
         names.iter().filter(|n| n.starts_with("frames/")).count(),
-        120
+        20
     );
-    for artifact in job["artifacts"].as_array().unwrap().iter().step_by(17) {
+    assert!(names.contains(&"cameras.json".to_string()));
+    for artifact in job["artifacts"].as_array().unwrap().iter().step_by(5) {
         let bytes = service
             .get(artifact["url"].as_str().unwrap())
             .await
@@ -208,16 +216,37 @@ async fn a_killed_worker_is_taken_over_without_duplicate_artifacts() {
             .unwrap();
         assert_eq!(bytes.len() as u64, artifact["size"].as_u64().unwrap());
     }
-    // What the store holds for the job is the upload and exactly the listed stage files.
-    let stored = files_under(&service.data().join("artifacts/jobs").join(&id));
-    let stage_files: Vec<_> = stored.iter().filter(|f| f.starts_with("stages/")).collect();
-    assert!(
-        stage_files.iter().all(|f| !f.contains('#')),
-        "partial objects left: {stage_files:?}"
+    // Ingest was stored before the crash, so only sfm ran again.
+    let runs = stage_runs(service.data(), &id).await;
+    assert_eq!(
+        runs.iter().filter(|(s, _)| s == "ingest").count(),
+        1,
+        "{runs:?}"
     );
-    let events = count_rows(service.data(), "job_events").await;
-    assert!(events >= 4);
+    let sfm: Vec<_> = runs.iter().filter(|(s, _)| s == "sfm").collect();
+    assert_eq!(sfm.len(), 2, "{runs:?}");
+    assert!(
+        sfm.iter()
+            .any(|(_, outcome)| outcome.as_deref() == Some("succeeded"))
+    );
+    let stored = files_under(&service.data().join("artifacts/jobs").join(&id));
+    assert!(
+        stored.iter().all(|f| !f.contains('#')),
+        "partial objects left: {stored:?}"
+    );
     service.process.terminate();
+}
+
+/// (stage, outcome) of every stage run of a job, in order.
+async fn stage_runs(dir: &std::path::Path, id: &str) -> Vec<(String, Option<String>)> {
+    use sqlx::Connection;
+    let url = format!("sqlite://{}", dir.join("autorecon.db").display());
+    let mut conn = sqlx::SqliteConnection::connect(&url).await.unwrap();
+    sqlx::query_as("SELECT stage, outcome FROM stage_runs WHERE job_id = $1 ORDER BY started_at")
+        .bind(id)
+        .fetch_all(&mut conn)
+        .await
+        .unwrap()
 }
 
 #[tokio::test]
@@ -230,15 +259,18 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
             ("AUTORECON_WEBHOOK_BACKOFF", "4s,1s"),
         ],
     );
-    let clip = make_video(service.data(), "clip.mp4", "320x240", 1);
-    let options = format!(r#"{{"webhook_url":"{}","max_frames":5}}"#, receiver.url);
+    // A blank clip decodes but gives SfM nothing to match: the job fails fast with
+    // sfm_failed, which is as good as success for what this test is about.
+    let clip = make_blank_video(service.data());
+    let options = format!(r#"{{"webhook_url":"{}"}}"#, receiver.url);
 
     // First job runs on a worker; its webhook fails and is scheduled for a retry.
     let mut worker = service.spawn_worker("worker-1");
     let first = service.submit(&clip, &options).await;
-    service
-        .wait_state(&first, "succeeded", Duration::from_secs(60))
+    let failed = service
+        .wait_state(&first, "failed", Duration::from_secs(60))
         .await;
+    assert_eq!(failed["error"]["code"], "sfm_failed", "{failed}");
     receiver.wait_for(1, Duration::from_secs(20)).await;
     assert!(
         worker.terminate().success(),
@@ -256,7 +288,7 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
 
     service.restart("serve");
     service
-        .wait_state(&second, "succeeded", Duration::from_secs(60))
+        .wait_state(&second, "failed", Duration::from_secs(60))
         .await;
     let deadline = Instant::now() + Duration::from_secs(30);
     let (first_hooks, second_hooks) = loop {
@@ -360,11 +392,9 @@ async fn rate_and_concurrent_job_limits_answer_429() {
 #[tokio::test]
 async fn delete_removes_the_job_and_its_objects() {
     let service = Service::start("serve", &[]);
-    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
-    let id = service.submit(&clip, r#"{"max_frames":4}"#).await;
-    service
-        .wait_state(&id, "succeeded", Duration::from_secs(60))
-        .await;
+    let clip = make_blank_video(service.data());
+    let id = service.submit(&clip, "{}").await;
+    service.wait_finished(&id, Duration::from_secs(60)).await;
     assert!(!files_under(&service.data().join("artifacts/jobs").join(&id)).is_empty());
     let response = service
         .client
@@ -386,11 +416,9 @@ async fn delete_removes_the_job_and_its_objects() {
 #[tokio::test]
 async fn finished_jobs_expire_after_the_retention_period() {
     let service = Service::start("serve", &[("AUTORECON_RETENTION_HOURS", "0.0005")]);
-    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
-    let id = service.submit(&clip, r#"{"max_frames":3}"#).await;
-    service
-        .wait_state(&id, "succeeded", Duration::from_secs(60))
-        .await;
+    let clip = make_blank_video(service.data());
+    let id = service.submit(&clip, "{}").await;
+    service.wait_finished(&id, Duration::from_secs(60)).await;
     let deadline = Instant::now() + Duration::from_secs(20);
     while service.get(&format!("/v1/jobs/{id}")).await.status() != StatusCode::NOT_FOUND {
         assert!(Instant::now() < deadline, "the job was not removed");

@@ -10,7 +10,7 @@ use std::time::Duration;
 use reqwest::StatusCode;
 
 use autorecon_artifacts::{ArtifactStore, S3Settings};
-use common::{Process, Service, make_video};
+use common::{Process, Service, make_blank_video, make_scene_video};
 
 #[tokio::test]
 async fn server_and_workers_on_postgres_and_s3() {
@@ -55,20 +55,30 @@ async fn server_and_workers_on_postgres_and_s3() {
         .map(|i| service.spawn_worker(&format!("worker-{i}")))
         .collect();
 
-    let clip = make_video(service.data(), "clip.mp4", "320x240", 1);
-    let mut ids = Vec::new();
-    for _ in 0..3 {
-        ids.push(service.submit(&clip, r#"{"max_frames":6}"#).await);
-    }
-    for id in &ids {
-        let job = service
-            .wait_state(id, "succeeded", Duration::from_secs(90))
+    // One capture that reconstructs and one that cannot, on two workers.
+    let scene = make_scene_video(service.data(), 7, 24);
+    let blank = make_blank_video(service.data());
+    let ids = vec![
+        service.submit(&scene, "{}").await,
+        service.submit(&blank, "{}").await,
+    ];
+    let good = service
+        .wait_state(&ids[0], "succeeded", Duration::from_secs(240))
+        .await;
+    let bad = service
+        .wait_state(&ids[1], "failed", Duration::from_secs(240))
+        .await;
+    assert_eq!(bad["error"]["code"], "sfm_failed");
+    for (id, artifact) in [
+        (&ids[0], "cameras.json"),
+        (&ids[0], "frames/005.png"),
+        (&ids[1], "frames/005.png"),
+    ] {
+        let response = service
+            .get(&format!("/v1/jobs/{id}/artifacts/{artifact}"))
             .await;
-        let frame = service
-            .get(&format!("/v1/jobs/{id}/artifacts/frames/005.png"))
-            .await;
-        assert_eq!(frame.status(), StatusCode::OK, "{job}");
-        assert_eq!(&frame.bytes().await.unwrap()[1..4], b"PNG");
+        assert_eq!(response.status(), StatusCode::OK, "{artifact} of {good}");
+        assert!(!response.bytes().await.unwrap().is_empty());
     }
 
     let store = ArtifactStore::s3(

@@ -27,7 +27,7 @@ pub fn spawn(state: AppState, shutdown: CancellationToken) -> Vec<JoinHandle<()>
 pub async fn purge(state: &AppState, job_id: &str) -> Result<(), ApiError> {
     state
         .artifacts
-        .delete_prefix(&format!("jobs/{job_id}/"))
+        .delete_prefix(&autorecon_jobs::layout::job_prefix(job_id))
         .await
         .map_err(|e| ApiError::internal("deleting artifacts", e))?;
     state.store.purge_job(job_id).await?;

@@ -16,6 +16,10 @@ pub struct UploadForm {
     images: Option<Vec<u8>>,
     /// JSON of `JobOptions`.
     options: Option<autorecon_api::JobOptions>,
+    /// Optional `cameras.json` with known intrinsics and poses of the video's frames: points
+    /// are then triangulated with them instead of estimating poses.
+    #[schema(value_type = Option<String>, format = Binary)]
+    cameras: Option<Vec<u8>>,
 }
 
 struct BearerAuth;

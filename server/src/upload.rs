@@ -11,7 +11,8 @@ use axum::response::{IntoResponse, Response};
 use tokio::io::AsyncWriteExt;
 
 use autorecon_api::{InputKind, Job, JobOptions};
-use autorecon_jobs::NewJob;
+use autorecon_geometry::CamerasFile;
+use autorecon_jobs::{NewJob, layout};
 use autorecon_media as media;
 
 use crate::AppState;
@@ -19,6 +20,7 @@ use crate::auth::Caller;
 use crate::error::ApiError;
 
 const MAX_OPTIONS_BYTES: usize = 64 * 1024;
+const MAX_CAMERAS_BYTES: usize = 16 * 1024 * 1024;
 const MAX_IDEMPOTENCY_KEY: usize = 255;
 
 /// The file part of an upload, spooled to local disk; the file is removed on drop.
@@ -75,6 +77,7 @@ pub async fn create_job(
         .await
         .map_err(multipart_rejection)?;
     let mut options: Option<JobOptions> = None;
+    let mut cameras: Option<Vec<u8>> = None;
     let mut spooled: Option<Spooled> = None;
     while let Some(field) = multipart
         .next_field()
@@ -88,6 +91,12 @@ pub async fn create_job(
                     return Err(ApiError::bad_request("the options part appears twice"));
                 }
                 options = Some(parse_options(field, limit).await?);
+            }
+            "cameras" => {
+                if cameras.is_some() {
+                    return Err(ApiError::bad_request("the cameras part appears twice"));
+                }
+                cameras = Some(parse_cameras(field, limit).await?);
             }
             "video" | "images" => {
                 if spooled.is_some() {
@@ -104,7 +113,7 @@ pub async fn create_job(
             }
             other => {
                 return Err(ApiError::bad_request(format!(
-                    "unknown part {other:?}: expected video, images or options"
+                    "unknown part {other:?}: expected video, images, options or cameras"
                 )));
             }
         }
@@ -133,7 +142,7 @@ pub async fn create_job(
     let extension = check_media(&state, &spooled).await?;
 
     let job_id = uuid::Uuid::now_v7().to_string();
-    let input_key = format!("jobs/{job_id}/input/{}", extension);
+    let input_key = layout::input_key(&job_id, &extension);
     let size = spooled.size;
     let kind = spooled.kind;
     let path = spooled
@@ -143,6 +152,13 @@ pub async fn create_job(
     if let Err(err) = state.artifacts.adopt_file(&input_key, &path).await {
         let _ = tokio::fs::remove_file(&path).await;
         return Err(ApiError::internal("storing the upload", err));
+    }
+    let cameras_key = layout::known_cameras_key(&job_id);
+    if let Some(bytes) = cameras
+        && let Err(err) = state.artifacts.put_bytes(&cameras_key, bytes.into()).await
+    {
+        let _ = state.artifacts.delete(&input_key).await;
+        return Err(ApiError::internal("storing the cameras", err));
     }
     let created_job = state
         .store
@@ -160,12 +176,14 @@ pub async fn create_job(
         Ok(created) => created,
         Err(err) => {
             let _ = state.artifacts.delete(&input_key).await;
+            let _ = state.artifacts.delete(&cameras_key).await;
             return Err(err.into());
         }
     };
     if created_job.existing {
         // A concurrent request with the same idempotency key won: drop this copy.
         let _ = state.artifacts.delete(&input_key).await;
+        let _ = state.artifacts.delete(&cameras_key).await;
     } else {
         state.metrics.record_upload(size);
         tracing::info!(job_id = %job_id, key = %caller.key.name, bytes = size, input = kind.as_str(), "job created");
@@ -280,6 +298,35 @@ async fn parse_options(mut field: Field<'_>, limit: u64) -> Result<JobOptions, A
         ))
     })?;
     Ok(options)
+}
+
+/// The optional `cameras` part: a `cameras.json` with known intrinsics and poses of the
+/// source video's frames.
+async fn parse_cameras(mut field: Field<'_>, limit: u64) -> Result<Vec<u8>, ApiError> {
+    let mut bytes = Vec::new();
+    while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, limit))? {
+        bytes.extend_from_slice(&chunk);
+        if bytes.len() > MAX_CAMERAS_BYTES {
+            return Err(ApiError::bad_request(format!(
+                "the cameras part is larger than {MAX_CAMERAS_BYTES} bytes"
+            )));
+        }
+    }
+    let cameras: CamerasFile = serde_json::from_slice(&bytes).map_err(|e| {
+        ApiError::unprocessable(format!("cameras: {e}: send a cameras.json as in FORMAT.md"))
+    })?;
+    if cameras.frames.len() < 3 {
+        return Err(ApiError::unprocessable(
+            "cameras: at least 3 frames with poses are needed",
+        ));
+    }
+    let k = cameras.intrinsics();
+    if !(k.fx > 0.0 && k.fy > 0.0 && k.width > 0 && k.height > 0) {
+        return Err(ApiError::unprocessable(
+            "cameras: width, height, fx and fy must be positive",
+        ));
+    }
+    Ok(bytes)
 }
 
 async fn spool(

@@ -17,6 +17,7 @@ use tokio_util::sync::CancellationToken;
 
 use autorecon_api::{ErrorCode, Stage};
 use autorecon_artifacts::ArtifactStore;
+use autorecon_jobs::layout::{known_cameras_key, stage_prefix};
 use autorecon_jobs::{ClaimedJob, Finish, HeartbeatOutcome, JobRecord, JobStore, NewArtifact};
 use autorecon_pipeline::{self as pipeline, StageError, StageProgress, StageTiming};
 
@@ -208,6 +209,21 @@ impl Worker {
                 .await
                 .map_err(|e| Ended::internal("downloading the upload", e))?;
         }
+        let cameras_key = known_cameras_key(&job.id);
+        let cameras = work_dir.join("input").join("cameras.json");
+        let has_cameras = self
+            .artifacts
+            .head(&cameras_key)
+            .await
+            .map_err(|e| Ended::internal("looking for known cameras", e))?
+            .is_some();
+        if has_cameras && !tokio::fs::try_exists(&cameras).await.unwrap_or(false) {
+            self.artifacts
+                .download_to(&cameras_key, &cameras)
+                .await
+                .map_err(|e| Ended::internal("downloading the known cameras", e))?;
+        }
+        let known_cameras = has_cameras.then_some(cameras);
         let completed = self
             .store
             .completed_stages(&job.id)
@@ -227,8 +243,16 @@ impl Worker {
             if flags.any() {
                 return Err(Ended::Stopped);
             }
-            self.run_stage(job, attempt, stage, &input, work_dir, flags)
-                .await?;
+            self.run_stage(
+                job,
+                attempt,
+                stage,
+                &input,
+                known_cameras.as_deref(),
+                work_dir,
+                flags,
+            )
+            .await?;
         }
         let ran: Vec<&str> = pipeline::STAGES.iter().map(|s| s.as_str()).collect();
         Ok(format!("ran {}", ran.join(", ")))
@@ -251,12 +275,14 @@ impl Worker {
         Ok(())
     }
 
+    #[allow(clippy::too_many_arguments)]
     async fn run_stage(
         &self,
         job: &JobRecord,
         attempt: u32,
         stage: Stage,
         input: &Path,
+        known_cameras: Option<&Path>,
         work_dir: &Path,
         flags: &Arc<StopFlags>,
     ) -> Result<(), Ended> {
@@ -304,6 +330,7 @@ impl Worker {
         let input_kind = job.input_kind;
         let options = job.options.clone();
         let input = input.to_path_buf();
+        let known_cameras = known_cameras.map(Path::to_path_buf);
         let work = work_dir.to_path_buf();
         let limits = self.config.limits.clone();
         let result = tokio::task::spawn_blocking(move || {
@@ -316,6 +343,7 @@ impl Worker {
                 work_dir: &work,
                 timings: &timings,
                 limits: &limits,
+                known_cameras: known_cameras.as_deref(),
             };
             pipeline::run_stage(stage, &ctx, &mut progress)
         })
@@ -388,11 +416,6 @@ impl Worker {
         );
         Ok(())
     }
-}
-
-/// Object key prefix of a stage's folder.
-pub fn stage_prefix(job_id: &str, stage: Stage) -> String {
-    format!("jobs/{job_id}/stages/{}", stage.as_str())
 }
 
 #[derive(Debug)]

@@ -274,6 +274,16 @@ impl Service {
         self.wait_for(id, timeout, |job| job["state"] == state)
             .await
     }
+
+    pub async fn wait_finished(&self, id: &str, timeout: Duration) -> Value {
+        self.wait_for(id, timeout, |job| {
+            matches!(
+                job["state"].as_str(),
+                Some("succeeded" | "failed" | "canceled")
+            )
+        })
+        .await
+    }
 }
 
 pub fn server_args(role: &str, dir: &Path) -> Vec<&'static str> {
@@ -335,6 +345,43 @@ pub fn make_video(dir: &Path, name: &str, size: &str, seconds: u32) -> PathBuf {
         .status()
         .expect("ffmpeg");
     assert!(status.success(), "ffmpeg could not make the test clip");
+    path
+}
+
+/// A generated capture (an object on textured ground, orbited by the camera) encoded as a
+/// video, small enough for SfM to take seconds.
+pub fn make_scene_video(dir: &Path, seed: u64, frames: usize) -> PathBuf {
+    let out = dir.join(format!("scene-{seed}"));
+    let spec = autorecon_synth::SceneSpec {
+        seed,
+        frames,
+        width: 320,
+        height: 240,
+        video: true,
+        ..Default::default()
+    };
+    autorecon_synth::generate(&spec, &out).expect("generate a scene");
+    out.join("video.mp4")
+}
+
+/// A clip of one flat colour: it decodes, but SfM finds nothing to match in it.
+pub fn make_blank_video(dir: &Path) -> PathBuf {
+    let path = dir.join("blank.mp4");
+    let status = Command::new("ffmpeg")
+        .args([
+            "-v",
+            "error",
+            "-y",
+            "-f",
+            "lavfi",
+            "-i",
+            "color=c=gray:size=160x120:rate=10",
+        ])
+        .args(["-t", "1", "-c:v", "libx264", "-pix_fmt", "yuv420p"])
+        .arg(&path)
+        .status()
+        .expect("ffmpeg");
+    assert!(status.success(), "ffmpeg could not make the blank clip");
     path
 }
 

@@ -6,12 +6,33 @@
 
 pub mod camera;
 pub mod format;
+pub mod glb;
+pub mod knn;
+pub mod mcubes;
 pub mod mesh;
 pub mod obb;
+pub mod obj;
+pub mod pca;
+pub mod plane;
+pub mod ply;
+pub mod rotation;
+pub mod sim3;
 
 pub use camera::{Intrinsics, Pose};
 pub use format::{BoxFile, CamerasFile, FormatError, FrameEntry};
+pub use glb::write_glb;
+pub use knn::{PointIndex, euclidean_clusters, mean_knn_distances, statistical_outlier_mask};
+pub use mcubes::{largest_component, marching_cubes};
 pub use mesh::TriMesh;
-pub use obb::OrientedBox;
+pub use obb::{
+    OrientedBox, box_intersection_volume, box_iou, convex_hull_2d, min_area_rect, snap_to_plane,
+    tight_upright_box,
+};
+pub use obj::write_obj;
+pub use pca::{principal_axes, principal_axes_2d};
+pub use plane::{Plane, fit_least_squares, ransac_plane};
+pub use ply::{PlyError, PointCloud, read_mesh, read_points, write_mesh, write_points};
+pub use rotation::rotation_angle_deg;
+pub use sim3::{Sim3, umeyama};
 
-pub use nalgebra::{Matrix3, Matrix4, Point3, Vector2, Vector3};
+pub use nalgebra::{Matrix2, Matrix3, Matrix4, Point3, Vector2, Vector3};

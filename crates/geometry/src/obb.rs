@@ -1,6 +1,9 @@
-//! Oriented 3D boxes.
+//! Oriented 3D boxes: exact IoU, the minimum-area rectangle of a 2D point set, and the
+//! canonical tight upright box of `data/FORMAT.md`.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, Vector2, Vector3};
+
+use crate::plane::Plane;
 
 /// A box `center + rotation * (half_extents ⊙ p)` for p in [-1, 1]³; `rotation` is
 /// world-from-box (its columns are the box axes).
@@ -59,5 +62,517 @@ impl OrientedBox {
             half_extents: self.half_extents * factor,
             ..*self
         }
+    }
+}
+
+/// Box faces as corner indices (of [`CORNER_SIGNS`]), counter-clockwise seen from outside a
+/// right-handed box, with the local axis and side of the outward normal.
+const FACES: [([usize; 4], usize, f64); 6] = [
+    ([0, 3, 2, 1], 2, -1.0),
+    ([4, 5, 6, 7], 2, 1.0),
+    ([0, 1, 5, 4], 1, -1.0),
+    ([2, 3, 7, 6], 1, 1.0),
+    ([0, 4, 7, 3], 0, -1.0),
+    ([1, 2, 6, 5], 0, 1.0),
+];
+
+/// One face of a box: its polygon (outward winding), outward unit normal and offset
+/// (`normal · x = offset` on the face, `<= offset` inside).
+struct Face {
+    polygon: Vec<Vector3<f64>>,
+    normal: Vector3<f64>,
+    offset: f64,
+}
+
+fn box_faces(b: &OrientedBox) -> Vec<Face> {
+    let corners = b.corners();
+    let flip = b.rotation.determinant() < 0.0;
+    FACES
+        .iter()
+        .map(|&(ix, axis, side)| {
+            let normal = b.rotation.column(axis).into_owned() * side;
+            let mut polygon: Vec<Vector3<f64>> = ix.iter().map(|&i| corners[i]).collect();
+            if flip {
+                polygon.reverse();
+            }
+            Face {
+                polygon,
+                normal,
+                offset: normal.dot(&b.center) + b.half_extents[axis].abs(),
+            }
+        })
+        .collect()
+}
+
+/// Sutherland–Hodgman: the part of `poly` with `normal · x <= offset`.
+fn clip(poly: &[Vector3<f64>], normal: &Vector3<f64>, offset: f64) -> Vec<Vector3<f64>> {
+    let mut out = Vec::with_capacity(poly.len() + 2);
+    for (i, cur) in poly.iter().enumerate() {
+        let next = &poly[(i + 1) % poly.len()];
+        let dc = normal.dot(cur) - offset;
+        let dn = normal.dot(next) - offset;
+        let (cin, nin) = (dc <= 0.0, dn <= 0.0);
+        if cin {
+            out.push(*cur);
+        }
+        if cin != nin {
+            let t = (dc / (dc - dn)).clamp(0.0, 1.0);
+            out.push(cur + (next - cur) * t);
+        }
+    }
+    out
+}
+
+/// Exact volume of the intersection of two oriented boxes (a convex polytope): each box's
+/// faces are clipped to the other's six half-spaces, and the volume follows from the
+/// divergence theorem (signed tetrahedra from a common point). Coplanar faces with the same
+/// outward normal are counted once.
+pub fn box_intersection_volume(a: &OrientedBox, b: &OrientedBox) -> f64 {
+    let reach = |x: &OrientedBox| x.half_extents.abs().norm();
+    if (a.center - b.center).norm() > reach(a) + reach(b) {
+        return 0.0;
+    }
+    let fa = box_faces(a);
+    let fb = box_faces(b);
+    let scale = reach(a) + reach(b) + a.center.norm() + b.center.norm();
+    let tol = 1e-9 * scale.max(f64::MIN_POSITIVE);
+    let same = |f: &Face, g: &Face| {
+        f.normal.dot(&g.normal) > 1.0 - 1e-9 && (f.offset - g.offset).abs() <= tol
+    };
+    let mut polygons: Vec<Vec<Vector3<f64>>> = Vec::new();
+    for f in &fa {
+        let mut poly = f.polygon.clone();
+        for g in &fb {
+            if poly.len() < 3 {
+                break;
+            }
+            if same(f, g) {
+                continue;
+            }
+            poly = clip(&poly, &g.normal, g.offset);
+        }
+        if poly.len() >= 3 {
+            polygons.push(poly);
+        }
+    }
+    for g in &fb {
+        if fa.iter().any(|f| same(f, g)) {
+            continue;
+        }
+        let mut poly = g.polygon.clone();
+        for f in &fa {
+            if poly.len() < 3 {
+                break;
+            }
+            poly = clip(&poly, &f.normal, f.offset);
+        }
+        if poly.len() >= 3 {
+            polygons.push(poly);
+        }
+    }
+    let count: usize = polygons.iter().map(Vec::len).sum();
+    if count == 0 {
+        return 0.0;
+    }
+    let origin = polygons.iter().flatten().sum::<Vector3<f64>>() / count as f64;
+    let mut volume = 0.0;
+    for poly in &polygons {
+        let p0 = poly[0] - origin;
+        for w in poly[1..].windows(2) {
+            volume += p0.dot(&(w[0] - origin).cross(&(w[1] - origin)));
+        }
+    }
+    (volume / 6.0).clamp(0.0, a.volume().abs().min(b.volume().abs()))
+}
+
+/// Exact 3D intersection-over-union of two oriented boxes (0 when either is empty).
+pub fn box_iou(a: &OrientedBox, b: &OrientedBox) -> f64 {
+    let (va, vb) = (a.volume().abs(), b.volume().abs());
+    if !(va > 0.0 && vb > 0.0) {
+        return 0.0;
+    }
+    let inter = box_intersection_volume(a, b);
+    let union = va + vb - inter;
+    if union <= 0.0 {
+        return 0.0;
+    }
+    (inter / union).clamp(0.0, 1.0)
+}
+
+fn cross2(o: &Vector2<f64>, a: &Vector2<f64>, b: &Vector2<f64>) -> f64 {
+    (a.x - o.x) * (b.y - o.y) - (a.y - o.y) * (b.x - o.x)
+}
+
+/// Convex hull (Andrew's monotone chain), counter-clockwise, without repeated or collinear
+/// points, starting at the lowest-x (then lowest-y) point. Non-finite points are ignored.
+pub fn convex_hull_2d(points: &[Vector2<f64>]) -> Vec<Vector2<f64>> {
+    let mut pts: Vec<Vector2<f64>> = points
+        .iter()
+        .filter(|p| p.x.is_finite() && p.y.is_finite())
+        .copied()
+        .collect();
+    pts.sort_by(|a, b| a.x.total_cmp(&b.x).then(a.y.total_cmp(&b.y)));
+    pts.dedup();
+    if pts.len() < 3 {
+        return pts;
+    }
+    let mut hull: Vec<Vector2<f64>> = Vec::with_capacity(2 * pts.len());
+    for pass in 0..2 {
+        let start = hull.len();
+        let iter: Box<dyn Iterator<Item = &Vector2<f64>>> = if pass == 0 {
+            Box::new(pts.iter())
+        } else {
+            Box::new(pts.iter().rev())
+        };
+        for p in iter {
+            while hull.len() >= start + 2
+                && cross2(&hull[hull.len() - 2], &hull[hull.len() - 1], p) <= 0.0
+            {
+                hull.pop();
+            }
+            hull.push(*p);
+        }
+        hull.pop(); // the last point starts the other chain
+    }
+    hull
+}
+
+/// Normalises an angle to (−π/2, π/2] (a direction up to sign).
+fn half_turn_angle(mut a: f64) -> f64 {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    while a > FRAC_PI_2 {
+        a -= PI;
+    }
+    while a <= -FRAC_PI_2 {
+        a += PI;
+    }
+    a
+}
+
+/// Minimum-area enclosing rectangle of 2D points: the best of the rectangles with a side
+/// along each convex-hull edge (the rotating-calipers candidates). Returns the centre, the
+/// angle of the long side in (−π/2, π/2] (radians from +x) and the half extents along the
+/// long and short side (x ≥ y). Empty input gives zeros.
+pub fn min_area_rect(points: &[Vector2<f64>]) -> (Vector2<f64>, f64, Vector2<f64>) {
+    let hull = convex_hull_2d(points);
+    match hull.len() {
+        0 => return (Vector2::zeros(), 0.0, Vector2::zeros()),
+        1 => return (hull[0], 0.0, Vector2::zeros()),
+        _ => {}
+    }
+    let mut best: Option<(f64, Vector2<f64>, [f64; 4])> = None;
+    for i in 0..hull.len() {
+        let e = hull[(i + 1) % hull.len()] - hull[i];
+        let Some(u) = e.try_normalize(0.0) else {
+            continue;
+        };
+        let v = Vector2::new(-u.y, u.x);
+        let mut r = [
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        for p in &hull {
+            let (a, b) = (p.dot(&u), p.dot(&v));
+            r = [r[0].min(a), r[1].max(a), r[2].min(b), r[3].max(b)];
+        }
+        let area = (r[1] - r[0]) * (r[3] - r[2]);
+        if best.as_ref().is_none_or(|(ba, _, _)| area < *ba) {
+            best = Some((area, u, r));
+        }
+    }
+    let (_, u, r) = best.expect("a hull of two or more points has an edge");
+    let v = Vector2::new(-u.y, u.x);
+    let center = u * ((r[0] + r[1]) / 2.0) + v * ((r[2] + r[3]) / 2.0);
+    let (hu, hv) = ((r[1] - r[0]) / 2.0, (r[3] - r[2]) / 2.0);
+    let (axis, half) = if hu >= hv {
+        (u, Vector2::new(hu, hv))
+    } else {
+        (v, Vector2::new(hv, hu))
+    };
+    (center, half_turn_angle(axis.y.atan2(axis.x)), half)
+}
+
+/// Unit direction in `ground` that the canonical box's x axis is measured from: world +x
+/// projected into the plane (world +y if the normal is along x).
+fn ground_reference_axis(up: &Vector3<f64>) -> Vector3<f64> {
+    let x = Vector3::x();
+    let e = x - up * up.dot(&x);
+    if e.norm() > 1e-6 {
+        e.normalize()
+    } else {
+        let y = Vector3::y();
+        (y - up * up.dot(&y)).normalize()
+    }
+}
+
+/// The canonical tight upright box of `data/FORMAT.md`: `rotation[:, 2]` is the ground
+/// normal (up), the footprint is the minimum-area rectangle of the points projected into the
+/// plane, `rotation[:, 0]` is its longer side (hx ≥ hy) within (−90°, 90°] of world +x
+/// projected into the plane, `rotation[:, 1] = z × x`; the bottom is at the lowest point
+/// along the normal and the top at the highest (not snapped, see [`snap_to_plane`]).
+pub fn tight_upright_box(points: &[Vector3<f64>], ground: &Plane) -> OrientedBox {
+    let up = ground.normal.normalize();
+    let e1 = ground_reference_axis(&up);
+    let e2 = up.cross(&e1);
+    if points.is_empty() {
+        return OrientedBox {
+            center: Vector3::zeros(),
+            rotation: Matrix3::from_columns(&[e1, e2, up]),
+            half_extents: Vector3::zeros(),
+        };
+    }
+    let flat: Vec<Vector2<f64>> = points
+        .iter()
+        .map(|p| Vector2::new(p.dot(&e1), p.dot(&e2)))
+        .collect();
+    let (lo, hi) = points
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+            let h = p.dot(&up);
+            (lo.min(h), hi.max(h))
+        });
+    let (c2, angle, half) = min_area_rect(&flat);
+    let (s, c) = angle.sin_cos();
+    let x = e1 * c + e2 * s;
+    let y = up.cross(&x);
+    OrientedBox {
+        center: e1 * c2.x + e2 * c2.y + up * ((lo + hi) / 2.0),
+        rotation: Matrix3::from_columns(&[x, y, up]),
+        half_extents: Vector3::new(half.x, half.y, (hi - lo) / 2.0),
+    }
+}
+
+/// The box with its bottom face moved (extended down or cut) onto `ground`, the top face
+/// kept. "Bottom" is the face of the box axis most aligned with the normal that lies
+/// further down; the box must be (nearly) upright for the result to be a tight fit. A top
+/// below the plane gives a flat box on the plane.
+pub fn snap_to_plane(b: &OrientedBox, ground: &Plane) -> OrientedBox {
+    let n = ground.normal.normalize();
+    let k = (0..3)
+        .max_by(|&i, &j| {
+            b.rotation
+                .column(i)
+                .dot(&n)
+                .abs()
+                .total_cmp(&b.rotation.column(j).dot(&n).abs())
+        })
+        .unwrap_or(2);
+    let axis = b.rotation.column(k).into_owned();
+    let along = axis.dot(&n);
+    if along.abs() < 1e-12 {
+        return *b;
+    }
+    let u = axis * along.signum();
+    let h = b.half_extents[k].abs();
+    let top = b.center + u * h;
+    // Point on the axis line through the centre where it meets the plane.
+    let plane = Plane {
+        normal: n,
+        d: ground.d / ground.normal.norm(),
+    };
+    let t = -plane.distance(&b.center) / n.dot(&u);
+    let bottom = b.center + u * t;
+    let new_h = ((top - bottom).dot(&u) / 2.0).max(0.0);
+    let mut out = *b;
+    out.center = bottom + u * new_h;
+    out.half_extents[k] = new_h;
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rotation::rotation_z;
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+    use std::f64::consts::FRAC_PI_4;
+
+    fn cube(center: Vector3<f64>, half: f64) -> OrientedBox {
+        OrientedBox {
+            center,
+            rotation: Matrix3::identity(),
+            half_extents: Vector3::repeat(half),
+        }
+    }
+
+    #[test]
+    fn iou_of_simple_configurations() {
+        let a = cube(Vector3::zeros(), 0.5);
+        assert!((box_iou(&a, &a) - 1.0).abs() < 1e-12);
+        assert_eq!(box_iou(&a, &cube(Vector3::new(3.0, 0.0, 0.0), 0.5)), 0.0);
+        let shifted = cube(Vector3::new(0.5, 0.0, 0.0), 0.5);
+        assert!((box_iou(&a, &shifted) - 1.0 / 3.0).abs() < 1e-12);
+        // Touching faces: no volume.
+        let touching = cube(Vector3::new(1.0, 0.0, 0.0), 0.5);
+        assert!(box_iou(&a, &touching).abs() < 1e-12);
+        let rot = OrientedBox {
+            rotation: rotation_z(FRAC_PI_4),
+            ..a
+        };
+        assert!((box_iou(&rot, &rot) - 1.0).abs() < 1e-12);
+        // Square vs the same square turned 45°: IoU 1/√2.
+        assert!((box_iou(&a, &rot) - std::f64::consts::FRAC_1_SQRT_2).abs() < 1e-12);
+        let small = OrientedBox {
+            center: Vector3::new(0.1, -0.1, 0.05),
+            rotation: rotation_z(0.3),
+            half_extents: Vector3::new(0.2, 0.1, 0.3),
+        };
+        assert!((box_iou(&a, &small) - small.volume() / a.volume()).abs() < 1e-12);
+        assert!((box_iou(&small, &a) - small.volume() / a.volume()).abs() < 1e-12);
+        // A left-handed rotation describes the same box.
+        let mirrored = OrientedBox {
+            rotation: small.rotation * Matrix3::from_diagonal(&Vector3::new(1.0, 1.0, -1.0)),
+            ..small
+        };
+        assert!((box_iou(&mirrored, &small) - 1.0).abs() < 1e-12);
+        assert!((box_iou(&a, &mirrored) - small.volume() / a.volume()).abs() < 1e-12);
+        let flat = OrientedBox {
+            half_extents: Vector3::new(1.0, 1.0, 0.0),
+            ..a
+        };
+        assert_eq!(box_iou(&a, &flat), 0.0);
+    }
+
+    #[test]
+    fn iou_matches_monte_carlo_for_random_pairs() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let random_box = |rng: &mut StdRng| OrientedBox {
+            center: Vector3::new(
+                rng.random_range(-0.3..0.3),
+                rng.random_range(-0.3..0.3),
+                rng.random_range(-0.3..0.3),
+            ),
+            rotation: *nalgebra::Rotation3::from_euler_angles(
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-3.0..3.0),
+                rng.random_range(-3.0..3.0),
+            )
+            .matrix(),
+            half_extents: Vector3::new(
+                rng.random_range(0.2..0.8),
+                rng.random_range(0.2..0.8),
+                rng.random_range(0.2..0.8),
+            ),
+        };
+        for _ in 0..8 {
+            let a = random_box(&mut rng);
+            let b = random_box(&mut rng);
+            let exact = box_iou(&a, &b);
+            let n = 100_000;
+            let mut inside = 0usize;
+            for _ in 0..n {
+                let l = Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                );
+                let p = a.center + a.rotation * l.component_mul(&a.half_extents);
+                if b.contains(&p) {
+                    inside += 1;
+                }
+            }
+            let inter = a.volume() * inside as f64 / n as f64;
+            let mc = inter / (a.volume() + b.volume() - inter);
+            assert!((exact - mc).abs() < 1e-2, "exact {exact} monte carlo {mc}");
+            assert!((box_iou(&b, &a) - exact).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn hull_and_min_area_rect() {
+        let mut pts = vec![
+            Vector2::new(0.0, 0.0),
+            Vector2::new(1.0, 0.0),
+            Vector2::new(1.0, 1.0),
+            Vector2::new(0.0, 1.0),
+            Vector2::new(0.5, 0.5),
+            Vector2::new(0.5, 0.0),
+            Vector2::new(0.0, 0.0),
+        ];
+        let hull = convex_hull_2d(&pts);
+        assert_eq!(hull.len(), 4);
+        assert_eq!(hull[0], Vector2::new(0.0, 0.0));
+        assert_eq!(hull[1], Vector2::new(1.0, 0.0));
+        // A rotated rectangle 4 × 1 at 30°, with interior points.
+        let (s, c) = 0.61f64.sin_cos();
+        let (u, v) = (Vector2::new(c, s), Vector2::new(-s, c));
+        pts.clear();
+        for i in 0..=8 {
+            for j in 0..=2 {
+                let a = f64::from(i) / 4.0 - 1.0;
+                let b = f64::from(j) - 1.0;
+                pts.push(Vector2::new(3.0, -1.0) + u * (2.0 * a) + v * (0.5 * b));
+            }
+        }
+        let (center, angle, half) = min_area_rect(&pts);
+        assert!((center - Vector2::new(3.0, -1.0)).norm() < 1e-9);
+        assert!((angle - 0.61).abs() < 1e-9);
+        assert!((half - Vector2::new(2.0, 0.5)).norm() < 1e-9);
+        // The long side at 120° is reported at −60°.
+        let turned: Vec<_> = pts
+            .iter()
+            .map(|p| nalgebra::Rotation2::new(std::f64::consts::FRAC_PI_2) * p)
+            .collect();
+        let (_, angle, _) = min_area_rect(&turned);
+        assert!((angle - (0.61 - std::f64::consts::FRAC_PI_2)).abs() < 1e-9);
+        let (_, _, half) = min_area_rect(&[Vector2::new(0.0, 0.0), Vector2::new(2.0, 0.0)]);
+        assert_eq!(half, Vector2::new(1.0, 0.0));
+        assert_eq!(min_area_rect(&[]).2, Vector2::zeros());
+    }
+
+    #[test]
+    fn tight_box_is_canonical_and_snaps_to_the_ground() {
+        let truth = OrientedBox {
+            center: Vector3::new(0.5, -0.2, 0.4),
+            rotation: rotation_z(-2.0),
+            half_extents: Vector3::new(0.3, 0.6, 0.3),
+        };
+        let pts: Vec<Vector3<f64>> = truth.corners().to_vec();
+        let b = tight_upright_box(&pts, &Plane::z_up());
+        assert!((b.center - truth.center).norm() < 1e-9);
+        assert!((b.half_extents - Vector3::new(0.6, 0.3, 0.3)).norm() < 1e-9);
+        assert!(b.rotation.column(0).x > 0.0);
+        assert_eq!(b.rotation.column(2).into_owned(), Vector3::z());
+        assert!((b.rotation.determinant() - 1.0).abs() < 1e-12);
+        assert!((box_iou(&b, &truth) - 1.0).abs() < 1e-9);
+        let snapped = snap_to_plane(&b, &Plane::z_up());
+        assert!((snapped.center.z - 0.35).abs() < 1e-12);
+        assert!((snapped.half_extents.z - 0.35).abs() < 1e-12);
+        let cut = snap_to_plane(
+            &b,
+            &Plane::from_coefficients([0.0, 0.0, 1.0, -0.3]).unwrap(),
+        );
+        assert!((cut.center.z - 0.5).abs() < 1e-12 && (cut.half_extents.z - 0.2).abs() < 1e-12);
+        // A tilted ground: the box's z axis is its normal.
+        let n = Vector3::new(0.1, 0.0, 1.0).normalize();
+        let tilted = tight_upright_box(&pts, &Plane { normal: n, d: 0.0 });
+        assert!((tilted.rotation.column(2) - n).norm() < 1e-12);
+        assert!(tilted.rotation.column(0).x > 0.0);
+    }
+
+    #[test]
+    fn reproduces_the_shared_bunny_box_when_present() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/data/scenes/bunny");
+        if !dir.join("box.json").exists() || !dir.join("object.ply").exists() {
+            eprintln!("skipping: {} not present", dir.display());
+            return;
+        }
+        let mesh = crate::ply::read_mesh(&dir.join("object.ply")).unwrap();
+        let truth = crate::format::BoxFile::read(&dir.join("box.json"))
+            .unwrap()
+            .to_box();
+        let b = tight_upright_box(&mesh.vertices, &Plane::z_up());
+        assert!(
+            (b.center - truth.center).norm() < 1e-4,
+            "{} vs {}",
+            b.center,
+            truth.center
+        );
+        assert!((b.half_extents - truth.half_extents).norm() < 1e-4);
+        assert!((b.rotation - truth.rotation).norm() < 1e-4);
+        let snapped = snap_to_plane(&b, &Plane::z_up());
+        assert!(snapped.center.z - snapped.half_extents.z < 1e-12);
     }
 }

@@ -11,6 +11,7 @@
 
 mod deliveries;
 mod keys;
+pub mod layout;
 mod queue;
 mod records;
 #[cfg(feature = "testing")]

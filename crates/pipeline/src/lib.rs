@@ -7,8 +7,9 @@
 //! A job's work directory holds one folder per stage (`ingest/`, `package/`, ...), each
 //! complete on its own: a stage reads only the folder of the stage before it.
 
-mod ingest;
+pub mod ingest;
 mod package;
+pub mod sfm;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -20,7 +21,7 @@ pub use package::{REPORT_FILE, StageTiming};
 
 /// Stages this build can run, in order. Stages of the full graph that are not listed here
 /// are not implemented yet; a job runs these and its report says which ran.
-pub const STAGES: &[Stage] = &[Stage::Ingest, Stage::Package];
+pub const STAGES: &[Stage] = &[Stage::Ingest, Stage::Sfm, Stage::Package];
 
 /// Expected share of a job's wall time per stage, for the job's overall progress.
 pub fn stage_weight(stage: Stage) -> f64 {
@@ -98,6 +99,8 @@ pub struct StageContext<'a> {
     /// Per-stage wall times of the stages already done, for the report.
     pub timings: &'a [StageTiming],
     pub limits: &'a Limits,
+    /// Known cameras uploaded with the job (`cameras.json` of the source video), if any.
+    pub known_cameras: Option<&'a Path>,
 }
 
 impl StageContext<'_> {
@@ -163,6 +166,7 @@ pub fn run_stage(
     std::fs::create_dir_all(&dir)?;
     match stage {
         Stage::Ingest => ingest::run(ctx, &dir, progress),
+        Stage::Sfm => sfm::run(ctx, &dir, progress),
         Stage::Package => package::run(ctx, &dir, progress),
         other => Err(StageError::Internal(format!(
             "stage {} is not part of this build",
@@ -203,6 +207,7 @@ mod tests {
         }
         assert!((last - 1.0).abs() < 1e-12);
         assert_eq!(previous_stage(Stage::Ingest), None);
-        assert_eq!(previous_stage(Stage::Package), Some(Stage::Ingest));
+        assert_eq!(previous_stage(Stage::Sfm), Some(Stage::Ingest));
+        assert_eq!(previous_stage(Stage::Package), Some(Stage::Sfm));
     }
 }

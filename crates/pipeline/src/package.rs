@@ -26,6 +26,7 @@ struct Report<'a> {
     options: &'a autorecon_api::JobOptions,
     input: autorecon_api::InputKind,
     ingest: Option<serde_json::Value>,
+    sfm: Option<serde_json::Value>,
     warnings: Vec<String>,
 }
 
@@ -34,15 +35,19 @@ pub(crate) fn run(
     dir: &Path,
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
-    let ingest_file = ctx
-        .stage_dir(Stage::Ingest)
-        .join(crate::ingest::INGEST_FILE);
-    let ingest = std::fs::read(&ingest_file)
-        .ok()
-        .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok());
+    let previous = crate::previous_stage(Stage::Package)
+        .map(|stage| ctx.stage_dir(stage))
+        .ok_or_else(|| StageError::Internal("package has no stage before it".into()))?;
+    let read = |name: &str| {
+        std::fs::read(previous.join(name))
+            .ok()
+            .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok())
+    };
+    let ingest = read(crate::ingest::INGEST_FILE);
+    let sfm = read(REPORT_FILE);
     let mut warnings = Vec::new();
     if ingest.is_none() {
-        warnings.push("ingest.json is missing from the ingest stage".to_string());
+        warnings.push("ingest.json is missing from the stage before package".to_string());
     }
     let report = Report {
         job_id: ctx.job_id,
@@ -55,6 +60,7 @@ pub(crate) fn run(
         options: ctx.options,
         input: ctx.input_kind,
         ingest,
+        sfm,
         warnings,
     };
     let json = serde_json::to_vec_pretty(&report)

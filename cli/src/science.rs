@@ -1,0 +1,223 @@
+//! Commands that run pipeline pieces on local folders, without a server: `sfm`, `eval`,
+//! `synth`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+
+use autorecon_geometry::CamerasFile;
+use autorecon_media as media;
+use autorecon_pipeline::{StageError, StageProgress};
+
+/// Prints progress to stderr: a line per change of a few percent, or per new step.
+pub struct TerminalProgress {
+    last_fraction: f64,
+    last_message: String,
+    started: Instant,
+}
+
+impl TerminalProgress {
+    pub fn new() -> Self {
+        Self {
+            last_fraction: -1.0,
+            last_message: String::new(),
+            started: Instant::now(),
+        }
+    }
+}
+
+impl StageProgress for TerminalProgress {
+    fn report(&mut self, fraction: f64, message: &str) {
+        let step = message.split(':').next().unwrap_or(message).to_string();
+        let new_step = !self.last_message.starts_with(&step);
+        if new_step || fraction - self.last_fraction >= 0.05 || fraction >= 1.0 {
+            eprintln!(
+                "[{:>6.1}s] {:>5.1}%  {message}",
+                self.started.elapsed().as_secs_f64(),
+                fraction * 100.0
+            );
+            let _ = std::io::stderr().flush();
+            self.last_fraction = fraction;
+            self.last_message = message.to_string();
+        }
+    }
+
+    fn should_stop(&self) -> bool {
+        false
+    }
+}
+
+impl media::Progress for TerminalProgress {
+    fn report(&mut self, fraction: f32, message: &str) {
+        StageProgress::report(self, f64::from(fraction), &format!("ingest: {message}"));
+    }
+
+    fn canceled(&self) -> bool {
+        false
+    }
+}
+
+fn is_video(path: &Path) -> bool {
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    matches!(ext.as_str(), "mp4" | "mov" | "m4v" | "mkv" | "webm" | "avi")
+}
+
+/// Zips the images of a folder (stored, sorted by name) so that they go through the same
+/// checks and frame selection as an uploaded zip.
+fn zip_folder(dir: &Path, zip_path: &Path) -> anyhow::Result<()> {
+    let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
+        .with_context(|| format!("cannot read {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.is_file()
+                && p.extension().and_then(|e| e.to_str()).is_some_and(|e| {
+                    matches!(e.to_ascii_lowercase().as_str(), "png" | "jpg" | "jpeg")
+                })
+        })
+        .collect();
+    names.sort();
+    if names.is_empty() {
+        bail!("{} holds no png or jpeg images", dir.display());
+    }
+    let file = std::fs::File::create(zip_path)?;
+    let mut zip = zip::ZipWriter::new(file);
+    let options =
+        zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for path in names {
+        let name = path.file_name().unwrap().to_string_lossy().to_string();
+        zip.start_file(name, options)?;
+        std::io::copy(&mut std::fs::File::open(&path)?, &mut zip)?;
+    }
+    zip.finish()?;
+    Ok(())
+}
+
+/// `autorecon sfm INPUT --out DIR [--cameras FILE]`.
+pub fn sfm(
+    input: &Path,
+    out: &Path,
+    cameras: Option<&Path>,
+    max_frames: usize,
+) -> anyhow::Result<()> {
+    media::check_tools().context("sfm decodes videos with ffmpeg")?;
+    autorecon_sfm::check_colmap()?;
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let staging = tempfile::Builder::new()
+        .prefix(".autorecon-ingest-")
+        .tempdir_in(out)?;
+    let ingest_dir = staging.path().join("ingest");
+    let opts = media::IngestOptions {
+        max_frames,
+        ..Default::default()
+    };
+    let mut progress = TerminalProgress::new();
+    if input.is_dir() {
+        let zip_path = staging.path().join("frames.zip");
+        zip_folder(input, &zip_path)?;
+        media::ingest_images_zip(&zip_path, &ingest_dir, &opts, &mut progress)?;
+    } else if is_video(input) {
+        media::ingest_video(input, &ingest_dir, &opts, &mut progress)?;
+    } else if input
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("zip"))
+    {
+        media::ingest_images_zip(input, &ingest_dir, &opts, &mut progress)?;
+    } else {
+        bail!(
+            "{} is neither a video (mp4, mov, mkv, webm, avi), a zip of images nor a folder",
+            input.display()
+        );
+    }
+    let known = cameras
+        .map(|path| {
+            CamerasFile::read(path).with_context(|| format!("--cameras {}", path.display()))
+        })
+        .transpose()?;
+    let report = autorecon_pipeline::sfm::run_on_ingest(
+        &ingest_dir,
+        known.as_ref(),
+        out,
+        &autorecon_sfm::SfmOptions::default(),
+        &mut progress,
+    )
+    .map_err(|err| match err {
+        StageError::Input { code, message } => anyhow::anyhow!("{}: {message}", code.as_str()),
+        other => anyhow::anyhow!(other),
+    })?;
+    println!(
+        "sfm: {}/{} frames registered, {} points, mean reprojection error {:.3} px, {:.1} s",
+        report.frames_registered,
+        report.frames_total,
+        report.points,
+        report.mean_reprojection_error,
+        report.seconds
+    );
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `autorecon eval --scene SCENE --result RESULT [--json FILE]`.
+pub fn eval(scene: &Path, result: &Path, json: Option<&Path>) -> anyhow::Result<()> {
+    let scores = autorecon_eval::score_result(scene, result).with_context(|| {
+        format!(
+            "cannot score {} against {}",
+            result.display(),
+            scene.display()
+        )
+    })?;
+    print!(
+        "{}",
+        autorecon_eval::format_table(std::slice::from_ref(&scores))
+    );
+    if !scores.missing.is_empty() {
+        println!("missing from the result: {}", scores.missing.join(", "));
+    }
+    if let Some(path) = json {
+        std::fs::write(path, serde_json::to_vec_pretty(&scores)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// `autorecon synth --out DIR [--seed N] [--frames N] [--size WxH] [--mesh FILE]`.
+pub fn synth(
+    out: &Path,
+    seed: u64,
+    frames: usize,
+    size: &str,
+    mesh: Option<PathBuf>,
+    video: bool,
+) -> anyhow::Result<()> {
+    let (width, height) = size
+        .split_once('x')
+        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+        .with_context(|| format!("--size must be WIDTHxHEIGHT, got {size:?}"))?;
+    let spec = autorecon_synth::SceneSpec {
+        seed,
+        frames,
+        width,
+        height,
+        object: match mesh {
+            Some(path) => autorecon_synth::ObjectSource::Mesh(path),
+            None => autorecon_synth::ObjectSource::Procedural,
+        },
+        video,
+        ..Default::default()
+    };
+    let started = Instant::now();
+    let summary = autorecon_synth::generate(&spec, out)?;
+    println!(
+        "wrote {} frames of {width}x{height} to {} in {:.1} s ({} object triangles)",
+        summary.frames,
+        out.display(),
+        started.elapsed().as_secs_f64(),
+        summary.object_triangles
+    );
+    Ok(())
+}

@@ -1,0 +1,49 @@
+//! What can go wrong in the SfM stage.
+
+/// An SfM failure. `Failed` is the user-facing "the capture could not be reconstructed"
+/// (job code `sfm_failed`); the others are environment, input or tool problems.
+#[derive(Debug, thiserror::Error)]
+pub enum SfmError {
+    #[error("colmap not found on PATH: install the debian package colmap")]
+    ColmapMissing,
+    #[error("found {found} frames, need at least {needed}")]
+    TooFewFrames { found: usize, needed: usize },
+    #[error("{message}")]
+    Failed {
+        registered: usize,
+        total: usize,
+        message: String,
+    },
+    #[error("colmap {step} did not finish within {seconds} s")]
+    Timeout { step: String, seconds: u64 },
+    #[error("canceled")]
+    Canceled,
+    #[error("colmap {step} failed: {message}")]
+    Tool { step: String, message: String },
+    #[error("invalid input: {0}")]
+    Input(String),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    #[error("corrupt COLMAP model: {0}")]
+    Model(String),
+}
+
+impl SfmError {
+    /// The job error code this maps to.
+    pub fn code(&self) -> &'static str {
+        match self {
+            SfmError::Failed { .. } | SfmError::TooFewFrames { .. } => "sfm_failed",
+            SfmError::Canceled => "canceled",
+            SfmError::Timeout { .. } => "timeout",
+            SfmError::Input(_) => "invalid_input",
+            _ => "internal",
+        }
+    }
+}
+
+pub(crate) fn io_at(path: &std::path::Path, err: std::io::Error) -> SfmError {
+    SfmError::Io(std::io::Error::new(
+        err.kind(),
+        format!("{}: {err}", path.display()),
+    ))
+}

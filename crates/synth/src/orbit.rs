@@ -1,0 +1,158 @@
+//! A hand-held orbit around the object: one full turn, smoothly varying elevation, radius,
+//! aim point and roll, scaled out until the object is fully in view in every frame.
+
+use std::f64::consts::TAU;
+
+use autorecon_geometry::{Intrinsics, Matrix3, Pose, TriMesh, Vector3};
+use rand::Rng;
+use serde::Serialize;
+
+use crate::raster::NEAR;
+
+/// A smooth random signal in about [-1, 1]: a sum of three sinusoids.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Wobble {
+    terms: [(f64, f64, f64); 3],
+}
+
+impl Wobble {
+    pub(crate) fn new(rng: &mut impl Rng, max_cycles: f64) -> Self {
+        let mut terms = [(0.0, 0.0, 0.0); 3];
+        let mut norm = 0.0;
+        for t in &mut terms {
+            *t = (
+                rng.random_range(0.3..1.0),
+                rng.random_range(0.5..max_cycles),
+                rng.random_range(0.0..TAU),
+            );
+            norm += t.0;
+        }
+        for t in &mut terms {
+            t.0 /= norm;
+        }
+        Self { terms }
+    }
+
+    /// Value at `s` ∈ [0, 1] (fraction of the sequence).
+    pub(crate) fn at(&self, s: f64) -> f64 {
+        self.terms
+            .iter()
+            .map(|&(a, f, p)| a * (TAU * f * s + p).sin())
+            .sum()
+    }
+}
+
+/// Trajectory parameters and ranges, for `scene.json`.
+#[derive(Debug, Clone, Serialize)]
+pub(crate) struct OrbitInfo {
+    pub azimuth_start_deg: f64,
+    pub direction: i32,
+    pub radius_mean: f64,
+    pub radius_range: [f64; 2],
+    pub elevation_range_deg: [f64; 2],
+    pub roll_range_deg: [f64; 2],
+    pub aim_jitter_m: f64,
+    pub fit_adjustments: u32,
+    pub margin_px: f64,
+}
+
+/// Whether every vertex projects inside the image with `margin` pixels to spare.
+pub(crate) fn fits(k: &Intrinsics, pose: &Pose, mesh: &TriMesh, margin: f64) -> bool {
+    let (w, h) = (f64::from(k.width), f64::from(k.height));
+    mesh.vertices.iter().all(|v| {
+        let p = pose.transform(v);
+        if p.z < NEAR * 10.0 {
+            return false;
+        }
+        let (u, vv) = (k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy);
+        u >= margin && vv >= margin && u <= w - margin && vv <= h - margin
+    })
+}
+
+/// Plans `n` camera poses around `mesh` (which rests on z = 0 around the origin).
+pub(crate) fn plan(
+    rng: &mut impl Rng,
+    n: usize,
+    k: &Intrinsics,
+    mesh: &TriMesh,
+) -> (Vec<Pose>, OrbitInfo) {
+    let (lo, hi) = mesh
+        .bounds()
+        .unwrap_or((Vector3::zeros(), Vector3::zeros()));
+    let centre = (lo + hi) * 0.5;
+    let bound_r = mesh
+        .vertices
+        .iter()
+        .map(|v| (v - centre).norm())
+        .fold(0.0, f64::max)
+        .max(1e-3);
+    let half_fov = (f64::from(k.width) / (2.0 * k.fx))
+        .atan()
+        .min((f64::from(k.height) / (2.0 * k.fy)).atan());
+    // Distance at which the bounding sphere just fills the narrower field of view.
+    let fill = bound_r / half_fov.sin();
+    let radius_mean = fill * rng.random_range(1.2..1.5);
+    let az0 = rng.random_range(0.0..TAU);
+    let dir = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+    let el_mean = rng.random_range(28.0..37.0f64);
+    let el_amp = rng.random_range(7.0..12.0f64);
+    let w_el = Wobble::new(rng, 2.5);
+    let w_r = Wobble::new(rng, 3.0);
+    let w_az = Wobble::new(rng, 4.0);
+    let w_roll = Wobble::new(rng, 3.0);
+    let w_aim = [
+        Wobble::new(rng, 4.0),
+        Wobble::new(rng, 4.0),
+        Wobble::new(rng, 4.0),
+    ];
+    let roll_amp = rng.random_range(2.5..5.0f64);
+    let aim_jitter = (0.06 * bound_r).min(0.03);
+    let margin = 6.0 * f64::from(k.width) / 320.0;
+
+    let mut scale = 1.0;
+    let mut adjustments = 0;
+    loop {
+        let mut poses = Vec::with_capacity(n);
+        let mut r_range = [f64::INFINITY, f64::NEG_INFINITY];
+        let mut el_range = [f64::INFINITY, f64::NEG_INFINITY];
+        let mut roll_range = [f64::INFINITY, f64::NEG_INFINITY];
+        for i in 0..n {
+            let s = i as f64 / n.max(1) as f64;
+            let az = az0 + dir * TAU * (s + 0.15 / n.max(1) as f64 * w_az.at(s));
+            let el = (el_mean + el_amp * w_el.at(s)).clamp(20.0, 45.0);
+            let r = radius_mean * scale * (1.0 + 0.07 * w_r.at(s));
+            let roll = roll_amp * w_roll.at(s);
+            let aim =
+                centre + Vector3::new(w_aim[0].at(s), w_aim[1].at(s), w_aim[2].at(s)) * aim_jitter;
+            let (se, ce) = el.to_radians().sin_cos();
+            let eye = aim + Vector3::new(ce * az.cos(), ce * az.sin(), se) * r;
+            let look = Pose::look_at(&eye, &aim, &Vector3::z());
+            let (sr, cr) = roll.to_radians().sin_cos();
+            let rz = Matrix3::new(cr, -sr, 0.0, sr, cr, 0.0, 0.0, 0.0, 1.0);
+            poses.push(Pose {
+                rotation: rz * look.rotation,
+                translation: rz * look.translation,
+            });
+            r_range = [r_range[0].min(r), r_range[1].max(r)];
+            el_range = [el_range[0].min(el), el_range[1].max(el)];
+            roll_range = [roll_range[0].min(roll), roll_range[1].max(roll)];
+        }
+        if adjustments >= 60 || poses.iter().all(|p| fits(k, p, mesh, margin)) {
+            let r4 = |x: f64| (x * 1e4).round() / 1e4;
+            let info = OrbitInfo {
+                azimuth_start_deg: r4(az0.to_degrees()),
+                direction: dir as i32,
+                radius_mean: r4(radius_mean * scale),
+                radius_range: r_range.map(r4),
+                elevation_range_deg: el_range.map(r4),
+                roll_range_deg: roll_range.map(r4),
+                aim_jitter_m: r4(aim_jitter),
+                fit_adjustments: adjustments,
+                margin_px: margin,
+            };
+            return (poses, info);
+        }
+        scale *= 1.04;
+        adjustments += 1;
+    }
+}
