@@ -58,7 +58,7 @@ async fn server_and_workers_on_postgres_and_s3() {
     // One capture that reconstructs and one that cannot, on two workers.
     let scene = make_scene_video(service.data(), 7, 24);
     let blank = make_blank_video(service.data());
-    let ids = vec![
+    let ids = [
         service.submit(&scene, "{}").await,
         service.submit(&blank, "{}").await,
     ];
