@@ -2,7 +2,7 @@
 # One command from a fresh clone to a finished job on the embedded default (SQLite and
 # local files in a temporary folder, API and worker in one process):
 #
-#   scripts/demo.sh              film-free: makes a short test clip with ffmpeg
+#   scripts/demo.sh              film-free: generates a sample capture with `autorecon synth`
 #   scripts/demo.sh clip.mp4     your own video (or a .zip of JPEG/PNG frames)
 #
 # It installs what is missing and builds the release binary (scripts/setup.sh), starts
@@ -89,11 +89,11 @@ trap 'exit 143' TERM
 
 # --- the clip ---------------------------------------------------------------------------
 if [ -z "$input" ]; then
-    # A stand-in until a real sample capture ships: 4 s of ffmpeg's moving test pattern.
-    input="$dir/sample.mp4"
-    say "making a sample clip at $input"
-    ffmpeg -hide_banner -loglevel error -y -f lavfi -i testsrc2=size=640x480:rate=24 \
-        -t 4 -pix_fmt yuv420p "$input"
+    # A generated capture (an object on textured ground, filmed all around) until a real
+    # sample capture ships in the repository.
+    say "generating a sample capture in $dir/sample"
+    "$bin" synth --out "$dir/sample" --seed 1 --frames 36 --size 480x360 >/dev/null
+    input="$dir/sample/video.mp4"
 fi
 case "$input" in
     *.zip | *.ZIP) part=images ;;

@@ -48,6 +48,18 @@ pub struct FrameEntry {
 }
 
 impl CamerasFile {
+    pub fn new(k: &Intrinsics, frames: Vec<FrameEntry>) -> Self {
+        CamerasFile {
+            width: k.width,
+            height: k.height,
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            frames,
+        }
+    }
+
     pub fn intrinsics(&self) -> Intrinsics {
         Intrinsics {
             width: self.width,

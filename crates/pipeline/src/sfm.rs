@@ -71,15 +71,7 @@ pub fn known_for_frames(
             source_index: Some(frame.source_index),
         });
     }
-    Ok(CamerasFile {
-        width: scaled.width,
-        height: scaled.height,
-        fx: scaled.fx,
-        fy: scaled.fy,
-        cx: scaled.cx,
-        cy: scaled.cy,
-        frames,
-    })
+    Ok(CamerasFile::new(&scaled, frames))
 }
 
 /// Runs SfM on an ingest folder, writing the sfm stage folder `dir`.

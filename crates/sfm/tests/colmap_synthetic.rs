@@ -359,24 +359,17 @@ fn triangulates_with_known_poses() {
     let frames = tmp.path().join("frames");
     let gt = make_scene(&frames);
     let k = intrinsics();
-    let known = CamerasFile {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        frames: gt
-            .iter()
-            .enumerate()
-            .map(|(i, p)| FrameEntry {
-                file: format!("images/{i:03}.png"),
-                mask: None,
-                world_to_camera: p.to_rows(),
-                source_index: None,
-            })
-            .collect(),
-    };
+    let frames_known = gt
+        .iter()
+        .enumerate()
+        .map(|(i, p)| FrameEntry {
+            file: format!("images/{i:03}.png"),
+            mask: None,
+            world_to_camera: p.to_rows(),
+            source_index: None,
+        })
+        .collect();
+    let known = CamerasFile::new(&k, frames_known);
     let out = tmp.path().join("sfm");
     let opts = SfmOptions {
         threads: Some(2),

@@ -390,24 +390,17 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
         .collect::<Result<Vec<u64>, SynthError>>()?;
 
     // Ground truth files.
-    let cameras = CamerasFile {
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        frames: poses
-            .iter()
-            .enumerate()
-            .map(|(i, p)| FrameEntry {
-                file: format!("images/{i:03}.png"),
-                mask: Some(format!("masks/{i:03}.png")),
-                world_to_camera: p.to_rows(),
-                source_index: None,
-            })
-            .collect(),
-    };
+    let frames = poses
+        .iter()
+        .enumerate()
+        .map(|(i, p)| FrameEntry {
+            file: format!("images/{i:03}.png"),
+            mask: Some(format!("masks/{i:03}.png")),
+            world_to_camera: p.to_rows(),
+            source_index: None,
+        })
+        .collect();
+    let cameras = CamerasFile::new(&k, frames);
     cameras.write(&out.join("cameras.json"))?;
     let ply = out.join("object.ply");
     autorecon_geometry::ply::write_mesh(&ply, &object, true).map_err(|e| SynthError::Ply {

@@ -1,0 +1,325 @@
+//! Coarse decomposition (paper §4.1, DESIGN §4–5): point filtering, NCut on the neural
+//! point cloud, choosing the object side, post-processing (largest cluster, outliers,
+//! ground plane, tight upright box, NeuS region) and the object frame.
+//!
+//! Pure functions on values: no I/O, network or async.
+
+mod filter;
+mod ncut;
+mod post;
+
+pub use filter::{FilterParams, filter_points, filter_points_with};
+pub use ncut::{NcutParams, NcutResult, grouped_cosine, ncut};
+pub use post::{
+    Decomposition, PostParams, choose_foreground, look_at_point, mean_camera_up, object_frame,
+    postprocess, postprocess_with,
+};
+
+use autorecon_geometry::{Pose, Vector3};
+use serde::{Deserialize, Serialize};
+
+/// Why a decomposition failed.
+#[derive(Debug, thiserror::Error)]
+pub enum DecomposeError {
+    /// No object could be separated (job code `no_object_found`).
+    #[error("no object found: {0}")]
+    NoObject(String),
+    /// No ground plane, and no camera up to fall back on.
+    #[error("no ground plane found and no camera up direction to fall back on")]
+    NoPlane,
+    /// Inconsistent inputs.
+    #[error("invalid input: {0}")]
+    InvalidInput(String),
+}
+
+/// Label of a point in [`decompose_points`]' output.
+pub const LABEL_FILTERED: u8 = 0;
+pub const LABEL_BACKGROUND: u8 = 1;
+pub const LABEL_FOREGROUND: u8 = 2;
+
+/// Settings of [`decompose_points`].
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct DecomposeParams {
+    pub filter: FilterParams,
+    pub ncut: NcutParams,
+    pub post: PostParams,
+    /// Seed of NCut's subsample and Lanczos start.
+    pub seed: u64,
+}
+
+/// Filtering, NCut, choosing the object side and post-processing, chained. Returns a label
+/// per input point ([`LABEL_FILTERED`], [`LABEL_BACKGROUND`], [`LABEL_FOREGROUND`]) and the
+/// decomposition, whose `foreground` is indexed by input point (filtered points false).
+#[allow(clippy::too_many_arguments)]
+pub fn decompose_points(
+    xyz: &[Vector3<f64>],
+    track_len: &[u32],
+    reproj_err: &[f64],
+    features: &[f32],
+    heads: usize,
+    head_dim: usize,
+    cameras: &[Pose],
+    params: &DecomposeParams,
+) -> Result<(Vec<u8>, Decomposition), DecomposeError> {
+    let n = xyz.len();
+    let dim = heads * head_dim;
+    if track_len.len() != n || reproj_err.len() != n {
+        return Err(DecomposeError::InvalidInput(format!(
+            "{n} points but {} track lengths and {} reprojection errors",
+            track_len.len(),
+            reproj_err.len()
+        )));
+    }
+    if dim == 0 || features.len() != n * dim {
+        return Err(DecomposeError::InvalidInput(format!(
+            "{} feature values for {n} points of {heads} × {head_dim}",
+            features.len()
+        )));
+    }
+    let keep = filter_points_with(xyz, track_len, reproj_err, &params.filter);
+    let kept: Vec<usize> = (0..n).filter(|&i| keep[i]).collect();
+    let min = params.post.min_object_points.max(4);
+    if kept.len() < 2 * min {
+        return Err(DecomposeError::NoObject(format!(
+            "only {} of {n} points left after filtering (need at least {})",
+            kept.len(),
+            2 * min
+        )));
+    }
+    let pts: Vec<Vector3<f64>> = kept.iter().map(|&i| xyz[i]).collect();
+    let feats: Vec<f32> = kept
+        .iter()
+        .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
+        .collect();
+    let cut = ncut(&pts, &feats, heads, head_dim, &params.ncut, params.seed);
+    let object_side = choose_foreground(&pts, &cut.labels, cameras);
+    let fg: Vec<bool> = cut.labels.iter().map(|&l| l == object_side).collect();
+    let mut d = postprocess_with(&pts, &fg, cameras, &params.post)?;
+    let mut labels = vec![LABEL_FILTERED; n];
+    let mut foreground = vec![false; n];
+    for (j, &i) in kept.iter().enumerate() {
+        if d.foreground[j] {
+            labels[i] = LABEL_FOREGROUND;
+            foreground[i] = true;
+        } else {
+            labels[i] = LABEL_BACKGROUND;
+        }
+    }
+    d.foreground = foreground;
+    d.ncut_eigenvalue = Some(cut.eigenvalue);
+    Ok((labels, d))
+}
+
+#[cfg(test)]
+pub(crate) mod test_scene {
+    //! A synthetic object-centric scene: ground disk z = 0 (feature A), a yawed box on it
+    //! (feature B, surface points), two clutter blobs far out (feature A-ish), cameras
+    //! orbiting and looking at the box centre.
+    use autorecon_geometry::{Matrix3, OrientedBox, Pose, Vector3};
+    use rand::{Rng, SeedableRng, rngs::StdRng};
+
+    pub struct Scene {
+        pub xyz: Vec<Vector3<f64>>,
+        pub features: Vec<f32>,
+        pub heads: usize,
+        pub head_dim: usize,
+        pub is_object: Vec<bool>,
+        pub truth: OrientedBox,
+        pub cameras: Vec<Pose>,
+    }
+
+    fn gauss(rng: &mut StdRng) -> f64 {
+        let u: f64 = rng.random::<f64>().max(1e-12);
+        let v: f64 = rng.random();
+        (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+    }
+
+    impl Scene {
+        pub fn new(n: usize, seed: u64) -> Self {
+            let (heads, head_dim) = (4, 16);
+            let dim = heads * head_dim;
+            let mut rng = StdRng::seed_from_u64(seed);
+            let proto = |rng: &mut StdRng| -> Vec<f64> { (0..dim).map(|_| gauss(rng)).collect() };
+            let a = proto(&mut rng);
+            let b = proto(&mut rng);
+            let c = proto(&mut rng);
+            let yaw: f64 = 0.3;
+            let rot = Matrix3::new(
+                yaw.cos(),
+                -yaw.sin(),
+                0.0,
+                yaw.sin(),
+                yaw.cos(),
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+            );
+            let truth = OrientedBox {
+                center: Vector3::new(0.0, 0.0, 0.4),
+                rotation: rot,
+                half_extents: Vector3::new(0.5, 0.3, 0.4),
+            };
+            let mut xyz = Vec::with_capacity(n);
+            let mut features = Vec::with_capacity(n * dim);
+            let mut is_object = Vec::with_capacity(n);
+            let mut push = |rng: &mut StdRng, p: Vector3<f64>, f: &[f64], obj: bool| {
+                xyz.push(p);
+                for h in 0..heads {
+                    let v: Vec<f64> = (0..head_dim)
+                        .map(|k| f[h * head_dim + k] / 4.0 + 0.15 * gauss(rng))
+                        .collect();
+                    let norm = v.iter().map(|x| x * x).sum::<f64>().sqrt();
+                    features.extend(v.iter().map(|x| (x / norm) as f32));
+                }
+                is_object.push(obj);
+            };
+            let n_obj = n * 2 / 5;
+            let n_clutter = n / 10;
+            for _ in 0..n_obj {
+                // Uniform on the five visible faces (no bottom), weighted by area.
+                let h = truth.half_extents;
+                let areas = [h.y * h.z, h.y * h.z, h.x * h.z, h.x * h.z, h.x * h.y];
+                let total: f64 = areas.iter().sum();
+                let mut r = rng.random::<f64>() * total;
+                let mut face = 4;
+                for (k, ar) in areas.iter().enumerate() {
+                    if r < *ar {
+                        face = k;
+                        break;
+                    }
+                    r -= ar;
+                }
+                let (s, t) = (
+                    rng.random::<f64>() * 2.0 - 1.0,
+                    rng.random::<f64>() * 2.0 - 1.0,
+                );
+                let local = match face {
+                    0 => Vector3::new(1.0, s, t),
+                    1 => Vector3::new(-1.0, s, t),
+                    2 => Vector3::new(s, 1.0, t),
+                    3 => Vector3::new(s, -1.0, t),
+                    _ => Vector3::new(s, t, 1.0),
+                };
+                let noise = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng)) * 0.005;
+                let p = truth.center + rot * local.component_mul(&h) + noise;
+                push(&mut rng, p, &b, true);
+            }
+            let blobs = [Vector3::new(2.2, 1.4, 0.2), Vector3::new(-1.8, -2.0, 0.15)];
+            for k in 0..n_clutter {
+                let centre = blobs[k % 2];
+                let p = centre
+                    + Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng).abs()) * 0.12;
+                let f: Vec<f64> = a.iter().zip(&c).map(|(x, y)| 0.8 * x + 0.6 * y).collect();
+                push(&mut rng, p, &f, false);
+            }
+            let mut ground = 0;
+            while ground < n - n_obj - n_clutter {
+                let r = 3.0 * rng.random::<f64>().sqrt();
+                let th = rng.random::<f64>() * std::f64::consts::TAU;
+                let p = Vector3::new(r * th.cos(), r * th.sin(), 0.005 * gauss(&mut rng));
+                if truth.contains(&(p + Vector3::z() * 0.01)) {
+                    continue; // under the object: not visible
+                }
+                push(&mut rng, p, &a, false);
+                ground += 1;
+            }
+            let cameras = (0..24)
+                .map(|k| {
+                    let th = k as f64 / 24.0 * std::f64::consts::TAU;
+                    let eye = Vector3::new(4.0 * th.cos(), 4.0 * th.sin(), 2.0);
+                    Pose::look_at(&eye, &truth.center, &Vector3::z())
+                })
+                .collect();
+            Scene {
+                xyz,
+                features,
+                heads,
+                head_dim,
+                is_object,
+                truth,
+                cameras,
+            }
+        }
+
+        pub fn feature(&self, i: usize) -> &[f32] {
+            let d = self.heads * self.head_dim;
+            &self.features[i * d..(i + 1) * d]
+        }
+    }
+
+    /// IoU of two masks.
+    pub fn iou(a: &[bool], b: &[bool]) -> f64 {
+        let inter = a.iter().zip(b).filter(|(x, y)| **x && **y).count();
+        let union = a.iter().zip(b).filter(|(x, y)| **x || **y).count();
+        if union == 0 {
+            1.0
+        } else {
+            inter as f64 / union as f64
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::test_scene::{Scene, iou};
+    use autorecon_geometry::box_iou;
+
+    #[test]
+    fn end_to_end_on_a_synthetic_scene() {
+        let s = Scene::new(3000, 31);
+        let n = s.xyz.len();
+        let track = vec![5u32; n];
+        let err = vec![0.4f64; n];
+        let (labels, d) = decompose_points(
+            &s.xyz,
+            &track,
+            &err,
+            &s.features,
+            s.heads,
+            s.head_dim,
+            &s.cameras,
+            &DecomposeParams::default(),
+        )
+        .unwrap();
+        assert_eq!(labels.len(), n);
+        let kept: Vec<usize> = (0..n).filter(|&i| labels[i] != LABEL_FILTERED).collect();
+        assert!(kept.len() > n / 2);
+        let pred: Vec<bool> = kept
+            .iter()
+            .map(|&i| labels[i] == LABEL_FOREGROUND)
+            .collect();
+        let truth: Vec<bool> = kept.iter().map(|&i| s.is_object[i]).collect();
+        assert!(iou(&pred, &truth) > 0.9, "label iou {}", iou(&pred, &truth));
+        assert!((0..n).all(|i| d.foreground[i] == (labels[i] == LABEL_FOREGROUND)));
+        assert!(!d.ground_fallback, "the ground must survive filtering");
+        assert!(d.ground.normal.z > 0.99);
+        assert!(box_iou(&d.tight_box, &s.truth) > 0.7);
+        assert!(d.ncut_eigenvalue.is_some());
+        let frame = object_frame(&d);
+        assert!(
+            frame.apply(&Vector3::zeros()).norm() < 0.1,
+            "world origin ≈ box bottom centre"
+        );
+    }
+
+    #[test]
+    fn bad_inputs_and_tiny_clouds() {
+        let s = Scene::new(200, 32);
+        let p = DecomposeParams::default();
+        let r = decompose_points(&s.xyz, &[1], &[0.0], &s.features, 4, 16, &s.cameras, &p);
+        assert!(matches!(r, Err(DecomposeError::InvalidInput(_))));
+        let r = decompose_points(
+            &s.xyz[..10],
+            &[3; 10],
+            &[0.1; 10],
+            &s.features[..640],
+            4,
+            16,
+            &s.cameras,
+            &p,
+        );
+        assert!(matches!(r, Err(DecomposeError::NoObject(_))), "{r:?}");
+    }
+}
