@@ -100,6 +100,21 @@ enum Command {
         #[arg(long, default_value_t = autorecon_api::DEFAULT_MAX_FRAMES as usize)]
         max_frames: usize,
     },
+    /// Separate the object from its surroundings in an sfm folder (NCut on point features)
+    /// and move everything into the object frame.
+    #[cfg(feature = "worker")]
+    Decompose {
+        /// A folder written by `autorecon sfm`.
+        sfm_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Segmentation method: `ncut` (`transformer` needs a checkpoint this build lacks).
+        #[arg(long, default_value = "ncut")]
+        method: String,
+        /// Point features: `auto`, `dinov2` or `color`.
+        #[arg(long, default_value = "auto")]
+        features: String,
+    },
     /// Score a result folder against a scene with ground truth.
     #[cfg(feature = "worker")]
     Eval {
@@ -205,6 +220,19 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_cli_logging();
             tokio::task::spawn_blocking(move || {
                 science::sfm(&input, &out, cameras.as_deref(), max_frames)
+            })
+            .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Decompose {
+            sfm_dir,
+            out,
+            method,
+            features,
+        } => {
+            init_cli_logging();
+            tokio::task::spawn_blocking(move || {
+                science::decompose(&sfm_dir, &out, &method, &features)
             })
             .await?
         }

@@ -1,5 +1,5 @@
-//! Commands that run pipeline pieces on local folders, without a server: `sfm`, `eval`,
-//! `synth`.
+//! Commands that run pipeline pieces on local folders, without a server: `sfm`,
+//! `decompose`, `eval`, `synth`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -156,6 +156,53 @@ pub fn sfm(
         report.frames_total,
         report.points,
         report.mean_reprojection_error,
+        report.seconds
+    );
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+/// `autorecon decompose SFM_DIR --out DIR [--method ncut] [--features auto|dinov2|color]`.
+pub fn decompose(sfm_dir: &Path, out: &Path, method: &str, features: &str) -> anyhow::Result<()> {
+    match method {
+        "ncut" => {}
+        "transformer" => {
+            bail!("the transformer checkpoint is not available in this build: use --method ncut")
+        }
+        other => bail!("unknown --method {other:?}: expected ncut"),
+    }
+    if !sfm_dir.join("sparse").is_dir() || !sfm_dir.join("points.ply").is_file() {
+        bail!(
+            "{} is not an sfm folder (no sparse/ model or points.ply): run `autorecon sfm` first",
+            sfm_dir.display()
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut progress = TerminalProgress::new();
+    let report =
+        autorecon_pipeline::decompose::run_decompose(sfm_dir, out, features, &mut progress)
+            .map_err(|err| match err {
+                StageError::Input { code, message } => {
+                    anyhow::anyhow!("{}: {message}", code.as_str())
+                }
+                other => anyhow::anyhow!(other),
+            })?;
+    let h = report.box_half_extents;
+    println!(
+        "decompose ({}, {}): {} of {} points on the object ({} filtered), box {:.3} x {:.3} x {:.3}{}, {:.1} s",
+        report.method,
+        report.backend,
+        report.points_foreground,
+        report.points_total,
+        report.points_filtered,
+        2.0 * h[0],
+        2.0 * h[1],
+        2.0 * h[2],
+        if report.ground_fallback {
+            " (no ground plane found: camera up used)"
+        } else {
+            ""
+        },
         report.seconds
     );
     println!("wrote {}", out.display());

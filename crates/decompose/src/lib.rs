@@ -38,13 +38,29 @@ pub const LABEL_BACKGROUND: u8 = 1;
 pub const LABEL_FOREGROUND: u8 = 2;
 
 /// Settings of [`decompose_points`].
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct DecomposeParams {
     pub filter: FilterParams,
     pub ncut: NcutParams,
     pub post: PostParams,
     /// Seed of NCut's subsample and Lanczos start.
     pub seed: u64,
+    /// Whether (when > 0) the chosen side is cut once more when no ground plane is left in
+    /// the background (1).
+    pub max_recuts: usize,
+}
+
+impl Default for DecomposeParams {
+    fn default() -> Self {
+        Self {
+            filter: FilterParams::default(),
+            ncut: NcutParams::default(),
+            post: PostParams::default(),
+            seed: 0,
+            max_recuts: 1,
+        }
+    }
 }
 
 /// Filtering, NCut, choosing the object side and post-processing, chained. Returns a label
@@ -95,6 +111,39 @@ pub fn decompose_points(
     let object_side = choose_foreground(&pts, &cut.labels, cameras);
     let fg: Vec<bool> = cut.labels.iter().map(|&l| l == object_side).collect();
     let mut d = postprocess_with(&pts, &fg, cameras, &params.post)?;
+    let mut eigenvalue = cut.eigenvalue;
+    // No ground plane among the background usually means the cut split clutter from
+    // "object and ground": cut the chosen side again, keeping the result only if it then
+    // leaves a ground plane in the background.
+    'recut: {
+        if params.max_recuts == 0 || !d.ground_fallback {
+            break 'recut;
+        }
+        let sub: Vec<usize> = (0..pts.len()).filter(|&j| fg[j]).collect();
+        if sub.len() < 4 * min {
+            break 'recut;
+        }
+        let sub_pts: Vec<Vector3<f64>> = sub.iter().map(|&j| pts[j]).collect();
+        let sub_feats: Vec<f32> = sub
+            .iter()
+            .flat_map(|&j| feats[j * dim..(j + 1) * dim].iter().copied())
+            .collect();
+        let seed = params.seed.wrapping_add(1);
+        let recut = ncut(&sub_pts, &sub_feats, heads, head_dim, &params.ncut, seed);
+        let side = choose_foreground(&sub_pts, &recut.labels, cameras);
+        let mut fg2 = vec![false; pts.len()];
+        for (k, &j) in sub.iter().enumerate() {
+            fg2[j] = recut.labels[k] == side;
+        }
+        match postprocess_with(&pts, &fg2, cameras, &params.post) {
+            Ok(d2) if !d2.ground_fallback => {
+                d = d2;
+                eigenvalue = recut.eigenvalue;
+                break 'recut;
+            }
+            _ => {}
+        }
+    }
     let mut labels = vec![LABEL_FILTERED; n];
     let mut foreground = vec![false; n];
     for (j, &i) in kept.iter().enumerate() {
@@ -106,7 +155,7 @@ pub fn decompose_points(
         }
     }
     d.foreground = foreground;
-    d.ncut_eigenvalue = Some(cut.eigenvalue);
+    d.ncut_eigenvalue = Some(eigenvalue);
     Ok((labels, d))
 }
 

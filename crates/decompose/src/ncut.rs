@@ -24,8 +24,9 @@ pub struct NcutParams {
     pub max_points: usize,
     /// Sharpness of the feature term: `exp(-feature_weight (1 - S*))` (10).
     pub feature_weight: f64,
-    /// Spatial bandwidth relative to the sample's median distance to its centroid (0.5);
-    /// 0 or less disables the spatial term.
+    /// Spatial bandwidth relative to the sample's median distance to its centroid; 0 or
+    /// less disables the spatial term (the default: on the benchmark scenes a spatial term
+    /// made the cut "centre vs. far", object and nearby ground together).
     pub spatial_sigma_factor: f64,
     /// Smallest edge weight, keeping the graph connected (1e-6).
     pub min_affinity: f64,
@@ -40,7 +41,7 @@ impl Default for NcutParams {
         Self {
             max_points: 3000,
             feature_weight: 10.0,
-            spatial_sigma_factor: 0.5,
+            spatial_sigma_factor: 0.0,
             min_affinity: 1e-6,
             lanczos_steps: 80,
             min_side_fraction: 0.01,

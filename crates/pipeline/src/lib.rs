@@ -7,6 +7,7 @@
 //! A job's work directory holds one folder per stage (`ingest/`, `package/`, ...), each
 //! complete on its own: a stage reads only the folder of the stage before it.
 
+pub mod decompose;
 pub mod ingest;
 mod package;
 pub mod sfm;

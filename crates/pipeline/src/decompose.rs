@@ -1,0 +1,430 @@
+//! `decompose`: point features, NCut and post-processing on an sfm folder, then everything
+//! moved into the object frame (DESIGN §4–5).
+//!
+//! The output folder holds, all in the object frame (origin at the centre of the tight
+//! box's bottom face, +z along the ground normal, +x along the box's longest horizontal
+//! side, the input's scale):
+//!
+//! - `images/` (hard links to the sfm folder's frames, copies where linking fails) and
+//!   `cameras.json` (same frames, intrinsics and `source_index`, poses mapped);
+//! - `points.ply`: every sfm point in the sfm file's order, colours kept, scalars
+//!   `point_id`, `track_length`, `reprojection_error`, `label` (1 on the object, 0 not, so
+//!   that `label > 0` is the object: the foreground, plus filtered points inside the tight
+//!   box clear of the ground) and `state` (0 filtered, 1 background, 2 foreground; the PLY
+//!   writer stores it as a float);
+//! - `box.json`: the tight box (what is scored), ground plane `[0, 0, 1, 0]`;
+//! - `region.json`: the enlarged box NeuS models as foreground, same format;
+//! - `ingest.json` (when the sfm folder has one) and `report.json`.
+
+use std::path::Path;
+use std::time::Instant;
+
+use autorecon_api::ErrorCode;
+use autorecon_decompose::{
+    DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, decompose_points,
+    object_frame,
+};
+use autorecon_features::{FeatureError, PointFeatures, aggregate, select_backend};
+use autorecon_geometry::{BoxFile, CamerasFile, FrameEntry, OrientedBox, PointCloud, Sim3, ply};
+use serde::{Deserialize, Serialize};
+
+use crate::ingest::INGEST_FILE;
+use crate::{StageError, StageProgress};
+
+/// The tight box, in the object frame.
+pub const BOX_FILE: &str = "box.json";
+/// The enlarged NeuS region, in the object frame.
+pub const REGION_FILE: &str = "region.json";
+
+/// Seconds spent in one step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StepSeconds {
+    pub step: String,
+    pub seconds: f64,
+}
+
+/// `report.json` of the decompose folder.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DecomposeReport {
+    /// Feature backend that ran (`color`, `dinov2`).
+    pub backend: String,
+    /// Segmentation method (`ncut`).
+    pub method: String,
+    pub points_total: usize,
+    pub points_filtered: usize,
+    pub points_background: usize,
+    pub points_foreground: usize,
+    /// Points with `label` 1: the foreground plus filtered points inside the tight box.
+    pub points_labelled_object: usize,
+    /// Generalised eigenvalue of the NCut bipartition.
+    pub ncut_eigenvalue: Option<f64>,
+    /// True when no ground plane was found and the cameras' mean up was used instead.
+    pub ground_fallback: bool,
+    pub ground_inliers: usize,
+    /// Half extents of the tight box (x ≥ y along the object frame's axes, z up).
+    pub box_half_extents: [f64; 3],
+    pub region_half_extents: [f64; 3],
+    /// World (sfm frame) → object frame.
+    pub object_frame: ObjectFrame,
+    /// How `points.ply` encodes labels.
+    pub labels: String,
+    pub seconds: f64,
+    pub timings: Vec<StepSeconds>,
+}
+
+/// A similarity `x ↦ scale * rotation * x + translation`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ObjectFrame {
+    pub scale: f64,
+    pub rotation: [[f64; 3]; 3],
+    pub translation: [f64; 3],
+}
+
+impl From<&Sim3> for ObjectFrame {
+    fn from(s: &Sim3) -> Self {
+        let r = &s.rotation;
+        Self {
+            scale: s.scale,
+            rotation: [
+                [r[(0, 0)], r[(0, 1)], r[(0, 2)]],
+                [r[(1, 0)], r[(1, 1)], r[(1, 2)]],
+                [r[(2, 0)], r[(2, 1)], r[(2, 2)]],
+            ],
+            translation: [s.translation.x, s.translation.y, s.translation.z],
+        }
+    }
+}
+
+const LABELS_DOC: &str = "label: 1 object (foreground, or filtered but inside the tight box above the ground), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
+
+/// Filtered points this close to the ground (fraction of the box height) stay background.
+const BOTTOM_MARGIN: f64 = 0.03;
+
+fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
+    StageError::Internal(format!("{what}: {err}"))
+}
+
+fn feature_error(err: FeatureError) -> StageError {
+    match err {
+        FeatureError::Unavailable(message) => StageError::Input {
+            code: ErrorCode::InvalidInput,
+            message,
+        },
+        other => StageError::Internal(other.to_string()),
+    }
+}
+
+fn decompose_error(err: DecomposeError) -> StageError {
+    match err {
+        DecomposeError::NoObject(_) | DecomposeError::NoPlane => StageError::Input {
+            code: ErrorCode::NoObjectFound,
+            message: format!(
+                "{err}: film the object so that it fills a good part of the frames, from all sides"
+            ),
+        },
+        DecomposeError::InvalidInput(m) => StageError::Internal(format!("decompose: {m}")),
+    }
+}
+
+fn scalar<'a>(cloud: &'a PointCloud, name: &str, path: &Path) -> Result<&'a [f64], StageError> {
+    cloud
+        .scalar(name)
+        .ok_or_else(|| StageError::Internal(format!("{} has no {name} scalar", path.display())))
+}
+
+fn map_box(frame: &Sim3, b: &OrientedBox) -> OrientedBox {
+    OrientedBox {
+        center: frame.apply(&b.center),
+        rotation: frame.rotation * b.rotation,
+        half_extents: b.half_extents * frame.scale,
+    }
+}
+
+/// The box in canonical form: axis 2 along +z, axis 0 the longer horizontal side.
+fn canonical(b: &OrientedBox) -> OrientedBox {
+    let mut cols = [
+        b.rotation.column(0).into_owned(),
+        b.rotation.column(1).into_owned(),
+        b.rotation.column(2).into_owned(),
+    ];
+    let mut h = [b.half_extents.x, b.half_extents.y, b.half_extents.z];
+    // The axis closest to +z is the vertical one.
+    let up = (0..3)
+        .max_by(|&i, &j| cols[i].z.abs().total_cmp(&cols[j].z.abs()))
+        .unwrap_or(2);
+    cols.swap(up, 2);
+    h.swap(up, 2);
+    if cols[2].z < 0.0 {
+        cols[2] = -cols[2];
+    }
+    if h[1] > h[0] {
+        cols.swap(0, 1);
+        h.swap(0, 1);
+    }
+    if cols[0].x < 0.0 {
+        cols[0] = -cols[0];
+    }
+    cols[1] = cols[2].cross(&cols[0]);
+    OrientedBox {
+        center: b.center,
+        rotation: autorecon_geometry::Matrix3::from_columns(&cols),
+        half_extents: autorecon_geometry::Vector3::new(h[0], h[1], h[2]),
+    }
+}
+
+fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
+    if to.exists() {
+        std::fs::remove_file(to)?;
+    }
+    if std::fs::hard_link(from, to).is_err() {
+        std::fs::copy(from, to)?;
+    }
+    Ok(())
+}
+
+/// Runs the decompose stage on an sfm folder, writing the decompose folder `out_dir`.
+/// `backend` is `auto`, `color` or `dinov2`.
+pub fn run_decompose(
+    sfm_dir: &Path,
+    out_dir: &Path,
+    backend: &str,
+    progress: &mut dyn StageProgress,
+) -> Result<DecomposeReport, StageError> {
+    run_decompose_with(
+        sfm_dir,
+        out_dir,
+        backend,
+        &DecomposeParams::default(),
+        progress,
+    )
+}
+
+/// [`run_decompose`] with explicit decomposition settings.
+pub fn run_decompose_with(
+    sfm_dir: &Path,
+    out_dir: &Path,
+    backend: &str,
+    params: &DecomposeParams,
+    progress: &mut dyn StageProgress,
+) -> Result<DecomposeReport, StageError> {
+    let started = Instant::now();
+    let t = Instant::now();
+    let backend = select_backend(backend).map_err(feature_error)?;
+    let features = point_features(sfm_dir, backend.as_ref(), progress)?;
+    let features_s = t.elapsed().as_secs_f64();
+    let mut report = decompose_with_features(sfm_dir, out_dir, &features, params, progress)?;
+    report.backend = backend.name().into();
+    report.timings.insert(
+        0,
+        StepSeconds {
+            step: "features".into(),
+            seconds: features_s,
+        },
+    );
+    report.seconds = started.elapsed().as_secs_f64();
+    write_report(out_dir, &report)?;
+    Ok(report)
+}
+
+fn write_report(out_dir: &Path, report: &DecomposeReport) -> Result<(), StageError> {
+    let json = serde_json::to_vec_pretty(report).map_err(|e| internal("report.json", e))?;
+    std::fs::write(out_dir.join(crate::REPORT_FILE), json)?;
+    Ok(())
+}
+
+/// Point features of an sfm folder (progress 0–0.6).
+pub fn point_features(
+    sfm_dir: &Path,
+    backend: &dyn autorecon_features::FeatureBackend,
+    progress: &mut dyn StageProgress,
+) -> Result<PointFeatures, StageError> {
+    progress.report(0.0, &format!("features: {} backend", backend.name()));
+    let mut stopped = false;
+    let features = {
+        let mut cb = |done: usize, total: usize| {
+            let f = if total == 0 {
+                0.0
+            } else {
+                done as f64 / total as f64
+            };
+            progress.report(0.6 * f, &format!("features: {done}/{total} images"));
+            stopped |= progress.should_stop();
+        };
+        aggregate(sfm_dir, backend, &mut cb).map_err(feature_error)?
+    };
+    if stopped || progress.should_stop() {
+        return Err(StageError::Stopped);
+    }
+    Ok(features)
+}
+
+/// The decomposition from precomputed point features (progress 0.6–1); writes the
+/// whole output folder, `report.json` included (its backend is the features').
+pub fn decompose_with_features(
+    sfm_dir: &Path,
+    out_dir: &Path,
+    features: &PointFeatures,
+    params: &DecomposeParams,
+    progress: &mut dyn StageProgress,
+) -> Result<DecomposeReport, StageError> {
+    let started = Instant::now();
+    let mut timings = Vec::new();
+    let mut step = |name: &str, since: Instant| {
+        timings.push(StepSeconds {
+            step: name.into(),
+            seconds: since.elapsed().as_secs_f64(),
+        });
+    };
+
+    // Inputs, aligned with the features by point id.
+    let t = Instant::now();
+    let points_path = sfm_dir.join("points.ply");
+    let cloud = ply::read_points(&points_path)
+        .map_err(|e| internal(&format!("cannot read {}", points_path.display()), e))?;
+    let ids = scalar(&cloud, "point_id", &points_path)?;
+    let track = scalar(&cloud, "track_length", &points_path)?;
+    let reproj = scalar(&cloud, "reprojection_error", &points_path)?;
+    let n = cloud.len();
+    let dim = features.dim();
+    let mut feats = vec![0.0f32; n * dim];
+    let mut matched = 0usize;
+    let ordered = ids.windows(2).all(|w| w[0] < w[1]);
+    for (i, &id) in ids.iter().enumerate() {
+        let row = if ordered && features.point_ids.get(i) == Some(&(id as u64)) {
+            Some(features.row(i))
+        } else {
+            features.get(id as u64)
+        };
+        if let Some(row) = row {
+            feats[i * dim..(i + 1) * dim].copy_from_slice(row);
+            matched += 1;
+        }
+    }
+    if matched != n || features.len() != n {
+        return Err(StageError::Internal(format!(
+            "points.ply has {n} points, the sparse model {}, and {matched} ids match",
+            features.len()
+        )));
+    }
+    let track_len: Vec<u32> = track.iter().map(|&t| t.max(0.0) as u32).collect();
+    let cams_path = sfm_dir.join("cameras.json");
+    let cameras = CamerasFile::read(&cams_path)
+        .map_err(|e| internal(&format!("cannot read {}", cams_path.display()), e))?;
+    let poses = cameras.poses();
+    step("read", t);
+
+    // Decomposition (0.6–0.9).
+    let t = Instant::now();
+    progress.report(0.6, &format!("decompose: ncut on {n} points"));
+    let (labels, d) = decompose_points(
+        &cloud.positions,
+        &track_len,
+        reproj,
+        &feats,
+        features.heads,
+        features.head_dim,
+        &poses,
+        params,
+    )
+    .map_err(decompose_error)?;
+    step("decompose", t);
+    if progress.should_stop() {
+        return Err(StageError::Stopped);
+    }
+    progress.report(0.9, "decompose: writing the object frame");
+
+    // Everything into the object frame.
+    let t = Instant::now();
+    let frame = object_frame(&d);
+    std::fs::create_dir_all(out_dir.join("images"))?;
+    let mut frames = Vec::with_capacity(cameras.frames.len());
+    for f in &cameras.frames {
+        let src = sfm_dir.join(&f.file);
+        let dst = out_dir.join(&f.file);
+        if let Some(parent) = dst.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        link_or_copy(&src, &dst)?;
+        let pose = frame.apply_pose(&autorecon_geometry::Pose::from_rows(&f.world_to_camera));
+        frames.push(FrameEntry {
+            file: f.file.clone(),
+            mask: None,
+            world_to_camera: pose.to_rows(),
+            source_index: f.source_index,
+        });
+    }
+    CamerasFile::new(&cameras.intrinsics(), frames)
+        .write(&out_dir.join("cameras.json"))
+        .map_err(|e| internal("cannot write cameras.json", e))?;
+
+    let positions: Vec<_> = cloud.positions.iter().map(|p| frame.apply(p)).collect();
+    let tight = canonical(&map_box(&frame, &d.tight_box));
+    let region = canonical(&map_box(&frame, &d.region));
+    // `label`: the object's points. Filtered points have no segmentation of their own:
+    // those inside the tight box, clear of the ground, count as the object's.
+    let margin = BOTTOM_MARGIN * 2.0 * tight.half_extents.z;
+    let object: Vec<bool> = labels
+        .iter()
+        .zip(&positions)
+        .map(|(&l, p)| {
+            l == LABEL_FOREGROUND || (l == LABEL_FILTERED && p.z > margin && tight.contains(p))
+        })
+        .collect();
+    let mut out_cloud = PointCloud::new(positions);
+    if let Some(c) = &cloud.colors {
+        out_cloud = out_cloud.with_colors(c.clone());
+    }
+    let out_cloud = out_cloud
+        .with_scalar("point_id", ids.to_vec())
+        .with_scalar("track_length", track.to_vec())
+        .with_scalar("reprojection_error", reproj.to_vec())
+        .with_scalar(
+            "label",
+            object.iter().map(|&o| f64::from(u8::from(o))).collect(),
+        )
+        .with_scalar("state", labels.iter().map(|&l| f64::from(l)).collect());
+    ply::write_points(&out_dir.join("points.ply"), &out_cloud, true)
+        .map_err(|e| internal("cannot write points.ply", e))?;
+
+    let ground = Some([0.0, 0.0, 1.0, 0.0]);
+    BoxFile::from_box(&tight, ground)
+        .write(&out_dir.join(BOX_FILE))
+        .map_err(|e| internal("cannot write box.json", e))?;
+    BoxFile::from_box(&region, ground)
+        .write(&out_dir.join(REGION_FILE))
+        .map_err(|e| internal("cannot write region.json", e))?;
+    let ingest = sfm_dir.join(INGEST_FILE);
+    if ingest.is_file() {
+        std::fs::copy(&ingest, out_dir.join(INGEST_FILE))?;
+    }
+    step("write", t);
+
+    let count = |v: u8| labels.iter().filter(|&&l| l == v).count();
+    let report = DecomposeReport {
+        backend: String::new(),
+        method: "ncut".into(),
+        points_total: n,
+        points_filtered: count(LABEL_FILTERED),
+        points_background: count(autorecon_decompose::LABEL_BACKGROUND),
+        points_foreground: count(LABEL_FOREGROUND),
+        points_labelled_object: object.iter().filter(|&&o| o).count(),
+        ncut_eigenvalue: d.ncut_eigenvalue,
+        ground_fallback: d.ground_fallback,
+        ground_inliers: d.ground_inliers,
+        box_half_extents: tight.half_extents.into(),
+        region_half_extents: region.half_extents.into(),
+        object_frame: ObjectFrame::from(&frame),
+        labels: LABELS_DOC.into(),
+        seconds: started.elapsed().as_secs_f64(),
+        timings,
+    };
+    write_report(out_dir, &report)?;
+    progress.report(
+        1.0,
+        &format!(
+            "decompose: {} of {n} points on the object",
+            report.points_foreground
+        ),
+    );
+    Ok(report)
+}
