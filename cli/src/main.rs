@@ -47,28 +47,25 @@ struct Common {
     store_url: Option<String>,
 }
 
+/// Flags of the commands that serve the API.
+#[derive(Debug, Args)]
+struct ServeArgs {
+    #[command(flatten)]
+    common: Common,
+    /// Address to listen on, e.g. 127.0.0.1:8080 (port 0 picks a free one).
+    #[arg(long)]
+    bind: Option<String>,
+    /// Accept requests without an API key; only allowed on a loopback address.
+    #[arg(long)]
+    no_auth: bool,
+}
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// API and an in-process worker, on SQLite and local files by default.
-    Serve {
-        #[command(flatten)]
-        common: Common,
-        /// Address to listen on, e.g. 127.0.0.1:8080 (port 0 picks a free one).
-        #[arg(long)]
-        bind: Option<String>,
-        /// Accept requests without an API key; only allowed on a loopback address.
-        #[arg(long)]
-        no_auth: bool,
-    },
+    Serve(ServeArgs),
     /// The HTTP API alone, for deployments with separate workers.
-    Server {
-        #[command(flatten)]
-        common: Common,
-        #[arg(long)]
-        bind: Option<String>,
-        #[arg(long)]
-        no_auth: bool,
-    },
+    Server(ServeArgs),
     /// A job runner; start as many as there are machines for them.
     Worker {
         #[command(flatten)]
@@ -179,24 +176,8 @@ fn main() -> anyhow::Result<()> {
 async fn run(cli: Cli) -> anyhow::Result<()> {
     let file = cli.config.as_deref();
     match cli.command {
-        Command::Serve {
-            common,
-            bind,
-            no_auth,
-        } => {
-            let config = load(file, &common, bind, no_auth.then_some(false), None)?;
-            init_logging(&config);
-            serve(config, true).await
-        }
-        Command::Server {
-            common,
-            bind,
-            no_auth,
-        } => {
-            let config = load(file, &common, bind, no_auth.then_some(false), None)?;
-            init_logging(&config);
-            serve(config, false).await
-        }
+        Command::Serve(args) => serve_command(file, args, true).await,
+        Command::Server(args) => serve_command(file, args, false).await,
         Command::Worker { common, work_dir } => {
             let config = load(file, &common, None, None, work_dir)?;
             init_logging(&config);
@@ -260,6 +241,22 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             .await?
         }
     }
+}
+
+async fn serve_command(
+    file: Option<&std::path::Path>,
+    args: ServeArgs,
+    with_worker: bool,
+) -> anyhow::Result<()> {
+    let config = load(
+        file,
+        &args.common,
+        args.bind,
+        args.no_auth.then_some(false),
+        None,
+    )?;
+    init_logging(&config);
+    serve(config, with_worker).await
 }
 
 fn load(

@@ -99,11 +99,12 @@ pub async fn list_jobs(
     } else {
         None
     };
-    let mut out = Vec::with_capacity(jobs.len());
-    for job in jobs {
-        let artifacts = state.store.artifacts(&job.id).await?;
-        out.push(job.to_api(&artifacts));
-    }
+    let ids: Vec<String> = jobs.iter().map(|job| job.id.clone()).collect();
+    let artifacts = state.store.artifacts_of_jobs(&ids).await?;
+    let out = jobs
+        .iter()
+        .map(|job| job.to_api(artifacts.get(&job.id).map_or(&[][..], Vec::as_slice)))
+        .collect();
     Ok(Json(JobList {
         jobs: out,
         next_cursor,

@@ -325,6 +325,36 @@ impl JobStore {
         rows.iter().map(artifact_from_row).collect()
     }
 
+    /// Artifacts of several jobs in one query, grouped by job id.
+    pub async fn artifacts_of_jobs(
+        &self,
+        job_ids: &[String],
+    ) -> Result<std::collections::HashMap<String, Vec<ArtifactRecord>>> {
+        let mut grouped: std::collections::HashMap<String, Vec<ArtifactRecord>> =
+            std::collections::HashMap::new();
+        if job_ids.is_empty() {
+            return Ok(grouped);
+        }
+        let placeholders: Vec<String> = (1..=job_ids.len()).map(|i| format!("${i}")).collect();
+        let sql = format!(
+            "SELECT job_id, name, object_key, size, content_type, stage FROM artifacts \
+             WHERE job_id IN ({}) ORDER BY job_id, name",
+            placeholders.join(", ")
+        );
+        let mut query = sqlx::query(sqlx::AssertSqlSafe(sql));
+        for id in job_ids {
+            query = query.bind(id);
+        }
+        for row in query.fetch_all(&self.pool).await? {
+            let job_id: String = row.try_get("job_id")?;
+            grouped
+                .entry(job_id)
+                .or_default()
+                .push(artifact_from_row(&row)?);
+        }
+        Ok(grouped)
+    }
+
     pub async fn artifact(&self, job_id: &str, name: &str) -> Result<Option<ArtifactRecord>> {
         let row = sqlx::query(
             "SELECT name, object_key, size, content_type, stage FROM artifacts \

@@ -187,6 +187,12 @@ async fn claim_run_and_finish_with_webhook_outbox(store: JobStore) {
     let counts = store.count_by_state().await.unwrap();
     assert!(counts.contains(&(api::JobState::Succeeded, 1)));
     assert_eq!(store.stage_timings(id).await.unwrap().len(), 1);
+    let grouped = store
+        .artifacts_of_jobs(&[id.clone(), "none".to_string()])
+        .await
+        .unwrap();
+    assert_eq!(grouped.len(), 1);
+    assert_eq!(grouped[id.as_str()], store.artifacts(id).await.unwrap());
 
     let deliveries = store.deliveries_for_job(id).await.unwrap();
     assert_eq!(deliveries.len(), 1);
