@@ -20,7 +20,7 @@
 
 use rayon::prelude::*;
 
-use crate::{FeatureBackend, FeatureMap, normalize_heads};
+use crate::{FeatureBackend, FeatureError, FeatureMap, normalize_heads};
 
 const STRIDE: usize = 4;
 const HEADS: usize = 6;
@@ -65,7 +65,13 @@ impl FeatureBackend for ColorBackend {
         HEAD_DIM
     }
 
-    fn extract(&self, image: &image::RgbImage) -> FeatureMap {
+    fn extract(&self, image: &image::RgbImage) -> Result<FeatureMap, FeatureError> {
+        Ok(self.extract_map(image))
+    }
+}
+
+impl ColorBackend {
+    fn extract_map(&self, image: &image::RgbImage) -> FeatureMap {
         let (w, h) = (image.width() as usize, image.height() as usize);
         let gw = w.div_ceil(STRIDE);
         let gh = h.div_ceil(STRIDE);

@@ -25,7 +25,7 @@ pub trait FeatureBackend: Send + Sync {
     /// Dimensions per head.
     fn head_dim(&self) -> usize;
     /// Dense features of one image.
-    fn extract(&self, image: &image::RgbImage) -> FeatureMap;
+    fn extract(&self, image: &image::RgbImage) -> Result<FeatureMap, FeatureError>;
 }
 
 /// The backend for a configuration name: `auto`, `color` or `dinov2`.

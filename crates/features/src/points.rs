@@ -83,7 +83,7 @@ pub fn aggregate(
             ),
             _ => (1.0, 1.0),
         };
-        let map = backend.extract(&rgb);
+        let map = backend.extract(&rgb)?;
         if map.dim() != dim {
             return Err(FeatureError::Input(format!(
                 "backend {} produced {}-d features, expected {dim}",

@@ -81,7 +81,7 @@ fn split_image(w: u32, h: u32) -> RgbImage {
 fn color_backend_separates_the_halves() {
     let backend = ColorBackend;
     let img = split_image(128, 64);
-    let map = backend.extract(&img);
+    let map = backend.extract(&img).unwrap();
     assert_eq!((map.grid_width, map.grid_height), (32, 16));
     assert_eq!(map.dim(), backend.heads() * backend.head_dim());
     assert_eq!(map.data.len(), 32 * 16 * map.dim());
@@ -212,8 +212,8 @@ fn aggregation_end_to_end() {
     assert_eq!(pf.data.len(), 3 * pf.dim());
     assert!(pf.get(3).unwrap().iter().all(|v| *v == 0.0));
 
-    let red = backend.extract(&RgbImage::from_pixel(32, 32, Rgb([180, 25, 25])));
-    let green = backend.extract(&RgbImage::from_pixel(32, 32, Rgb([40, 150, 50])));
+    let red = backend.extract(&RgbImage::from_pixel(32, 32, Rgb([180, 25, 25]))).unwrap();
+    let green = backend.extract(&RgbImage::from_pixel(32, 32, Rgb([40, 150, 50]))).unwrap();
     let heads = pf.heads;
     let p1 = pf.get(1).unwrap();
     let p2 = pf.get(2).unwrap();
