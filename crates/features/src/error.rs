@@ -17,4 +17,7 @@ pub enum FeatureError {
     },
     #[error("invalid input: {0}")]
     Input(String),
+    /// A model backend failed (loading weights, running the network).
+    #[error("{0}")]
+    Backend(String),
 }

@@ -4,7 +4,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use autorecon_features::{
-    ColorBackend, FeatureBackend, FeatureMap, aggregate, grouped_cosine, select_backend,
+    ColorBackend, FeatureBackend, FeatureError, FeatureMap, aggregate, grouped_cosine,
+    select_backend,
 };
 use autorecon_geometry::Intrinsics;
 use autorecon_sfm::model::{Camera, Image, Model, Observation, Point3D, TrackElement, write_model};
@@ -63,6 +64,15 @@ fn backends_by_name() {
     let err = select_backend("dinov2").err().unwrap().to_string();
     assert_eq!(err, "the dinov2 backend is not available in this build");
     assert!(select_backend("sift").is_err());
+}
+
+#[test]
+fn backend_errors_show_their_message() {
+    let e = FeatureError::Backend("dinov2: tensor computation failed: out of memory".into());
+    assert_eq!(
+        e.to_string(),
+        "dinov2: tensor computation failed: out of memory"
+    );
 }
 
 /// Left half red with a stripe texture, right half flat green.
@@ -212,8 +222,12 @@ fn aggregation_end_to_end() {
     assert_eq!(pf.data.len(), 3 * pf.dim());
     assert!(pf.get(3).unwrap().iter().all(|v| *v == 0.0));
 
-    let red = backend.extract(&RgbImage::from_pixel(32, 32, Rgb([180, 25, 25]))).unwrap();
-    let green = backend.extract(&RgbImage::from_pixel(32, 32, Rgb([40, 150, 50]))).unwrap();
+    let red = backend
+        .extract(&RgbImage::from_pixel(32, 32, Rgb([180, 25, 25])))
+        .unwrap();
+    let green = backend
+        .extract(&RgbImage::from_pixel(32, 32, Rgb([40, 150, 50])))
+        .unwrap();
     let heads = pf.heads;
     let p1 = pf.get(1).unwrap();
     let p2 = pf.get(2).unwrap();
