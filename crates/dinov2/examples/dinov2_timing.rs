@@ -1,8 +1,8 @@
 //! Times one 480×360 frame through the `dinov2` backend at patch strides 14 and 7 and
-//! prints the median of a few runs. Uses the weights at the path given as first argument,
-//! or random ViT-S/14 weights (the timing does not depend on the values).
+//! prints the median of a few runs (5 unless given). Uses the weights at the path given as
+//! second argument, or random ViT-S/14 weights (the timing does not depend on the values).
 //!
-//! `cargo run -p autorecon-dinov2 --example dinov2_timing [--features cuda] [-- WEIGHTS [RUNS]]`
+//! `cargo run -p autorecon-dinov2 --example dinov2_timing [--features cuda] [-- RUNS [WEIGHTS]]`
 
 use std::time::Instant;
 
@@ -13,19 +13,33 @@ use candle_nn::VarBuilder;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let runs: usize = args.get(1).map(|s| s.parse()).transpose()?.unwrap_or(5);
+    let runs: usize = args
+        .first()
+        .map(|s| s.parse())
+        .transpose()?
+        .unwrap_or(5)
+        .max(1);
     let device = autorecon_dinov2::default_device();
     let image = image::RgbImage::from_fn(480, 360, |x, y| {
         image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x * y) % 251) as u8])
     });
     println!("device: {device:?}, image 480x360, {runs} runs after one warm-up");
+    // How fast this machine multiplies matrices right now (other load shows here).
+    let a = candle_core::Tensor::randn(0f32, 1.0, (1024, 1024), &device)?;
+    a.matmul(&a)?;
+    let t = Instant::now();
+    for _ in 0..5 {
+        a.matmul(&a)?.sum_all()?.to_scalar::<f32>()?;
+    }
+    let gflops = 5.0 * 2.0 * 1024f64.powi(3) / t.elapsed().as_secs_f64() / 1e9;
+    println!("f32 matmul 1024x1024: {gflops:.1} GFLOP/s");
     for stride in [14, 7] {
         let options = Dinov2Options {
             stride,
             device: device.clone(),
             ..Default::default()
         };
-        let backend = match args.first() {
+        let backend = match args.get(1) {
             Some(path) => Dinov2Backend::load(std::path::Path::new(path), options)?,
             None => {
                 let cfg = Dinov2Config::vit_small();

@@ -28,7 +28,9 @@ pub trait FeatureBackend: Send + Sync {
     fn extract(&self, image: &image::RgbImage) -> Result<FeatureMap, FeatureError>;
 }
 
-/// The backend for a configuration name: `auto`, `color` or `dinov2`.
+/// The backend for a configuration name: `auto`, `color` or `dinov2`. This crate only has
+/// the colour backend, so `dinov2` is refused here; `autorecon_dinov2::select_backend`
+/// builds all three, loading the network's weights from a models directory.
 pub fn select_backend(name: &str) -> Result<Box<dyn FeatureBackend>, FeatureError> {
     match name {
         "auto" | "color" => Ok(Box::new(ColorBackend)),
