@@ -35,6 +35,9 @@ pub struct Config {
     pub key_cache_seconds: f64,
     /// Local scratch space of workers; default: the data dir's `work/`.
     pub work_dir: Option<PathBuf>,
+    /// Model weights (`dinov2_vits14.safetensors`, segmenter checkpoints); default: the data
+    /// dir's `models/`.
+    pub models_dir: Option<PathBuf>,
     /// Jobs run at once by the in-process worker pool of `serve`.
     pub workers: u32,
     pub log_format: LogFormat,
@@ -66,6 +69,7 @@ const FIELDS: &[&str] = &[
     "retention_hours",
     "key_cache_seconds",
     "work_dir",
+    "models_dir",
     "workers",
     "log_format",
 ];
@@ -89,6 +93,7 @@ impl Default for Config {
             retention_hours: 24.0 * 30.0,
             key_cache_seconds: 5.0,
             work_dir: None,
+            models_dir: None,
             workers: 1,
             log_format: LogFormat::Text,
         }
@@ -179,6 +184,12 @@ impl Config {
         self.work_dir
             .clone()
             .unwrap_or_else(|| self.data_dir.join("work"))
+    }
+
+    pub fn models_dir(&self) -> PathBuf {
+        self.models_dir
+            .clone()
+            .unwrap_or_else(|| self.data_dir.join("models"))
     }
 
     pub fn webhook_allow(&self) -> Vec<String> {

@@ -5,6 +5,10 @@
 mod config;
 #[cfg(feature = "worker")]
 mod science;
+#[cfg(feature = "worker")]
+mod models;
+#[cfg(feature = "worker")]
+mod train;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -105,12 +109,46 @@ enum Command {
         sfm_dir: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        /// Segmentation method: `ncut` (`transformer` needs a checkpoint this build lacks).
-        #[arg(long, default_value = "ncut")]
+        /// Segmentation method: `auto` (the transformer when a checkpoint for the features is
+        /// present, else NCut), `ncut` or `transformer`.
+        #[arg(long, default_value = "auto")]
         method: String,
-        /// Point features: `auto`, `dinov2` or `color`.
+        /// Point features: `auto` (dinov2 when its weights are present, else color), `dinov2`
+        /// or `color`.
         #[arg(long, default_value = "auto")]
         features: String,
+        /// Model weights folder.
+        #[arg(long, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
+        models_dir: PathBuf,
+    },
+    /// Model weights: fetch or import the DINOv2 checkpoint, list what is present.
+    #[cfg(feature = "worker")]
+    Models {
+        #[command(subcommand)]
+        command: ModelsCommand,
+        /// Model weights folder.
+        #[arg(long, global = true, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
+        models_dir: PathBuf,
+    },
+    /// Train the segmentation transformer on NCut pseudo-labels of generated scenes.
+    #[cfg(feature = "worker")]
+    TrainSegmenter {
+        /// Checkpoint to write (models/segmenter-color.safetensors is the built-in one).
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        scenes: usize,
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        #[arg(long, default_value_t = 36)]
+        frames: usize,
+        #[arg(long, default_value = "320x240")]
+        size: String,
+        #[arg(long, default_value_t = 300)]
+        epochs: usize,
+        /// Scratch folder for the scenes and their sfm and decompose folders (kept, reused).
+        #[arg(long, default_value = "data/train-segmenter")]
+        work: PathBuf,
     },
     /// Score a result folder against a scene with ground truth.
     #[cfg(feature = "worker")]
@@ -141,6 +179,21 @@ enum Command {
         #[arg(long)]
         no_video: bool,
     },
+}
+
+#[cfg(feature = "worker")]
+#[derive(Debug, Subcommand)]
+enum ModelsCommand {
+    /// Download the official DINOv2 ViT-S/14 checkpoint and convert it.
+    Fetch {
+        #[arg(long, default_value = autorecon_dinov2::WEIGHTS_URL)]
+        url: String,
+    },
+    /// Convert a downloaded checkpoint (Hugging Face `facebook/dinov2-small` model.safetensors,
+    /// or official torch-hub names in safetensors).
+    Import { file: PathBuf },
+    /// Show which weights are present.
+    List,
 }
 
 #[derive(Debug, Subcommand)]
@@ -210,12 +263,48 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             method,
             features,
+            models_dir,
         } => {
             init_cli_logging();
             tokio::task::spawn_blocking(move || {
-                science::decompose(&sfm_dir, &out, &method, &features)
+                science::decompose(&sfm_dir, &out, &method, &features, &models_dir)
             })
             .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Models {
+            command,
+            models_dir,
+        } => match command {
+            ModelsCommand::Fetch { url } => models::fetch(&models_dir, &url).await,
+            ModelsCommand::Import { file } => {
+                tokio::task::spawn_blocking(move || models::import(&file, &models_dir)).await?
+            }
+            ModelsCommand::List => models::list(&models_dir),
+        },
+        #[cfg(feature = "worker")]
+        Command::TrainSegmenter {
+            out,
+            scenes,
+            seed,
+            frames,
+            size,
+            epochs,
+            work,
+        } => {
+            init_cli_logging();
+            let (width, height) = science::parse_size(&size)?;
+            let args = train::TrainArgs {
+                out,
+                scenes,
+                seed,
+                frames,
+                width,
+                height,
+                epochs,
+                work,
+            };
+            tokio::task::spawn_blocking(move || train::train_segmenter(&args)).await?
         }
         #[cfg(feature = "worker")]
         Command::Eval {
@@ -417,6 +506,7 @@ fn worker_config(config: &Config) -> autorecon_worker::WorkerConfig {
     worker.lease = Config::seconds(config.lease_seconds);
     worker.heartbeat = Config::seconds(config.heartbeat_seconds);
     worker.poll_interval = Config::seconds(config.poll_seconds);
+    worker.models_dir = config.models_dir();
     worker
 }
 

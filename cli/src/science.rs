@@ -9,6 +9,7 @@ use anyhow::{Context, bail};
 
 use autorecon_geometry::CamerasFile;
 use autorecon_media as media;
+use autorecon_pipeline::decompose::{DecomposeOptions, MethodChoice};
 use autorecon_pipeline::{StageError, StageProgress};
 
 /// Prints progress to stderr: a line per change of a few percent, or per new step.
@@ -163,14 +164,16 @@ pub fn sfm(
 }
 
 /// `autorecon decompose SFM_DIR --out DIR [--method ncut] [--features auto|dinov2|color]`.
-pub fn decompose(sfm_dir: &Path, out: &Path, method: &str, features: &str) -> anyhow::Result<()> {
-    match method {
-        "ncut" => {}
-        "transformer" => {
-            bail!("the transformer checkpoint is not available in this build: use --method ncut")
-        }
-        other => bail!("unknown --method {other:?}: expected ncut"),
-    }
+pub fn decompose(
+    sfm_dir: &Path,
+    out: &Path,
+    method: &str,
+    features: &str,
+    models_dir: &Path,
+) -> anyhow::Result<()> {
+    let method: MethodChoice = method
+        .parse()
+        .map_err(|e: String| anyhow::anyhow!("--method: {e}"))?;
     if !sfm_dir.join("sparse").is_dir() || !sfm_dir.join("points.ply").is_file() {
         bail!(
             "{} is not an sfm folder (no sparse/ model or points.ply): run `autorecon sfm` first",
@@ -178,9 +181,15 @@ pub fn decompose(sfm_dir: &Path, out: &Path, method: &str, features: &str) -> an
         );
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let options = DecomposeOptions {
+        backend: features.into(),
+        method,
+        models_dir: models_dir.to_path_buf(),
+        ..DecomposeOptions::default()
+    };
     let mut progress = TerminalProgress::new();
     let report =
-        autorecon_pipeline::decompose::run_decompose(sfm_dir, out, features, &mut progress)
+        autorecon_pipeline::decompose::run_decompose(sfm_dir, out, &options, &mut progress)
             .map_err(|err| match err {
                 StageError::Input { code, message } => {
                     anyhow::anyhow!("{}: {message}", code.as_str())
@@ -232,6 +241,13 @@ pub fn eval(scene: &Path, result: &Path, json: Option<&Path>) -> anyhow::Result<
     Ok(())
 }
 
+/// `WIDTHxHEIGHT`.
+pub fn parse_size(size: &str) -> anyhow::Result<(u32, u32)> {
+    size.split_once('x')
+        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
+        .with_context(|| format!("--size must be WIDTHxHEIGHT, got {size:?}"))
+}
+
 /// `autorecon synth --out DIR [--seed N] [--frames N] [--size WxH] [--mesh FILE]`.
 pub fn synth(
     out: &Path,
@@ -241,10 +257,7 @@ pub fn synth(
     mesh: Option<PathBuf>,
     video: bool,
 ) -> anyhow::Result<()> {
-    let (width, height) = size
-        .split_once('x')
-        .and_then(|(w, h)| Some((w.parse().ok()?, h.parse().ok()?)))
-        .with_context(|| format!("--size must be WIDTHxHEIGHT, got {size:?}"))?;
+    let (width, height) = parse_size(size)?;
     let spec = autorecon_synth::SceneSpec {
         seed,
         frames,

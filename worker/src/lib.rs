@@ -28,6 +28,8 @@ pub struct WorkerConfig {
     pub id: String,
     /// Local scratch space: one folder per job while it runs.
     pub work_dir: PathBuf,
+    /// Model weights the stages may load (a missing folder means none).
+    pub models_dir: PathBuf,
     /// How long a claim holds without a heartbeat.
     pub lease: Duration,
     pub heartbeat: Duration,
@@ -40,6 +42,7 @@ impl WorkerConfig {
     pub fn new(work_dir: PathBuf) -> Self {
         Self {
             id: default_worker_id(),
+            models_dir: work_dir.join("models"),
             work_dir,
             lease: Duration::from_secs(30),
             heartbeat: Duration::from_secs(2),
@@ -332,6 +335,7 @@ impl Worker {
         let input = input.to_path_buf();
         let known_cameras = known_cameras.map(Path::to_path_buf);
         let work = work_dir.to_path_buf();
+        let models_dir = self.config.models_dir.clone();
         let limits = self.config.limits.clone();
         let result = tokio::task::spawn_blocking(move || {
             let mut progress = progress;
@@ -344,6 +348,7 @@ impl Worker {
                 timings: &timings,
                 limits: &limits,
                 known_cameras: known_cameras.as_deref(),
+                models_dir: &models_dir,
             };
             pipeline::run_stage(stage, &ctx, &mut progress)
         })

@@ -7,6 +7,7 @@
 mod filter;
 mod ncut;
 mod post;
+mod transformer;
 
 pub use filter::{FilterParams, filter_points, filter_points_with};
 pub use ncut::{NcutParams, NcutResult, grouped_cosine, ncut};
@@ -15,7 +16,10 @@ pub use post::{
     postprocess, postprocess_with,
 };
 
+pub use transformer::{camera_normalized_positions, training_targets};
+
 use autorecon_geometry::{Pose, Vector3};
+pub use autorecon_segmenter::Segmenter;
 use serde::{Deserialize, Serialize};
 
 /// Why a decomposition failed.
@@ -30,6 +34,27 @@ pub enum DecomposeError {
     /// Inconsistent inputs.
     #[error("invalid input: {0}")]
     InvalidInput(String),
+    /// The segmentation transformer failed to run.
+    #[error("segmentation transformer: {0}")]
+    Transformer(#[from] autorecon_segmenter::SegmenterError),
+}
+
+/// How the filtered cloud is split into object and rest.
+#[derive(Debug, Clone, Copy)]
+pub enum Method<'a> {
+    /// Normalized Cut on the grouped-cosine graph, the side the cameras look at.
+    Ncut,
+    /// The segmentation transformer: foreground where its probability exceeds 0.5.
+    Transformer(&'a Segmenter),
+}
+
+impl Method<'_> {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Method::Ncut => "ncut",
+            Method::Transformer(_) => "transformer",
+        }
+    }
 }
 
 /// Label of a point in [`decompose_points`]' output.
@@ -74,7 +99,9 @@ pub fn decompose_points(
     features: &[f32],
     heads: usize,
     head_dim: usize,
+    prototype: &[f32],
     cameras: &[Pose],
+    method: Method<'_>,
     params: &DecomposeParams,
 ) -> Result<(Vec<u8>, Decomposition), DecomposeError> {
     let n = xyz.len();
@@ -107,6 +134,19 @@ pub fn decompose_points(
         .iter()
         .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
         .collect();
+    if let Method::Transformer(model) = method {
+        if prototype.len() != dim {
+            return Err(DecomposeError::InvalidInput(format!(
+                "prototype has {} values, features {dim}",
+                prototype.len()
+            )));
+        }
+        let positions = camera_normalized_positions(&pts, cameras);
+        let probability = model.predict(&feats, &positions, prototype)?;
+        let fg = autorecon_segmenter::foreground_labels(&probability);
+        let d = postprocess_with(&pts, &fg, cameras, &params.post)?;
+        return Ok(expand_labels(n, &kept, d));
+    }
     let cut = ncut(&pts, &feats, heads, head_dim, &params.ncut, params.seed);
     let object_side = choose_foreground(&pts, &cut.labels, cameras);
     let fg: Vec<bool> = cut.labels.iter().map(|&l| l == object_side).collect();
@@ -144,6 +184,13 @@ pub fn decompose_points(
             _ => {}
         }
     }
+    d.ncut_eigenvalue = Some(eigenvalue);
+    Ok(expand_labels(n, &kept, d))
+}
+
+/// Labels of all `n` input points from a decomposition of the `kept` ones; `d.foreground`
+/// is re-indexed by input point.
+fn expand_labels(n: usize, kept: &[usize], mut d: Decomposition) -> (Vec<u8>, Decomposition) {
     let mut labels = vec![LABEL_FILTERED; n];
     let mut foreground = vec![false; n];
     for (j, &i) in kept.iter().enumerate() {
@@ -155,8 +202,7 @@ pub fn decompose_points(
         }
     }
     d.foreground = foreground;
-    d.ncut_eigenvalue = Some(eigenvalue);
-    Ok((labels, d))
+    (labels, d)
 }
 
 #[cfg(test)]
@@ -328,7 +374,9 @@ mod tests {
             &s.features,
             s.heads,
             s.head_dim,
+            &[],
             &s.cameras,
+            Method::Ncut,
             &DecomposeParams::default(),
         )
         .unwrap();
@@ -357,7 +405,18 @@ mod tests {
     fn bad_inputs_and_tiny_clouds() {
         let s = Scene::new(200, 32);
         let p = DecomposeParams::default();
-        let r = decompose_points(&s.xyz, &[1], &[0.0], &s.features, 4, 16, &s.cameras, &p);
+        let r = decompose_points(
+            &s.xyz,
+            &[1],
+            &[0.0],
+            &s.features,
+            4,
+            16,
+            &[],
+            &s.cameras,
+            Method::Ncut,
+            &p,
+        );
         assert!(matches!(r, Err(DecomposeError::InvalidInput(_))));
         let r = decompose_points(
             &s.xyz[..10],
@@ -366,7 +425,9 @@ mod tests {
             &s.features[..640],
             4,
             16,
+            &[],
             &s.cameras,
+            Method::Ncut,
             &p,
         );
         assert!(matches!(r, Err(DecomposeError::NoObject(_))), "{r:?}");

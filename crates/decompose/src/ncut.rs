@@ -6,13 +6,12 @@
 //! the grouped cosine similarity of paper eq. 3 (max over heads of the per-head cosine) and
 //! `σ_s = spatial_sigma_factor · median distance of the sample to its centroid`.
 //! Shi–Malik: the second-smallest generalised eigenvector of `(D − W) y = λ D y` is
-//! `D^-½ v` with `v` the second-largest eigenvector of `D^-½ W D^-½`, found by Lanczos with
-//! full reorthogonalisation (and explicit deflation of the trivial eigenvector `D^½ 1`).
+//! `D^-½ v` with `v` the second-largest eigenvector of `D^-½ W D^-½`, found with faer's
+//! thick-restart Lanczos (Krylov–Schur) on the matrix shifted by the identity.
 //! The split point along `y` is the one with the smallest Ncut value. Labels reach every
 //! input point through its nearest sampled point.
 
 use autorecon_geometry::{PointIndex, Vector3};
-use nalgebra::{DMatrix, SymmetricEigen};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -173,88 +172,77 @@ fn affinity(pts: &[Vector3<f64>], feats: &[&[f32]], heads: usize, params: &NcutP
 
 /// `(θ, v)`: the second-largest eigenpair of `M = D^-½ W D^-½` (unit `v`), by restarted
 /// Lanczos with full reorthogonalisation against the trivial eigenvector `D^½ 1`.
+/// The second-largest eigenpair of `D^-½ W D^-½` by faer's thick-restart Lanczos
+/// (Krylov–Schur). The operator is shifted by the identity so that its spectrum lies in
+/// [0, 2] and "largest magnitude" means "largest"; of the two leading eigenvectors the one
+/// least aligned with the trivial `D^½ 1` is returned, with its unshifted eigenvalue.
 fn second_eigenvector(
     w: &[f64],
     degree: &[f64],
     steps: usize,
     rng: &mut StdRng,
 ) -> (f64, Vec<f64>) {
+    use faer::dyn_stack::{MemBuffer, MemStack};
+    use faer::matrix_free::eigen::{
+        PartialEigenParams, partial_self_adjoint_eigen, partial_self_adjoint_eigen_scratch,
+    };
+    use faer::{Col, Mat, Par};
+
     let m = degree.len();
     let inv_sqrt: Vec<f64> = degree.iter().map(|d| 1.0 / d.sqrt()).collect();
     let mut trivial: Vec<f64> = degree.iter().map(|d| d.sqrt()).collect();
     normalize(&mut trivial);
-    let apply = |x: &[f64]| -> Vec<f64> {
-        let sx: Vec<f64> = x.iter().zip(&inv_sqrt).map(|(a, b)| a * b).collect();
-        w.par_chunks(m)
-            .zip(inv_sqrt.par_iter())
-            .map(|(row, s)| s * row.iter().zip(&sx).map(|(a, b)| a * b).sum::<f64>())
-            .collect()
-    };
-    let k = steps.min(m - 1).max(1);
-    let mut start: Vec<f64> = (0..m).map(|_| rng.random::<f64>() - 0.5).collect();
-    let mut best = (0.0, start.clone());
-    for _restart in 0..6 {
-        let mut basis: Vec<Vec<f64>> = Vec::with_capacity(k);
-        let mut q = start.clone();
-        orthogonalize(&mut q, std::slice::from_ref(&trivial));
-        if normalize(&mut q) < 1e-12 {
-            break;
-        }
-        let mut alpha = Vec::with_capacity(k);
-        let mut beta: Vec<f64> = Vec::with_capacity(k);
-        let mut last_beta = 0.0;
-        for _ in 0..k {
-            let mut r = apply(&q);
-            let a = dot(&r, &q);
-            basis.push(q);
-            alpha.push(a);
-            // Full reorthogonalisation (twice is enough) against the basis and the trivial vector.
-            for _ in 0..2 {
-                orthogonalize(&mut r, std::slice::from_ref(&trivial));
-                orthogonalize(&mut r, &basis);
-            }
-            let b = normalize(&mut r);
-            last_beta = b;
-            if b < 1e-10 {
-                break;
-            }
-            beta.push(b);
-            q = r;
-        }
-        let j = alpha.len();
-        let mut t = DMatrix::<f64>::zeros(j, j);
-        for i in 0..j {
-            t[(i, i)] = alpha[i];
-            if i + 1 < j {
-                t[(i, i + 1)] = beta[i];
-                t[(i + 1, i)] = beta[i];
-            }
-        }
-        let eig = SymmetricEigen::new(t);
-        let top = (0..j)
-            .max_by(|&a, &b| eig.eigenvalues[a].total_cmp(&eig.eigenvalues[b]))
-            .unwrap_or(0);
-        let theta = eig.eigenvalues[top];
-        let s = eig.eigenvectors.column(top);
-        let mut v = vec![0.0; m];
-        for (bi, si) in basis.iter().zip(s.iter()) {
-            for (vk, bk) in v.iter_mut().zip(bi) {
-                *vk += si * bk;
-            }
-        }
+    if m < 3 {
+        let mut v: Vec<f64> = (0..m).map(|i| if i == 0 { 1.0 } else { -1.0 }).collect();
+        orthogonalize(&mut v, std::slice::from_ref(&trivial));
         normalize(&mut v);
-        let residual = (last_beta * s[j - 1]).abs();
-        best = (theta, v.clone());
-        if residual < 1e-8 || j < k {
-            break;
-        }
-        start = v;
+        return (0.0, v);
     }
-    best
+    let shifted = Mat::<f64>::from_fn(m, m, |i, j| {
+        let a = inv_sqrt[i] * w[i * m + j] * inv_sqrt[j];
+        if i == j { a + 1.0 } else { a }
+    });
+    let mut start = Col::<f64>::from_fn(m, |_| rng.random::<f64>() - 0.5);
+    let norm = start.norm_l2();
+    start /= norm;
+    let wanted = 2usize;
+    let params = PartialEigenParams {
+        min_dim: steps.clamp(8, m) / 2,
+        max_dim: steps.clamp(8, m),
+        max_restarts: 200,
+        ..Default::default()
+    };
+    let par = Par::rayon(0);
+    let op = shifted.as_ref();
+    let mut mem = MemBuffer::new(partial_self_adjoint_eigen_scratch(
+        &op, wanted, par, params,
+    ));
+    let mut vectors = Mat::<f64>::zeros(m, wanted);
+    let mut values = vec![0.0f64; wanted];
+    let info = partial_self_adjoint_eigen(
+        vectors.as_mut(),
+        &mut values,
+        &op,
+        start.as_ref(),
+        1e-10,
+        par,
+        MemStack::new(&mut mem),
+        params,
+    );
+    let found = info.n_converged_eigen.clamp(1, wanted);
+    let (best, _) = (0..found)
+        .map(|k| {
+            let c: f64 = (0..m).map(|i| vectors[(i, k)] * trivial[i]).sum();
+            (k, c.abs())
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap_or((0, 0.0));
+    let mut v: Vec<f64> = (0..m).map(|i| vectors[(i, best)]).collect();
+    orthogonalize(&mut v, std::slice::from_ref(&trivial));
+    normalize(&mut v);
+    (values[best] - 1.0, v)
 }
 
-/// The threshold along `y` minimising the Ncut value, sweeping the sorted order with an
-/// incrementally updated cut; each side keeps at least `min_fraction` of the points.
 fn best_split(w: &[f64], degree: &[f64], y: &[f64], min_fraction: f64) -> (Vec<bool>, f64) {
     let m = y.len();
     let mut order: Vec<usize> = (0..m).collect();
@@ -315,6 +303,7 @@ fn orthogonalize(v: &mut [f64], basis: &[Vec<f64>]) {
 mod tests {
     use super::*;
     use crate::test_scene::{Scene, iou};
+    use nalgebra::{DMatrix, SymmetricEigen};
 
     #[test]
     fn grouped_cosine_takes_the_best_head() {

@@ -31,6 +31,13 @@ pub struct PostParams {
     /// removed) when its normal is more than 60° from the mean camera up or when more than
     /// 20 % of the object lies below it.
     pub max_planes: usize,
+    /// Region growing after the ground is found: points not in the foreground join it when
+    /// they lie within this many foreground point spacings of it (3) and higher above the
+    /// ground than [`PostParams::grow_margin_factor`] × the plane's inlier threshold (1), so
+    /// that parts the cut or the cleaning lost (thin limbs, the base) come back while the
+    /// ground stays out; 0 disables it.
+    pub grow_radius_factor: f64,
+    pub grow_margin_factor: f64,
     /// The NeuS region is the tight box scaled by this (1.125).
     pub region_scale: f64,
     pub seed: u64,
@@ -47,6 +54,8 @@ impl Default for PostParams {
             ransac_threshold_factor: 0.02,
             ransac_iterations: 500,
             max_planes: 3,
+            grow_radius_factor: 3.0,
+            grow_margin_factor: 1.0,
             region_scale: 1.125,
             seed: 0,
         }
@@ -253,6 +262,24 @@ pub fn postprocess_with(
             (plane, 0, true)
         }
     };
+    let mut obj = obj;
+    if !ground_fallback && params.grow_radius_factor > 0.0 {
+        let reach = params.near_radius_factor * radius;
+        let grown = grow_above_ground(
+            xyz,
+            &mut foreground,
+            &ground,
+            params.grow_margin_factor * threshold,
+            params.grow_radius_factor * spacing,
+            |p| (p - centroid).norm() <= reach,
+        );
+        if grown > 0 {
+            obj = (0..xyz.len())
+                .filter(|&i| foreground[i])
+                .map(|i| xyz[i])
+                .collect();
+        }
+    }
     let tight_box = snap_to_plane(&tight_upright_box(&obj, &ground), &ground);
     Ok(Decomposition {
         foreground,
@@ -263,6 +290,40 @@ pub fn postprocess_with(
         tight_box,
         ncut_eigenvalue: None,
     })
+}
+
+/// Breadth-first growth of `foreground` through points within `radius` of it that are more
+/// than `margin` above `ground` and pass `allowed`; returns how many joined.
+fn grow_above_ground(
+    xyz: &[Vector3<f64>],
+    foreground: &mut [bool],
+    ground: &Plane,
+    margin: f64,
+    radius: f64,
+    allowed: impl Fn(&Vector3<f64>) -> bool,
+) -> usize {
+    let candidates: Vec<usize> = (0..xyz.len())
+        .filter(|&i| !foreground[i] && ground.distance(&xyz[i]) > margin && allowed(&xyz[i]))
+        .collect();
+    if candidates.is_empty() || radius <= 0.0 {
+        return 0;
+    }
+    let pts: Vec<Vector3<f64>> = candidates.iter().map(|&i| xyz[i]).collect();
+    let index = autorecon_geometry::PointIndex::new(&pts);
+    let mut queue: std::collections::VecDeque<usize> =
+        (0..xyz.len()).filter(|&i| foreground[i]).collect();
+    let mut grown = 0;
+    while let Some(i) = queue.pop_front() {
+        for k in index.within(&xyz[i], radius) {
+            let j = candidates[k];
+            if !foreground[j] {
+                foreground[j] = true;
+                grown += 1;
+                queue.push_back(j);
+            }
+        }
+    }
+    grown
 }
 
 /// World → object frame (scale 1): origin at the centre of the tight box's bottom face, +z

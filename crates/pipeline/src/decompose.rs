@@ -21,15 +21,17 @@ use std::time::Instant;
 
 use autorecon_api::ErrorCode;
 use autorecon_decompose::{
-    DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, decompose_points,
+    DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, Method, decompose_points,
     object_frame,
 };
-use autorecon_features::{FeatureError, PointFeatures, aggregate, select_backend};
+use autorecon_features::{FeatureError, PointFeatures, aggregate};
 use autorecon_geometry::{BoxFile, CamerasFile, FrameEntry, OrientedBox, PointCloud, Sim3, ply};
 use serde::{Deserialize, Serialize};
 
 use crate::ingest::INGEST_FILE;
-use crate::{StageError, StageProgress};
+use autorecon_api::Stage;
+
+use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 
 /// The tight box, in the object frame.
 pub const BOX_FILE: &str = "box.json";
@@ -123,6 +125,7 @@ fn decompose_error(err: DecomposeError) -> StageError {
             ),
         },
         DecomposeError::InvalidInput(m) => StageError::Internal(format!("decompose: {m}")),
+        DecomposeError::Transformer(e) => StageError::Internal(format!("decompose: {e}")),
     }
 }
 
@@ -182,37 +185,159 @@ fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
     Ok(())
 }
 
+/// Name of the feature backend a job's options ask for.
+pub fn backend_name(backend: autorecon_api::FeatureBackend) -> &'static str {
+    match backend {
+        autorecon_api::FeatureBackend::Auto => "auto",
+        autorecon_api::FeatureBackend::Dinov2 => "dinov2",
+        autorecon_api::FeatureBackend::Color => "color",
+    }
+}
+
+/// The service's `decompose` stage: reads the `sfm` folder, writes `dir`.
+pub(crate) fn run(
+    ctx: &StageContext<'_>,
+    dir: &Path,
+    progress: &mut dyn StageProgress,
+) -> Result<StageOutput, StageError> {
+    let sfm_dir = ctx.stage_dir(Stage::Sfm);
+    let options = DecomposeOptions {
+        backend: backend_name(ctx.options.features).into(),
+        models_dir: ctx.models_dir.to_path_buf(),
+        ..DecomposeOptions::default()
+    };
+    let report = run_decompose(&sfm_dir, dir, &options, progress)?;
+    tracing::info!(
+        job_id = ctx.job_id,
+        backend = %report.backend,
+        method = %report.method,
+        foreground = report.points_foreground,
+        points = report.points_total,
+        "decompose finished"
+    );
+    let publish = |name: &str| Published {
+        name: name.into(),
+        file: name.into(),
+        content_type: crate::content_type_for(name).into(),
+    };
+    Ok(StageOutput {
+        published: vec![
+            publish("cameras.json"),
+            publish("points.ply"),
+            publish(BOX_FILE),
+            publish(REGION_FILE),
+        ],
+    })
+}
+
+/// Which segmentation a decomposition runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum MethodChoice {
+    /// The transformer when a checkpoint for the feature backend is available, else NCut.
+    #[default]
+    Auto,
+    Ncut,
+    Transformer,
+}
+
+impl std::str::FromStr for MethodChoice {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "ncut" => Ok(Self::Ncut),
+            "transformer" => Ok(Self::Transformer),
+            other => Err(format!(
+                "unknown method {other:?}: expected auto, ncut or transformer"
+            )),
+        }
+    }
+}
+
+/// What [`run_decompose`] runs with.
+#[derive(Debug, Clone)]
+pub struct DecomposeOptions {
+    /// Feature backend: `auto`, `color` or `dinov2`.
+    pub backend: String,
+    pub method: MethodChoice,
+    /// Where model weights live (`dinov2_vits14.safetensors`, `segmenter-<backend>.safetensors`).
+    pub models_dir: std::path::PathBuf,
+    pub params: DecomposeParams,
+}
+
+impl Default for DecomposeOptions {
+    fn default() -> Self {
+        Self {
+            backend: "auto".into(),
+            method: MethodChoice::Auto,
+            models_dir: std::path::PathBuf::from("models"),
+            params: DecomposeParams::default(),
+        }
+    }
+}
+
+/// The segmentation transformer for features of `backend`: `models_dir/segmenter-<backend>.safetensors`
+/// when present, else the checkpoint built into this binary (trained for `color`), if any.
+pub fn segmenter_for(
+    backend: &str,
+    input_dim: usize,
+    models_dir: &Path,
+) -> Result<Option<autorecon_decompose::Segmenter>, StageError> {
+    let path = models_dir.join(format!("segmenter-{backend}.safetensors"));
+    let device = autorecon_segmenter::Device::Cpu;
+    if path.is_file() {
+        return autorecon_segmenter::Segmenter::load(&path, input_dim, &device)
+            .map(Some)
+            .map_err(|e| StageError::Input {
+                code: ErrorCode::InvalidInput,
+                message: format!("cannot use the segmenter checkpoint {}: {e}", path.display()),
+            });
+    }
+    match crate::models::builtin_segmenter(backend) {
+        Some(bytes) => autorecon_segmenter::Segmenter::from_bytes(bytes, input_dim, &device)
+            .map(Some)
+            .map_err(|e| internal("the built-in segmenter checkpoint", e)),
+        None => Ok(None),
+    }
+}
+
 /// Runs the decompose stage on an sfm folder, writing the decompose folder `out_dir`.
-/// `backend` is `auto`, `color` or `dinov2`.
 pub fn run_decompose(
     sfm_dir: &Path,
     out_dir: &Path,
-    backend: &str,
-    progress: &mut dyn StageProgress,
-) -> Result<DecomposeReport, StageError> {
-    run_decompose_with(
-        sfm_dir,
-        out_dir,
-        backend,
-        &DecomposeParams::default(),
-        progress,
-    )
-}
-
-/// [`run_decompose`] with explicit decomposition settings.
-pub fn run_decompose_with(
-    sfm_dir: &Path,
-    out_dir: &Path,
-    backend: &str,
-    params: &DecomposeParams,
+    options: &DecomposeOptions,
     progress: &mut dyn StageProgress,
 ) -> Result<DecomposeReport, StageError> {
     let started = Instant::now();
     let t = Instant::now();
-    let backend = select_backend(backend).map_err(feature_error)?;
+    let backend =
+        autorecon_dinov2::select_backend(&options.backend, &options.models_dir).map_err(feature_error)?;
     let features = point_features(sfm_dir, backend.as_ref(), progress)?;
     let features_s = t.elapsed().as_secs_f64();
-    let mut report = decompose_with_features(sfm_dir, out_dir, &features, params, progress)?;
+    let segmenter = match options.method {
+        MethodChoice::Ncut => None,
+        MethodChoice::Auto | MethodChoice::Transformer => {
+            segmenter_for(backend.name(), features.dim(), &options.models_dir)?
+        }
+    };
+    if options.method == MethodChoice::Transformer && segmenter.is_none() {
+        return Err(StageError::Input {
+            code: ErrorCode::InvalidInput,
+            message: format!(
+                "no segmentation transformer for {} features: put segmenter-{}.safetensors in {} (autorecon train-segmenter) or use the ncut method",
+                backend.name(),
+                backend.name(),
+                options.models_dir.display()
+            ),
+        });
+    }
+    let method = match &segmenter {
+        Some(model) => Method::Transformer(model),
+        None => Method::Ncut,
+    };
+    let mut report =
+        decompose_with_features(sfm_dir, out_dir, &features, method, &options.params, progress)?;
     report.backend = backend.name().into();
     report.timings.insert(
         0,
@@ -264,6 +389,7 @@ pub fn decompose_with_features(
     sfm_dir: &Path,
     out_dir: &Path,
     features: &PointFeatures,
+    method: Method<'_>,
     params: &DecomposeParams,
     progress: &mut dyn StageProgress,
 ) -> Result<DecomposeReport, StageError> {
@@ -315,7 +441,7 @@ pub fn decompose_with_features(
 
     // Decomposition (0.6–0.9).
     let t = Instant::now();
-    progress.report(0.6, &format!("decompose: ncut on {n} points"));
+    progress.report(0.6, &format!("decompose: {} on {n} points", method.name()));
     let (labels, d) = decompose_points(
         &cloud.positions,
         &track_len,
@@ -323,7 +449,9 @@ pub fn decompose_with_features(
         &feats,
         features.heads,
         features.head_dim,
+        &features.prototype,
         &poses,
+        method,
         params,
     )
     .map_err(decompose_error)?;
@@ -402,7 +530,7 @@ pub fn decompose_with_features(
     let count = |v: u8| labels.iter().filter(|&&l| l == v).count();
     let report = DecomposeReport {
         backend: String::new(),
-        method: "ncut".into(),
+        method: method.name().into(),
         points_total: n,
         points_filtered: count(LABEL_FILTERED),
         points_background: count(autorecon_decompose::LABEL_BACKGROUND),

@@ -8,6 +8,7 @@
 //! complete on its own: a stage reads only the folder of the stage before it.
 
 pub mod decompose;
+pub mod models;
 pub mod ingest;
 mod package;
 pub mod sfm;
@@ -22,7 +23,7 @@ pub use package::{REPORT_FILE, StageTiming};
 
 /// Stages this build can run, in order. Stages of the full graph that are not listed here
 /// are not implemented yet; a job runs these and its report says which ran.
-pub const STAGES: &[Stage] = &[Stage::Ingest, Stage::Sfm, Stage::Package];
+pub const STAGES: &[Stage] = &[Stage::Ingest, Stage::Sfm, Stage::Decompose, Stage::Package];
 
 /// Expected share of a job's wall time per stage, for the job's overall progress.
 pub fn stage_weight(stage: Stage) -> f64 {
@@ -102,6 +103,8 @@ pub struct StageContext<'a> {
     pub limits: &'a Limits,
     /// Known cameras uploaded with the job (`cameras.json` of the source video), if any.
     pub known_cameras: Option<&'a Path>,
+    /// Model weights (a missing folder means none: weight-free paths are used).
+    pub models_dir: &'a Path,
 }
 
 impl StageContext<'_> {
@@ -168,6 +171,7 @@ pub fn run_stage(
     match stage {
         Stage::Ingest => ingest::run(ctx, &dir, progress),
         Stage::Sfm => sfm::run(ctx, &dir, progress),
+        Stage::Decompose => decompose::run(ctx, &dir, progress),
         Stage::Package => package::run(ctx, &dir, progress),
         other => Err(StageError::Internal(format!(
             "stage {} is not part of this build",
@@ -209,6 +213,7 @@ mod tests {
         assert!((last - 1.0).abs() < 1e-12);
         assert_eq!(previous_stage(Stage::Ingest), None);
         assert_eq!(previous_stage(Stage::Sfm), Some(Stage::Ingest));
-        assert_eq!(previous_stage(Stage::Package), Some(Stage::Sfm));
+        assert_eq!(previous_stage(Stage::Decompose), Some(Stage::Sfm));
+        assert_eq!(previous_stage(Stage::Package), Some(Stage::Decompose));
     }
 }

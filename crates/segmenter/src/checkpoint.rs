@@ -52,11 +52,26 @@ impl Segmenter {
             path: path.to_path_buf(),
             source,
         })?;
+        Self::parse(&bytes, path, input_dim, device)
+    }
+
+    /// [`Segmenter::load`] from the bytes of a checkpoint file (for example one built into the
+    /// binary); errors name the source `<memory>`.
+    pub fn from_bytes(bytes: &[u8], input_dim: usize, device: &Device) -> Result<Self, SegmenterError> {
+        Self::parse(bytes, Path::new("<memory>"), input_dim, device)
+    }
+
+    fn parse(
+        bytes: &[u8],
+        path: &Path,
+        input_dim: usize,
+        device: &Device,
+    ) -> Result<Self, SegmenterError> {
         let invalid = |reason: String| SegmenterError::Checkpoint {
             path: path.to_path_buf(),
             reason,
         };
-        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes)
+        let (_, header) = safetensors::SafeTensors::read_metadata(bytes)
             .map_err(|e| invalid(format!("not a safetensors file: {e}")))?;
         let metadata = header
             .metadata()
@@ -87,7 +102,7 @@ impl Segmenter {
         config
             .validate()
             .map_err(|e| invalid(format!("bad config: {e}")))?;
-        let mut tensors = candle_core::safetensors::load_buffer(&bytes, device)
+        let mut tensors = candle_core::safetensors::load_buffer(bytes, device)
             .map_err(|e| invalid(format!("cannot read tensors: {e}")))?;
         let model = Segmenter::new(config, device, 0)?;
         {

@@ -32,6 +32,9 @@ pub struct Augmentation {
     /// Rotate the normalised positions by a uniformly random rotation (SfM frames have no
     /// known up axis).
     pub rotate: bool,
+    /// When `rotate` is off: turn the positions about +z by a uniformly random angle, for
+    /// inputs whose up axis is known (positions in the cameras' frame).
+    pub rotate_about_z: bool,
     /// Scale the normalised positions by a log-uniform factor in this range.
     pub scale: (f32, f32),
     /// Standard deviation of Gaussian noise added to each normalised position.
@@ -44,6 +47,7 @@ impl Default for Augmentation {
     fn default() -> Self {
         Self {
             rotate: true,
+            rotate_about_z: false,
             scale: (0.8, 1.25),
             jitter: 0.01,
             feature_dropout: 0.1,
@@ -56,6 +60,7 @@ impl Augmentation {
     pub fn none() -> Self {
         Self {
             rotate: false,
+            rotate_about_z: false,
             scale: (1.0, 1.0),
             jitter: 0.0,
             feature_dropout: 0.0,
@@ -258,6 +263,9 @@ fn draw(scene: &Scene, config: &TrainConfig, rng: &mut StdRng) -> Scene {
     let a = &config.augmentation;
     let rotation = if a.rotate {
         random_rotation(rng)
+    } else if a.rotate_about_z {
+        let (s, c) = rng.random_range(0.0..std::f32::consts::TAU).sin_cos();
+        [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
     } else {
         [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     };
