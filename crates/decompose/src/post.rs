@@ -38,6 +38,11 @@ pub struct PostParams {
     /// ground stays out; 0 disables it.
     pub grow_radius_factor: f64,
     pub grow_margin_factor: f64,
+    /// The box is fit to the foreground points higher above the ground than this fraction of
+    /// the object's height (0.05), then its bottom is snapped onto the ground: at the contact
+    /// band object and ground cannot be told apart, and ground points there would widen the
+    /// footprint and turn it.
+    pub box_base_fraction: f64,
     /// The NeuS region is the tight box scaled by this (1.125).
     pub region_scale: f64,
     pub seed: u64,
@@ -56,6 +61,7 @@ impl Default for PostParams {
             max_planes: 3,
             grow_radius_factor: 3.0,
             grow_margin_factor: 1.0,
+            box_base_fraction: 0.05,
             region_scale: 1.125,
             seed: 0,
         }
@@ -280,7 +286,22 @@ pub fn postprocess_with(
                 .collect();
         }
     }
-    let tight_box = snap_to_plane(&tight_upright_box(&obj, &ground), &ground);
+    let top = obj
+        .iter()
+        .map(|p| ground.distance(p))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let base = params.box_base_fraction * top;
+    let clear: Vec<Vector3<f64>> = obj
+        .iter()
+        .filter(|p| ground.distance(p) > base)
+        .copied()
+        .collect();
+    let fit = if ground_fallback || clear.len() < min {
+        &obj
+    } else {
+        &clear
+    };
+    let tight_box = snap_to_plane(&tight_upright_box(fit, &ground), &ground);
     Ok(Decomposition {
         foreground,
         ground,
