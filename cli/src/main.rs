@@ -4,9 +4,9 @@
 
 mod config;
 #[cfg(feature = "worker")]
-mod science;
-#[cfg(feature = "worker")]
 mod models;
+#[cfg(feature = "worker")]
+mod science;
 #[cfg(feature = "worker")]
 mod train;
 
@@ -127,7 +127,12 @@ enum Command {
         #[command(subcommand)]
         command: ModelsCommand,
         /// Model weights folder.
-        #[arg(long, global = true, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
+        #[arg(
+            long,
+            global = true,
+            env = "AUTORECON_MODELS_DIR",
+            default_value = "data/models"
+        )]
         models_dir: PathBuf,
     },
     /// Train the segmentation transformer on NCut pseudo-labels of generated scenes.

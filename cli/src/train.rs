@@ -7,7 +7,9 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use autorecon_decompose::{LABEL_FILTERED, camera_normalized_positions, training_targets};
 use autorecon_geometry::{BoxFile, CamerasFile, ply};
-use autorecon_pipeline::decompose::{DecomposeOptions, MethodChoice, point_features, run_decompose};
+use autorecon_pipeline::decompose::{
+    DecomposeOptions, MethodChoice, point_features, run_decompose,
+};
 use autorecon_segmenter::{TrainConfig, TrainingSample};
 
 use crate::science::{TerminalProgress, sfm};

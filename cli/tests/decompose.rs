@@ -52,7 +52,15 @@ fn decompose_finds_the_object_of_a_generated_capture() {
     let scene = dir.path().join("scene");
     let s = |p: &Path| p.to_str().unwrap().to_string();
     run(&[
-        "synth", "--out", &s(&scene), "--seed", "7", "--frames", "36", "--size", "320x240",
+        "synth",
+        "--out",
+        &s(&scene),
+        "--seed",
+        "7",
+        "--frames",
+        "36",
+        "--size",
+        "320x240",
         "--no-video",
     ]);
     let sfm = dir.path().join("sfm");
@@ -61,9 +69,22 @@ fn decompose_finds_the_object_of_a_generated_capture() {
     for method in ["ncut", "transformer"] {
         let out = dir.path().join(method);
         run(&[
-            "decompose", &s(&sfm), "--out", &s(&out), "--method", method, "--features", "color",
+            "decompose",
+            &s(&sfm),
+            "--out",
+            &s(&out),
+            "--method",
+            method,
+            "--features",
+            "color",
         ]);
-        for file in ["box.json", "region.json", "cameras.json", "points.ply", "report.json"] {
+        for file in [
+            "box.json",
+            "region.json",
+            "cameras.json",
+            "points.ply",
+            "report.json",
+        ] {
             assert!(out.join(file).is_file(), "{method}: {file} is missing");
         }
         let report = report(&out);
@@ -84,12 +105,24 @@ fn decompose_finds_the_object_of_a_generated_capture() {
 
     // auto picks the transformer, since this build carries a checkpoint for colour features.
     let auto = dir.path().join("auto");
-    run(&["decompose", &s(&sfm), "--out", &s(&auto), "--features", "color"]);
+    run(&[
+        "decompose",
+        &s(&sfm),
+        "--out",
+        &s(&auto),
+        "--features",
+        "color",
+    ]);
     assert_eq!(report(&auto)["method"], "transformer");
 
     // dinov2 without its weights says how to get them.
     let output = autorecon(&[
-        "decompose", &s(&sfm), "--out", &s(&dir.path().join("dino")), "--features", "dinov2",
+        "decompose",
+        &s(&sfm),
+        "--out",
+        &s(&dir.path().join("dino")),
+        "--features",
+        "dinov2",
     ]);
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
@@ -107,9 +140,17 @@ fn decompose_refuses_bad_requests_with_clear_messages() {
     assert!(stderr.contains("is not an sfm folder"), "{stderr}");
 
     let output = autorecon(&[
-        "decompose", &s(dir.path()), "--out", &s(&out), "--method", "magic",
+        "decompose",
+        &s(dir.path()),
+        "--out",
+        &s(&out),
+        "--method",
+        "magic",
     ]);
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("expected auto, ncut or transformer"), "{stderr}");
+    assert!(
+        stderr.contains("expected auto, ncut or transformer"),
+        "{stderr}"
+    );
 }

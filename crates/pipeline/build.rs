@@ -11,7 +11,10 @@ fn main() {
         println!("cargo::rustc-cfg=builtin_segmenter_color");
         println!(
             "cargo::rustc-env=AUTORECON_SEGMENTER_COLOR={}",
-            checkpoint.canonicalize().expect("checkpoint path").display()
+            checkpoint
+                .canonicalize()
+                .expect("checkpoint path")
+                .display()
         );
     } else {
         println!(

@@ -53,8 +53,8 @@ fn main() {
         .ok()
         .map(|s| s.split(',').filter_map(|x| x.trim().parse().ok()).collect())
         .unwrap_or_else(|| vec![2_000, 10_000]);
-    let model = Segmenter::new(SegmenterConfig::new(HEADS * HEAD_DIM), &Device::Cpu, 0)
-        .expect("segmenter");
+    let model =
+        Segmenter::new(SegmenterConfig::new(HEADS * HEAD_DIM), &Device::Cpu, 0).expect("segmenter");
     println!(
         "{:>8}  {:>12}  {:>16}  {:>8}",
         "points", "ncut (ms)", "transformer (ms)", "speed-up"
@@ -83,7 +83,9 @@ fn main() {
         let tf_times: Vec<Duration> = (0..7)
             .map(|_| {
                 let t = Instant::now();
-                let p = model.predict(&features, &positions, &prototype).expect("predict");
+                let p = model
+                    .predict(&features, &positions, &prototype)
+                    .expect("predict");
                 std::hint::black_box(p);
                 t.elapsed()
             })

@@ -188,6 +188,47 @@ pub fn decompose_points(
     Ok(expand_labels(n, &kept, d))
 }
 
+/// Which input points are the object's: the foreground, and every other point (background or
+/// filtered) above the ground inside the region (the enlarged box) whose feature is closer, by grouped cosine, to the
+/// foreground's mean feature than to the mean of the background around the box. Inside the
+/// box geometry alone cannot tell the object's base from the ground it stands on, nor a noisy
+/// object point from the ground seen between its legs; the features can.
+pub fn object_points(
+    xyz: &[Vector3<f64>],
+    features: &[f32],
+    heads: usize,
+    head_dim: usize,
+    labels: &[u8],
+    d: &Decomposition,
+) -> Vec<bool> {
+    let dim = heads * head_dim;
+    let row = |i: usize| &features[i * dim..(i + 1) * dim];
+    let near = d.tight_box.scaled(3.0);
+    let mut fg_mean = vec![0.0f32; dim];
+    let mut bg_mean = vec![0.0f32; dim];
+    for (i, p) in xyz.iter().enumerate() {
+        if d.foreground[i] {
+            fg_mean.iter_mut().zip(row(i)).for_each(|(m, v)| *m += v);
+        } else if labels[i] == LABEL_BACKGROUND && !d.region.contains(p) && near.contains(p) {
+            bg_mean.iter_mut().zip(row(i)).for_each(|(m, v)| *m += v);
+        }
+    }
+    let informative = |m: &[f32]| m.iter().any(|v| *v != 0.0);
+    let decide = informative(&fg_mean) && informative(&bg_mean);
+    (0..xyz.len())
+        .map(|i| {
+            if d.foreground[i] {
+                return true;
+            }
+            if !decide || !d.region.contains(&xyz[i]) || d.ground.distance(&xyz[i]) <= 0.0 {
+                return false;
+            }
+            let f = row(i);
+            grouped_cosine(f, &fg_mean, heads) > grouped_cosine(f, &bg_mean, heads)
+        })
+        .collect()
+}
+
 /// Labels of all `n` input points from a decomposition of the `kept` ones; `d.foreground`
 /// is re-indexed by input point.
 fn expand_labels(n: usize, kept: &[usize], mut d: Decomposition) -> (Vec<u8>, Decomposition) {

@@ -214,9 +214,7 @@ fn second_eigenvector(
     };
     let par = Par::rayon(0);
     let op = shifted.as_ref();
-    let mut mem = MemBuffer::new(partial_self_adjoint_eigen_scratch(
-        &op, wanted, par, params,
-    ));
+    let mut mem = MemBuffer::new(partial_self_adjoint_eigen_scratch(&op, wanted, par, params));
     let mut vectors = Mat::<f64>::zeros(m, wanted);
     let mut values = vec![0.0f64; wanted];
     let info = partial_self_adjoint_eigen(

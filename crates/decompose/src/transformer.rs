@@ -81,10 +81,17 @@ mod tests {
             .iter()
             .map(|c| {
                 let eye = c.center() * 2.0 + Vector3::new(5.0, 0.0, 0.0);
-                Pose::look_at(&eye, &(target * 2.0 + Vector3::new(5.0, 0.0, 0.0)), &Vector3::z())
+                Pose::look_at(
+                    &eye,
+                    &(target * 2.0 + Vector3::new(5.0, 0.0, 0.0)),
+                    &Vector3::z(),
+                )
             })
             .collect();
-        let pts2: Vec<_> = pts.iter().map(|p| p * 2.0 + Vector3::new(5.0, 0.0, 0.0)).collect();
+        let pts2: Vec<_> = pts
+            .iter()
+            .map(|p| p * 2.0 + Vector3::new(5.0, 0.0, 0.0))
+            .collect();
         let b = camera_normalized_positions(&pts2, &moved);
         for (x, y) in a.iter().zip(&b) {
             for k in 0..3 {

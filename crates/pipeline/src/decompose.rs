@@ -9,8 +9,8 @@
 //!   `cameras.json` (same frames, intrinsics and `source_index`, poses mapped);
 //! - `points.ply`: every sfm point in the sfm file's order, colours kept, scalars
 //!   `point_id`, `track_length`, `reprojection_error`, `label` (1 on the object, 0 not, so
-//!   that `label > 0` is the object: the foreground, plus filtered points inside the tight
-//!   box clear of the ground) and `state` (0 filtered, 1 background, 2 foreground; the PLY
+//!   that `label > 0` is the object: the foreground, plus points inside the tight box whose
+//!   features side with the foreground, see `autorecon_decompose::object_points`) and `state` (0 filtered, 1 background, 2 foreground; the PLY
 //!   writer stores it as a float);
 //! - `box.json`: the tight box (what is scored), ground plane `[0, 0, 1, 0]`;
 //! - `region.json`: the enlarged box NeuS models as foreground, same format;
@@ -22,7 +22,7 @@ use std::time::Instant;
 use autorecon_api::ErrorCode;
 use autorecon_decompose::{
     DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, Method, decompose_points,
-    object_frame,
+    object_frame, object_points,
 };
 use autorecon_features::{FeatureError, PointFeatures, aggregate};
 use autorecon_geometry::{BoxFile, CamerasFile, FrameEntry, OrientedBox, PointCloud, Sim3, ply};
@@ -97,10 +97,7 @@ impl From<&Sim3> for ObjectFrame {
     }
 }
 
-const LABELS_DOC: &str = "label: 1 object (foreground, or filtered but inside the tight box above the ground), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
-
-/// Filtered points this close to the ground (fraction of the box height) stay background.
-const BOTTOM_MARGIN: f64 = 0.03;
+const LABELS_DOC: &str = "label: 1 object (foreground, or inside the tight box with features closer to the foreground's than to the background's), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
 
 fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
     StageError::Internal(format!("{what}: {err}"))
@@ -291,7 +288,10 @@ pub fn segmenter_for(
             .map(Some)
             .map_err(|e| StageError::Input {
                 code: ErrorCode::InvalidInput,
-                message: format!("cannot use the segmenter checkpoint {}: {e}", path.display()),
+                message: format!(
+                    "cannot use the segmenter checkpoint {}: {e}",
+                    path.display()
+                ),
             });
     }
     match crate::models::builtin_segmenter(backend) {
@@ -311,8 +311,8 @@ pub fn run_decompose(
 ) -> Result<DecomposeReport, StageError> {
     let started = Instant::now();
     let t = Instant::now();
-    let backend =
-        autorecon_dinov2::select_backend(&options.backend, &options.models_dir).map_err(feature_error)?;
+    let backend = autorecon_dinov2::select_backend(&options.backend, &options.models_dir)
+        .map_err(feature_error)?;
     let features = point_features(sfm_dir, backend.as_ref(), progress)?;
     let features_s = t.elapsed().as_secs_f64();
     let segmenter = match options.method {
@@ -336,8 +336,14 @@ pub fn run_decompose(
         Some(model) => Method::Transformer(model),
         None => Method::Ncut,
     };
-    let mut report =
-        decompose_with_features(sfm_dir, out_dir, &features, method, &options.params, progress)?;
+    let mut report = decompose_with_features(
+        sfm_dir,
+        out_dir,
+        &features,
+        method,
+        &options.params,
+        progress,
+    )?;
     report.backend = backend.name().into();
     report.timings.insert(
         0,
@@ -488,16 +494,14 @@ pub fn decompose_with_features(
     let positions: Vec<_> = cloud.positions.iter().map(|p| frame.apply(p)).collect();
     let tight = canonical(&map_box(&frame, &d.tight_box));
     let region = canonical(&map_box(&frame, &d.region));
-    // `label`: the object's points. Filtered points have no segmentation of their own:
-    // those inside the tight box, clear of the ground, count as the object's.
-    let margin = BOTTOM_MARGIN * 2.0 * tight.half_extents.z;
-    let object: Vec<bool> = labels
-        .iter()
-        .zip(&positions)
-        .map(|(&l, p)| {
-            l == LABEL_FOREGROUND || (l == LABEL_FILTERED && p.z > margin && tight.contains(p))
-        })
-        .collect();
+    let object = object_points(
+        &cloud.positions,
+        &feats,
+        features.heads,
+        features.head_dim,
+        &labels,
+        &d,
+    );
     let mut out_cloud = PointCloud::new(positions);
     if let Some(c) = &cloud.colors {
         out_cloud = out_cloud.with_colors(c.clone());

@@ -8,8 +8,8 @@
 //! complete on its own: a stage reads only the folder of the stage before it.
 
 pub mod decompose;
-pub mod models;
 pub mod ingest;
+pub mod models;
 mod package;
 pub mod sfm;
 

@@ -57,7 +57,11 @@ impl Segmenter {
 
     /// [`Segmenter::load`] from the bytes of a checkpoint file (for example one built into the
     /// binary); errors name the source `<memory>`.
-    pub fn from_bytes(bytes: &[u8], input_dim: usize, device: &Device) -> Result<Self, SegmenterError> {
+    pub fn from_bytes(
+        bytes: &[u8],
+        input_dim: usize,
+        device: &Device,
+    ) -> Result<Self, SegmenterError> {
         Self::parse(bytes, Path::new("<memory>"), input_dim, device)
     }
 
