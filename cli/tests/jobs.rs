@@ -48,6 +48,8 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     assert!(names.contains(&"report.json".to_string()));
     assert!(names.contains(&"cameras.json".to_string()));
     assert!(names.contains(&"points.ply".to_string()));
+    assert!(names.contains(&"box.json".to_string()));
+    assert!(names.contains(&"region.json".to_string()));
     let cameras: Value = service
         .get(&format!("/v1/jobs/{id}/artifacts/cameras.json"))
         .await
@@ -96,8 +98,11 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
         .unwrap();
     assert_eq!(
         report["stages_run"],
-        serde_json::json!(["ingest", "sfm", "package"])
+        serde_json::json!(["ingest", "sfm", "decompose", "package"])
     );
+    assert_eq!(report["decompose"]["backend"], "color");
+    assert_eq!(report["decompose"]["method"], "transformer");
+    assert!(report["decompose"]["points_foreground"].as_u64().unwrap() > 20);
     assert_eq!(report["sfm"]["frames_registered"], registered);
     assert_eq!(report["ingest"]["frames"].as_array().unwrap().len(), 24);
 

@@ -134,6 +134,7 @@ pub fn decompose_points(
         .iter()
         .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
         .collect();
+    let mut fallback = false;
     if let Method::Transformer(model) = method {
         if prototype.len() != dim {
             return Err(DecomposeError::InvalidInput(format!(
@@ -144,8 +145,15 @@ pub fn decompose_points(
         let positions = camera_normalized_positions(&pts, cameras);
         let probability = model.predict(&feats, &positions, prototype)?;
         let fg = autorecon_segmenter::foreground_labels(&probability);
-        let d = postprocess_with(&pts, &fg, cameras, &params.post)?;
-        return Ok(expand_labels(n, &kept, d));
+        // A segmentation that leaves no ground plane in the background (or too little
+        // object) is not trusted: NCut decides instead, and the result says so.
+        match postprocess_with(&pts, &fg, cameras, &params.post) {
+            Ok(mut d) if !d.ground_fallback => {
+                d.method = "transformer";
+                return Ok(expand_labels(n, &kept, d));
+            }
+            _ => fallback = true,
+        }
     }
     let cut = ncut(&pts, &feats, heads, head_dim, &params.ncut, params.seed);
     let object_side = choose_foreground(&pts, &cut.labels, cameras);
@@ -185,6 +193,11 @@ pub fn decompose_points(
         }
     }
     d.ncut_eigenvalue = Some(eigenvalue);
+    d.method = if fallback {
+        "ncut (the transformer's segmentation left no ground plane)"
+    } else {
+        "ncut"
+    };
     Ok(expand_labels(n, &kept, d))
 }
 

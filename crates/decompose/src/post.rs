@@ -87,6 +87,8 @@ pub struct Decomposition {
     /// NCut's generalised eigenvalue when the decomposition came from
     /// [`crate::decompose_points`].
     pub ncut_eigenvalue: Option<f64>,
+    /// The segmentation that produced the foreground (set by [`crate::decompose_points`]).
+    pub method: &'static str,
 }
 
 /// The point closest (least squares) to all camera optical axes `c + t f`; None for fewer
@@ -310,6 +312,7 @@ pub fn postprocess_with(
         region: tight_box.scaled(params.region_scale),
         tight_box,
         ncut_eigenvalue: None,
+        method: "given",
     })
 }
 

@@ -14,7 +14,8 @@
 //!   writer stores it as a float);
 //! - `box.json`: the tight box (what is scored), ground plane `[0, 0, 1, 0]`;
 //! - `region.json`: the enlarged box NeuS models as foreground, same format;
-//! - `ingest.json` (when the sfm folder has one) and `report.json`.
+//! - `ingest.json` and `sfm-report.json` (the sfm folder's report), when the sfm folder has
+//!   them, and `report.json`.
 
 use std::path::Path;
 use std::time::Instant;
@@ -37,6 +38,8 @@ use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 pub const BOX_FILE: &str = "box.json";
 /// The enlarged NeuS region, in the object frame.
 pub const REGION_FILE: &str = "region.json";
+/// The sfm folder's `report.json`, carried forward.
+pub const SFM_REPORT_FILE: &str = "sfm-report.json";
 
 /// Seconds spent in one step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -529,12 +532,16 @@ pub fn decompose_with_features(
     if ingest.is_file() {
         std::fs::copy(&ingest, out_dir.join(INGEST_FILE))?;
     }
+    let sfm_report = sfm_dir.join(crate::REPORT_FILE);
+    if sfm_report.is_file() {
+        std::fs::copy(&sfm_report, out_dir.join(SFM_REPORT_FILE))?;
+    }
     step("write", t);
 
     let count = |v: u8| labels.iter().filter(|&&l| l == v).count();
     let report = DecomposeReport {
         backend: String::new(),
-        method: method.name().into(),
+        method: d.method.into(),
         points_total: n,
         points_filtered: count(LABEL_FILTERED),
         points_background: count(autorecon_decompose::LABEL_BACKGROUND),

@@ -27,6 +27,9 @@ struct Report<'a> {
     input: autorecon_api::InputKind,
     ingest: Option<serde_json::Value>,
     sfm: Option<serde_json::Value>,
+    /// The decompose stage's report: feature backend, method, point counts, box.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    decompose: Option<serde_json::Value>,
     warnings: Vec<String>,
 }
 
@@ -44,7 +47,10 @@ pub(crate) fn run(
             .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok())
     };
     let ingest = read(crate::ingest::INGEST_FILE);
-    let sfm = read(REPORT_FILE);
+    let (sfm, decompose) = match read(crate::decompose::SFM_REPORT_FILE) {
+        Some(sfm) => (Some(sfm), read(REPORT_FILE)),
+        None => (read(REPORT_FILE), None),
+    };
     let mut warnings = Vec::new();
     if ingest.is_none() {
         warnings.push("ingest.json is missing from the stage before package".to_string());
@@ -61,6 +67,7 @@ pub(crate) fn run(
         input: ctx.input_kind,
         ingest,
         sfm,
+        decompose,
         warnings,
     };
     let json = serde_json::to_vec_pretty(&report)
