@@ -89,6 +89,9 @@ pub struct Decomposition {
     pub ncut_eigenvalue: Option<f64>,
     /// The segmentation that produced the foreground (set by [`crate::decompose_points`]).
     pub method: &'static str,
+    /// Height above the ground below which a point counts as ground (the plane's inlier
+    /// threshold; 0 for the fallback plane).
+    pub ground_margin: f64,
 }
 
 /// The point closest (least squares) to all camera optical axes `c + t f`; None for fewer
@@ -288,6 +291,24 @@ pub fn postprocess_with(
                 .collect();
         }
     }
+    // The plane's own inliers are ground, whatever the segmentation said.
+    let ground_margin = if ground_fallback { 0.0 } else { threshold };
+    if !ground_fallback {
+        let above = (0..xyz.len())
+            .filter(|&i| foreground[i] && ground.distance(&xyz[i]) > ground_margin)
+            .count();
+        if above >= min {
+            for (i, f) in foreground.iter_mut().enumerate() {
+                if *f && ground.distance(&xyz[i]) <= ground_margin {
+                    *f = false;
+                }
+            }
+            obj = (0..xyz.len())
+                .filter(|&i| foreground[i])
+                .map(|i| xyz[i])
+                .collect();
+        }
+    }
     let top = obj
         .iter()
         .map(|p| ground.distance(p))
@@ -313,6 +334,7 @@ pub fn postprocess_with(
         tight_box,
         ncut_eigenvalue: None,
         method: "given",
+        ground_margin,
     })
 }
 
