@@ -285,7 +285,9 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             ModelsCommand::Import { file } => {
                 tokio::task::spawn_blocking(move || models::import(&file, &models_dir)).await?
             }
-            ModelsCommand::List => models::list(&models_dir),
+            ModelsCommand::List => {
+                tokio::task::spawn_blocking(move || models::list(&models_dir)).await?
+            }
         },
         #[cfg(feature = "worker")]
         Command::TrainSegmenter {

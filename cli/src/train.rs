@@ -5,11 +5,12 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{Context, bail};
-use autorecon_decompose::{LABEL_FILTERED, camera_normalized_positions, training_targets};
-use autorecon_geometry::{BoxFile, CamerasFile, ply};
-use autorecon_pipeline::decompose::{
-    DecomposeOptions, MethodChoice, point_features, run_decompose,
+use autorecon_decompose::{
+    DecomposeParams, LABEL_FILTERED, Method, camera_normalized_positions, training_targets,
 };
+use autorecon_features::PointFeatures;
+use autorecon_geometry::{BoxFile, CamerasFile, ply};
+use autorecon_pipeline::decompose::{decompose_with_features, point_features};
 use autorecon_segmenter::{TrainConfig, TrainingSample};
 
 use crate::science::{TerminalProgress, sfm};
@@ -120,22 +121,22 @@ fn scene_sample(args: &TrainArgs, seed: u64) -> anyhow::Result<TrainingSample> {
             args.frames,
         )?;
     }
-    let options = DecomposeOptions {
-        backend: "color".into(),
-        method: MethodChoice::Ncut,
-        ..DecomposeOptions::default()
-    };
     let mut progress = TerminalProgress::new();
-    run_decompose(&sfm_dir, &dec_dir, &options, &mut progress)
+    let features = point_features(&sfm_dir, &autorecon_features::ColorBackend, &mut progress)
         .map_err(|e| anyhow::anyhow!("{e}"))?;
-    sample_from(&sfm_dir, &dec_dir)
+    decompose_with_features(
+        &sfm_dir,
+        &dec_dir,
+        &features,
+        Method::Ncut,
+        &DecomposeParams::default(),
+        &mut progress,
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    sample_from(&features, &dec_dir)
 }
 
-fn sample_from(sfm_dir: &Path, dec_dir: &Path) -> anyhow::Result<TrainingSample> {
-    let backend = autorecon_features::ColorBackend;
-    let mut progress = TerminalProgress::new();
-    let features =
-        point_features(sfm_dir, &backend, &mut progress).map_err(|e| anyhow::anyhow!("{e}"))?;
+fn sample_from(features: &PointFeatures, dec_dir: &Path) -> anyhow::Result<TrainingSample> {
     let points_path = dec_dir.join("points.ply");
     let cloud = ply::read_points(&points_path)
         .with_context(|| format!("cannot read {}", points_path.display()))?;

@@ -5,41 +5,13 @@
 mod common;
 
 use std::path::Path;
-use std::process::{Command, Output};
 
 use serde_json::Value;
 
-fn autorecon(args: &[&str]) -> Output {
-    Command::new(common::BIN)
-        .args(args)
-        .env("AUTORECON_MODELS_DIR", "/nonexistent-models")
-        .output()
-        .expect("run autorecon")
-}
-
-fn run(args: &[&str]) -> String {
-    let output = autorecon(args);
-    assert!(
-        output.status.success(),
-        "autorecon {args:?} failed:\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    String::from_utf8(output.stdout).unwrap()
-}
+use common::{autorecon, autorecon_ok as run};
 
 fn scores(scene: &Path, result: &Path) -> Value {
-    let json = result.with_extension("json");
-    let table = run(&[
-        "eval",
-        "--scene",
-        scene.to_str().unwrap(),
-        "--result",
-        result.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    println!("{table}");
-    serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
+    common::eval_scores(scene, result, &result.with_extension("json"))
 }
 
 fn report(dir: &Path) -> Value {

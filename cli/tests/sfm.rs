@@ -9,30 +9,11 @@ use std::process::Command;
 use serde_json::Value;
 
 fn run(args: &[&str]) -> String {
-    let output = Command::new(common::BIN)
-        .args(args)
-        .output()
-        .expect("run autorecon");
-    assert!(
-        output.status.success(),
-        "autorecon {args:?} failed:\n{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-    String::from_utf8(output.stdout).unwrap()
+    common::autorecon_ok(args)
 }
 
 fn eval(scene: &Path, result: &Path, json: &Path) -> Value {
-    let table = run(&[
-        "eval",
-        "--scene",
-        scene.to_str().unwrap(),
-        "--result",
-        result.to_str().unwrap(),
-        "--json",
-        json.to_str().unwrap(),
-    ]);
-    println!("{table}");
-    serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
+    common::eval_scores(scene, result, json)
 }
 
 #[test]

@@ -14,6 +14,42 @@ use serde_json::Value;
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_autorecon");
 
+/// A one-shot `autorecon` command, with no model weights folder (the built-in checkpoint and
+/// the colour backend are what runs).
+pub fn autorecon(args: &[&str]) -> std::process::Output {
+    Command::new(BIN)
+        .args(args)
+        .env("AUTORECON_MODELS_DIR", "/nonexistent-models")
+        .output()
+        .expect("run autorecon")
+}
+
+/// [`autorecon`] that must succeed; its stdout.
+pub fn autorecon_ok(args: &[&str]) -> String {
+    let output = autorecon(args);
+    assert!(
+        output.status.success(),
+        "autorecon {args:?} failed:\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    String::from_utf8(output.stdout).unwrap()
+}
+
+/// `autorecon eval` of `result` against `scene`: prints the table, returns the JSON scores.
+pub fn eval_scores(scene: &Path, result: &Path, json: &Path) -> Value {
+    let table = autorecon_ok(&[
+        "eval",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--result",
+        result.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    println!("{table}");
+    serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap()
+}
+
 /// Settings that make leases, polling and retries take seconds instead of minutes.
 pub fn fast_env() -> Vec<(String, String)> {
     [

@@ -18,7 +18,7 @@ pub use points::{PointFeatures, aggregate};
 
 /// A dense 2D feature extractor.
 pub trait FeatureBackend: Send + Sync {
-    /// Short name, as accepted by [`select_backend`].
+    /// Short name, as accepted by `autorecon_dinov2::select_backend`.
     fn name(&self) -> &'static str;
     /// Number of descriptor heads.
     fn heads(&self) -> usize;
@@ -26,19 +26,4 @@ pub trait FeatureBackend: Send + Sync {
     fn head_dim(&self) -> usize;
     /// Dense features of one image.
     fn extract(&self, image: &image::RgbImage) -> Result<FeatureMap, FeatureError>;
-}
-
-/// The backend for a configuration name: `auto`, `color` or `dinov2`. This crate only has
-/// the colour backend, so `dinov2` is refused here; `autorecon_dinov2::select_backend`
-/// builds all three, loading the network's weights from a models directory.
-pub fn select_backend(name: &str) -> Result<Box<dyn FeatureBackend>, FeatureError> {
-    match name {
-        "auto" | "color" => Ok(Box::new(ColorBackend)),
-        "dinov2" => Err(FeatureError::Unavailable(
-            "the dinov2 backend is not available in this build".into(),
-        )),
-        other => Err(FeatureError::Unavailable(format!(
-            "unknown feature backend {other:?}: expected auto, color or dinov2"
-        ))),
-    }
 }

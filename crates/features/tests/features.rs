@@ -5,7 +5,6 @@ use std::path::Path;
 
 use autorecon_features::{
     ColorBackend, FeatureBackend, FeatureError, FeatureMap, aggregate, grouped_cosine,
-    select_backend,
 };
 use autorecon_geometry::Intrinsics;
 use autorecon_sfm::model::{Camera, Image, Model, Observation, Point3D, TrackElement, write_model};
@@ -55,15 +54,6 @@ fn grouped_cosine_takes_the_best_head() {
     assert!(grouped_cosine(&a, &b, 1) < 0.9);
     let neg: Vec<f32> = a.iter().map(|x| -x).collect();
     assert!((grouped_cosine(&a, &neg, 2) + 1.0).abs() < 1e-6);
-}
-
-#[test]
-fn backends_by_name() {
-    assert_eq!(select_backend("auto").unwrap().name(), "color");
-    assert_eq!(select_backend("color").unwrap().name(), "color");
-    let err = select_backend("dinov2").err().unwrap().to_string();
-    assert_eq!(err, "the dinov2 backend is not available in this build");
-    assert!(select_backend("sift").is_err());
 }
 
 #[test]
