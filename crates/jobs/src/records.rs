@@ -217,11 +217,13 @@ impl JobStore {
                 });
             }
         }
-        sqlx::query(
+        // The row as inserted, not re-read after commit: a worker may claim it at once.
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
             "INSERT INTO jobs (id, key_id, state, progress, message, input_kind, input_key, \
              options, attempts, max_attempts, cancel_requested, created_at, updated_at) \
-             VALUES ($1, $2, 'queued', 0, 'waiting for a worker', $3, $4, $5, 0, $6, 0, $7, $7)",
-        )
+             VALUES ($1, $2, 'queued', 0, 'waiting for a worker', $3, $4, $5, 0, $6, 0, $7, $7) \
+             RETURNING {JOB_COLUMNS}"
+        )))
         .bind(&new.id)
         .bind(&new.key_id)
         .bind(new.input_kind.as_str())
@@ -229,8 +231,9 @@ impl JobStore {
         .bind(&options)
         .bind(i64::from(new.max_attempts))
         .bind(now)
-        .execute(&mut *tx)
+        .fetch_one(&mut *tx)
         .await?;
+        let job = job_from_row(&row)?;
         insert_event(
             &mut tx,
             &new.id,
@@ -242,10 +245,6 @@ impl JobStore {
         )
         .await?;
         tx.commit().await?;
-        let job = self
-            .get_job(&new.id)
-            .await?
-            .ok_or_else(|| StoreError::NotFound(format!("job {}", new.id)))?;
         Ok(Created {
             job,
             existing: false,
