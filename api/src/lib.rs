@@ -210,6 +210,10 @@ pub struct JobOptions {
     pub max_frames: Option<u32>,
     #[serde(default)]
     pub features: FeatureBackend,
+    /// Training steps of the reconstruction instead of the preset's (between 1 and 200000):
+    /// fewer for a quick look, more for a hard capture.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<u32>,
 }
 
 impl JobOptions {
@@ -226,9 +230,19 @@ impl JobOptions {
                 "max_frames must be between {MIN_MAX_FRAMES} and {MAX_MAX_FRAMES}, got {n}"
             ));
         }
+        if let Some(n) = self.iterations
+            && !(1..=MAX_ITERATIONS).contains(&n)
+        {
+            return Err(format!(
+                "iterations must be between 1 and {MAX_ITERATIONS}, got {n}"
+            ));
+        }
         Ok(())
     }
 }
+
+/// Most training steps a job may ask for.
+pub const MAX_ITERATIONS: u32 = 200_000;
 
 /// What kind of upload the job was created from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]

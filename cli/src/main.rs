@@ -121,6 +121,23 @@ enum Command {
         #[arg(long, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
         models_dir: PathBuf,
     },
+    /// Reconstruct the object of a decompose folder (NeuS in its region), then render a mask
+    /// per frame and extract its mesh.
+    #[cfg(feature = "worker")]
+    Reconstruct {
+        /// A folder written by `autorecon decompose`.
+        decompose_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// `preview`, `standard` or `high`.
+        #[arg(long, default_value = "preview")]
+        preset: String,
+        /// Training steps instead of the preset's.
+        #[arg(long)]
+        iterations: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
     /// Model weights: fetch or import the DINOv2 checkpoint, list what is present.
     #[cfg(feature = "worker")]
     Models {
@@ -273,6 +290,20 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_cli_logging();
             tokio::task::spawn_blocking(move || {
                 science::decompose(&sfm_dir, &out, &method, &features, &models_dir)
+            })
+            .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Reconstruct {
+            decompose_dir,
+            out,
+            preset,
+            iterations,
+            seed,
+        } => {
+            init_cli_logging();
+            tokio::task::spawn_blocking(move || {
+                science::reconstruct(&decompose_dir, &out, &preset, iterations, seed)
             })
             .await?
         }

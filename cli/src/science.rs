@@ -1,5 +1,5 @@
 //! Commands that run pipeline pieces on local folders, without a server: `sfm`,
-//! `decompose`, `eval`, `synth`.
+//! `decompose`, `reconstruct`, `eval`, `synth`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -278,6 +278,63 @@ pub fn synth(
         out.display(),
         started.elapsed().as_secs_f64(),
         summary.object_triangles
+    );
+    Ok(())
+}
+
+/// `autorecon reconstruct`: NeuS on a decompose folder, then masks and meshes.
+pub fn reconstruct(
+    decompose_dir: &Path,
+    out: &Path,
+    preset: &str,
+    iterations: Option<usize>,
+    seed: u64,
+) -> anyhow::Result<()> {
+    let preset = autorecon_neus::Preset::parse(preset).with_context(|| {
+        format!("--preset: unknown preset {preset:?}: expected preview, standard or high")
+    })?;
+    if iterations == Some(0) {
+        bail!("--iterations must be at least 1");
+    }
+    for name in ["cameras.json", "region.json", "box.json", "points.ply"] {
+        if !decompose_dir.join(name).is_file() {
+            bail!(
+                "{} is not a decompose folder (no {name}): run `autorecon decompose` first",
+                decompose_dir.display()
+            );
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let options = autorecon_pipeline::reconstruct::ReconstructOptions {
+        preset,
+        iterations,
+        seed,
+        checkpoint_dir: Some(out.join("checkpoint")),
+        ..Default::default()
+    };
+    let mut progress = TerminalProgress::new();
+    let report = autorecon_pipeline::reconstruct::run_reconstruct(
+        decompose_dir,
+        out,
+        &options,
+        &mut progress,
+    )
+    .map_err(|err| match err {
+        StageError::Input { code, message } => anyhow::anyhow!("{}: {message}", code.as_str()),
+        other => anyhow::anyhow!(other),
+    })?;
+    let _ = std::fs::remove_dir(out.join("checkpoint"));
+    println!(
+        "reconstruct ({}): {} steps of {} rays, psnr {:.1}, {} masks, mesh {} vertices / {} faces; train {:.1} s, extract {:.1} s",
+        report.preset,
+        report.iterations,
+        report.rays_per_batch,
+        report.final_psnr,
+        report.masks,
+        report.mesh_vertices,
+        report.mesh_faces,
+        report.train_seconds,
+        report.extract_seconds
     );
     Ok(())
 }

@@ -177,6 +177,15 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
     .await;
     expect_error(
         service
+            .upload("video", &good, Some(r#"{"iterations":0}"#))
+            .await,
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "invalid_input",
+        "iterations",
+    )
+    .await;
+    expect_error(
+        service
             .upload(
                 "video",
                 &good,

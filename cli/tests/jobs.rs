@@ -28,7 +28,10 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     let receiver = Receiver::start(&[200]).await;
     let service = Service::start("serve", &[("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1")]);
     let clip = make_scene_video(service.data(), 3, 30);
-    let options = format!(r#"{{"webhook_url":"{}","max_frames":24}}"#, receiver.url);
+    let options = format!(
+        r#"{{"webhook_url":"{}","max_frames":24,"preset":"preview","iterations":60}}"#,
+        receiver.url
+    );
     let response = service.upload("video", &clip, Some(&options)).await;
     assert_eq!(response.status(), StatusCode::CREATED);
     let location = response.headers()["location"].to_str().unwrap().to_string();
@@ -59,6 +62,14 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     let registered = cameras["frames"].as_array().unwrap().len();
     assert!(registered >= 22, "{registered} of 24 frames registered");
     assert!(names.contains(&"ingest.json".to_string()));
+    let masks = names.iter().filter(|n| n.starts_with("masks/")).count();
+    assert_eq!(masks, registered, "a mask per registered frame: {names:?}");
+    for mesh in ["mesh.ply", "mesh.glb", "mesh.obj"] {
+        assert!(
+            names.contains(&mesh.to_string()),
+            "{mesh} missing: {names:?}"
+        );
+    }
 
     // A frame downloads whole and in part.
     let frame = job["artifacts"]
@@ -98,8 +109,18 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
         .unwrap();
     assert_eq!(
         report["stages_run"],
-        serde_json::json!(["ingest", "sfm", "decompose", "package"])
+        serde_json::json!([
+            "ingest",
+            "sfm",
+            "decompose",
+            "reconstruct",
+            "extract",
+            "package"
+        ])
     );
+    assert_eq!(report["reconstruct"]["preset"], "preview");
+    assert_eq!(report["reconstruct"]["iterations"], 60);
+    assert_eq!(report["reconstruct"]["masks"], registered);
     assert_eq!(report["decompose"]["backend"], "color");
     assert_eq!(report["decompose"]["method"], "transformer");
     assert!(report["decompose"]["points_foreground"].as_u64().unwrap() > 20);
@@ -191,7 +212,9 @@ async fn cancel_stops_a_running_stage_within_seconds() {
 async fn a_killed_worker_is_taken_over_and_resumes_at_the_unfinished_stage() {
     let mut service = Service::start("server", &[]);
     let clip = make_scene_video(service.data(), 5, 20);
-    let id = service.submit(&clip, "{}").await;
+    let id = service
+        .submit(&clip, r#"{"preset":"preview","iterations":40}"#)
+        .await;
     let mut first = service.spawn_worker("worker-1");
     service
         .wait_for(&id, Duration::from_secs(120), |job| {

@@ -59,7 +59,9 @@ async fn server_and_workers_on_postgres_and_s3() {
     let scene = make_scene_video(service.data(), 7, 24);
     let blank = make_blank_video(service.data());
     let ids = [
-        service.submit(&scene, "{}").await,
+        service
+            .submit(&scene, r#"{"preset":"preview","iterations":40}"#)
+            .await,
         service.submit(&blank, "{}").await,
     ];
     let good = service

@@ -11,6 +11,7 @@ pub mod decompose;
 pub mod ingest;
 pub mod models;
 mod package;
+pub mod reconstruct;
 pub mod sfm;
 
 use std::path::{Path, PathBuf};
@@ -23,7 +24,14 @@ pub use package::{REPORT_FILE, StageTiming};
 
 /// Stages this build can run, in order. Stages of the full graph that are not listed here
 /// are not implemented yet; a job runs these and its report says which ran.
-pub const STAGES: &[Stage] = &[Stage::Ingest, Stage::Sfm, Stage::Decompose, Stage::Package];
+pub const STAGES: &[Stage] = &[
+    Stage::Ingest,
+    Stage::Sfm,
+    Stage::Decompose,
+    Stage::Reconstruct,
+    Stage::Extract,
+    Stage::Package,
+];
 
 /// Expected share of a job's wall time per stage, for the job's overall progress.
 pub fn stage_weight(stage: Stage) -> f64 {
@@ -172,6 +180,8 @@ pub fn run_stage(
         Stage::Ingest => ingest::run(ctx, &dir, progress),
         Stage::Sfm => sfm::run(ctx, &dir, progress),
         Stage::Decompose => decompose::run(ctx, &dir, progress),
+        Stage::Reconstruct => reconstruct::run_train_stage(ctx, &dir, progress),
+        Stage::Extract => reconstruct::run_extract_stage(ctx, &dir, progress),
         Stage::Package => package::run(ctx, &dir, progress),
         other => Err(StageError::Internal(format!(
             "stage {} is not part of this build",
@@ -214,6 +224,8 @@ mod tests {
         assert_eq!(previous_stage(Stage::Ingest), None);
         assert_eq!(previous_stage(Stage::Sfm), Some(Stage::Ingest));
         assert_eq!(previous_stage(Stage::Decompose), Some(Stage::Sfm));
-        assert_eq!(previous_stage(Stage::Package), Some(Stage::Decompose));
+        assert_eq!(previous_stage(Stage::Reconstruct), Some(Stage::Decompose));
+        assert_eq!(previous_stage(Stage::Extract), Some(Stage::Reconstruct));
+        assert_eq!(previous_stage(Stage::Package), Some(Stage::Extract));
     }
 }

@@ -30,6 +30,9 @@ struct Report<'a> {
     /// The decompose stage's report: feature backend, method, point counts, box.
     #[serde(skip_serializing_if = "Option::is_none")]
     decompose: Option<serde_json::Value>,
+    /// The reconstruct and extract stages' report: preset, steps, PSNR, masks and mesh sizes.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reconstruct: Option<serde_json::Value>,
     warnings: Vec<String>,
 }
 
@@ -47,10 +50,9 @@ pub(crate) fn run(
             .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok())
     };
     let ingest = read(crate::ingest::INGEST_FILE);
-    let (sfm, decompose) = match read(crate::decompose::SFM_REPORT_FILE) {
-        Some(sfm) => (Some(sfm), read(REPORT_FILE)),
-        None => (read(REPORT_FILE), None),
-    };
+    let sfm = read(crate::decompose::SFM_REPORT_FILE);
+    let decompose = read(crate::reconstruct::DECOMPOSE_REPORT_FILE);
+    let reconstruct = read(REPORT_FILE);
     let mut warnings = Vec::new();
     if ingest.is_none() {
         warnings.push("ingest.json is missing from the stage before package".to_string());
@@ -68,6 +70,7 @@ pub(crate) fn run(
         ingest,
         sfm,
         decompose,
+        reconstruct,
         warnings,
     };
     let json = serde_json::to_vec_pretty(&report)

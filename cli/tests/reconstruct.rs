@@ -1,0 +1,104 @@
+//! `autorecon reconstruct` on a generated capture, from its own sfm and decompose folders,
+//! scored against the capture's exact masks and mesh.
+
+mod common;
+
+use std::path::Path;
+
+use serde_json::Value;
+
+use common::{autorecon, autorecon_ok as run};
+
+#[test]
+fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    run(&[
+        "synth",
+        "--out",
+        &s(&scene),
+        "--seed",
+        "7",
+        "--frames",
+        "24",
+        "--size",
+        "320x240",
+        "--no-video",
+    ]);
+    let sfm = dir.path().join("sfm");
+    run(&["sfm", &s(&scene.join("images")), "--out", &s(&sfm)]);
+    let decompose = dir.path().join("decompose");
+    run(&[
+        "decompose",
+        &s(&sfm),
+        "--out",
+        &s(&decompose),
+        "--features",
+        "color",
+    ]);
+    let out = dir.path().join("reconstruct");
+    run(&[
+        "reconstruct",
+        &s(&decompose),
+        "--out",
+        &s(&out),
+        "--preset",
+        "preview",
+        "--iterations",
+        "400",
+    ]);
+    for file in [
+        "mesh.ply",
+        "mesh.glb",
+        "mesh.obj",
+        "cameras.json",
+        "box.json",
+        "points.ply",
+        "report.json",
+        "model.safetensors",
+    ] {
+        assert!(out.join(file).is_file(), "{file} is missing");
+    }
+    let cameras: Value =
+        serde_json::from_slice(&std::fs::read(out.join("cameras.json")).unwrap()).unwrap();
+    let frames = cameras["frames"].as_array().unwrap();
+    assert!(!frames.is_empty());
+    for frame in frames {
+        let mask = frame["mask"].as_str().expect("every frame names its mask");
+        assert!(out.join(mask).is_file(), "{mask} is missing");
+    }
+    assert!(
+        !out.join("checkpoint").exists(),
+        "the checkpoint folder is left behind"
+    );
+
+    let scores = common::eval_scores(&scene, &out, &dir.path().join("scores.json"));
+    let mask_iou = scores["mask_iou"].as_f64().unwrap();
+    assert!(mask_iou >= 0.8, "mask IoU {mask_iou}: {scores}");
+    let chamfer = scores["chamfer"]["chamfer_l2_pct"].as_f64();
+    assert!(chamfer.is_some(), "no chamfer score: {scores}");
+}
+
+#[test]
+fn reconstruct_refuses_bad_requests_with_clear_messages() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let out = dir.path().join("out");
+    let output = autorecon(&["reconstruct", &s(dir.path()), "--out", &s(&out)]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("is not a decompose folder"), "{stderr}");
+
+    let output = autorecon(&[
+        "reconstruct",
+        &s(dir.path()),
+        "--out",
+        &s(&out),
+        "--preset",
+        "ultra",
+    ]);
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("unknown preset"), "{stderr}");
+}

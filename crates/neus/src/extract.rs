@@ -1,0 +1,184 @@
+//! What a trained model gives: a foreground mask per view and the object's mesh.
+
+use autorecon_geometry::TriMesh;
+use autorecon_geometry::mcubes::{largest_component, marching_cubes};
+use nalgebra::Vector3;
+
+use crate::model::{RayBatch, SceneModel};
+use crate::scene::{OccupancyGrid, View};
+
+/// Rays rendered per batch.
+const RAY_BATCH: usize = 4096;
+
+fn opacities(
+    model: &SceneModel,
+    occupancy: &OccupancyGrid,
+    view: &View,
+    pixels: &[(f64, f64)],
+) -> candle_core::Result<Vec<f32>> {
+    let mut out = vec![0f32; pixels.len()];
+    let mut rays = RayBatch::default();
+    let mut slots = Vec::with_capacity(RAY_BATCH);
+    let flush =
+        |rays: &mut RayBatch, slots: &mut Vec<usize>, out: &mut [f32]| -> candle_core::Result<()> {
+            let o = model.foreground_opacity(rays)?;
+            for (slot, v) in slots.iter().zip(o) {
+                out[*slot] = v;
+            }
+            *rays = RayBatch::default();
+            slots.clear();
+            Ok(())
+        };
+    for (i, &(x, y)) in pixels.iter().enumerate() {
+        let (o, d) = view.ray(&model.domain, x, y);
+        if rays.push(&model.domain, occupancy, o, d) {
+            slots.push(i);
+            if rays.len() == RAY_BATCH {
+                flush(&mut rays, &mut slots, &mut out)?;
+            }
+        }
+    }
+    if !rays.is_empty() {
+        flush(&mut rays, &mut slots, &mut out)?;
+    }
+    Ok(out)
+}
+
+/// The foreground mask of `view` (accumulated foreground opacity > 0.5), row-major, at the
+/// view's intrinsics' resolution. Rendered coarse to fine: one ray per `block × block` tile
+/// first, then every pixel of the tiles whose neighbourhood does not agree.
+pub fn render_mask(
+    model: &SceneModel,
+    occupancy: &OccupancyGrid,
+    view: &View,
+    block: usize,
+) -> candle_core::Result<Vec<bool>> {
+    let (w, h) = (
+        view.intrinsics.width as usize,
+        view.intrinsics.height as usize,
+    );
+    let b = block.max(1);
+    let (bw, bh) = (w.div_ceil(b), h.div_ceil(b));
+    let centers: Vec<(f64, f64)> = (0..bh)
+        .flat_map(|by| {
+            (0..bw).map(move |bx| {
+                let x = ((bx * b + b / 2).min(w - 1)) as f64;
+                let y = ((by * b + b / 2).min(h - 1)) as f64;
+                (x, y)
+            })
+        })
+        .collect();
+    let coarse: Vec<bool> = opacities(model, occupancy, view, &centers)?
+        .into_iter()
+        .map(|o| o > 0.5)
+        .collect();
+    let mut mask = vec![false; w * h];
+    let mut refine = Vec::new();
+    for by in 0..bh {
+        for bx in 0..bw {
+            let v = coarse[by * bw + bx];
+            let mut uniform = true;
+            for dy in -1i64..=1 {
+                for dx in -1i64..=1 {
+                    let (nx, ny) = (bx as i64 + dx, by as i64 + dy);
+                    if nx >= 0 && ny >= 0 && (nx as usize) < bw && (ny as usize) < bh {
+                        uniform &= coarse[ny as usize * bw + nx as usize] == v;
+                    }
+                }
+            }
+            for y in by * b..((by + 1) * b).min(h) {
+                for x in bx * b..((bx + 1) * b).min(w) {
+                    if uniform {
+                        mask[y * w + x] = v;
+                    } else {
+                        refine.push((x, y));
+                    }
+                }
+            }
+        }
+    }
+    let pixels: Vec<(f64, f64)> = refine.iter().map(|&(x, y)| (x as f64, y as f64)).collect();
+    let fine = opacities(model, occupancy, view, &pixels)?;
+    for (&(x, y), o) in refine.iter().zip(fine) {
+        mask[y * w + x] = o > 0.5;
+    }
+    Ok(mask)
+}
+
+/// The mesh of the SDF's zero level inside the domain, `resolution` cells along its longest
+/// side, largest connected component only, in the object frame, with vertex colours from the
+/// colour field seen along each vertex's inward normal.
+pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Result<TriMesh> {
+    let half = model.domain.normalized_half();
+    let cell = 2.0 / resolution.max(2) as f32;
+    let dims: [usize; 3] =
+        std::array::from_fn(|a| ((2.0 * half[a] / cell).ceil() as usize).max(1) + 1);
+    let origin = [-half[0], -half[1], -half[2]];
+    let spacing: [f32; 3] = std::array::from_fn(|a| 2.0 * half[a] / (dims[a] - 1) as f32);
+    let mut points = Vec::with_capacity(dims[0] * dims[1] * dims[2]);
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                points.push([
+                    origin[0] + i as f32 * spacing[0],
+                    origin[1] + j as f32 * spacing[1],
+                    origin[2] + k as f32 * spacing[2],
+                ]);
+            }
+        }
+    }
+    let values = model.sdf_values(&points, 65_536)?;
+    let normalized = marching_cubes(
+        &values,
+        dims,
+        Vector3::new(origin[0] as f64, origin[1] as f64, origin[2] as f64),
+        Vector3::new(spacing[0] as f64, spacing[1] as f64, spacing[2] as f64),
+        0.0,
+    );
+    let mut mesh = largest_component(&normalized);
+    if mesh.vertices.is_empty() {
+        return Ok(mesh);
+    }
+    let normals = vertex_normals(&mesh);
+    let vertex_points: Vec<[f32; 3]> = mesh
+        .vertices
+        .iter()
+        .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+        .collect();
+    let directions: Vec<[f32; 3]> = normals
+        .iter()
+        .map(|n| [-n.x as f32, -n.y as f32, -n.z as f32])
+        .collect();
+    let colors = model.colors(&vertex_points, &directions, 65_536)?;
+    mesh.colors = Some(
+        colors
+            .iter()
+            .map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
+            .collect(),
+    );
+    for v in &mut mesh.vertices {
+        *v = model
+            .domain
+            .from_normalized([v.x as f32, v.y as f32, v.z as f32]);
+    }
+    Ok(mesh)
+}
+
+/// Area-weighted vertex normals, unit length (zero where a vertex has no area).
+fn vertex_normals(mesh: &TriMesh) -> Vec<Vector3<f64>> {
+    let mut normals = vec![Vector3::zeros(); mesh.vertices.len()];
+    for i in 0..mesh.faces.len() {
+        let [a, b, c] = mesh.triangle(i);
+        let n = (b - a).cross(&(c - a));
+        for &v in &mesh.faces[i] {
+            normals[v as usize] += n;
+        }
+    }
+    for n in &mut normals {
+        let len = n.norm();
+        if len > 0.0 {
+            *n /= len;
+        }
+    }
+    normals
+}

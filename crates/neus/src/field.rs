@@ -1,0 +1,451 @@
+//! The networks: the foreground SDF with its colour, and the background NeRF.
+//!
+//! Coordinates are normalised: the foreground domain (the region, floor at the ground) is
+//! centred at the origin and scaled by its largest half extent, so it lies in `[-1, 1]³`.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use rand_distr_normal::normal;
+use serde::{Deserialize, Serialize};
+
+use crate::hashgrid::{HashGrid, HashGridConfig};
+use crate::ops::{bias_add, bias_relu};
+
+/// Registers a tensor as a named trainable variable of `varmap`.
+pub(crate) fn register(varmap: &VarMap, name: &str, value: Tensor) -> candle_core::Result<Tensor> {
+    let var = Var::from_tensor(&value)?;
+    let tensor = var.as_tensor().clone();
+    varmap
+        .data()
+        .lock()
+        .expect("varmap lock poisoned")
+        .insert(name.to_string(), var);
+    Ok(tensor)
+}
+
+/// Box–Muller, so that initialisation is seeded without another dependency.
+mod rand_distr_normal {
+    use rand::Rng;
+
+    pub fn normal(rng: &mut impl Rng, mean: f64, std: f64) -> f32 {
+        let u1: f64 = rng.random_range(f64::EPSILON..1.0);
+        let u2: f64 = rng.random_range(0.0..1.0);
+        (mean + std * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+    }
+}
+
+/// A linear layer `y = x W + b`, `W` stored `(inputs, outputs)`.
+#[derive(Debug, Clone)]
+pub struct Dense {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Dense {
+    /// `weight` is row-major `(outputs, inputs)` as `shape` says.
+    fn new(
+        varmap: &VarMap,
+        name: &str,
+        weight: Vec<f32>,
+        bias: Vec<f32>,
+        shape: (usize, usize),
+        device: &Device,
+    ) -> candle_core::Result<Self> {
+        let w = Tensor::from_vec(weight, shape, device)?.t()?.contiguous()?;
+        let weight = register(varmap, &format!("{name}.weight"), w)?;
+        let bias = register(
+            varmap,
+            &format!("{name}.bias"),
+            Tensor::from_vec(bias, shape.0, device)?,
+        )?;
+        Ok(Self { weight, bias })
+    }
+
+    /// Glorot-uniform weights, zero bias.
+    fn glorot(
+        varmap: &VarMap,
+        name: &str,
+        inputs: usize,
+        outputs: usize,
+        rng: &mut StdRng,
+        device: &Device,
+    ) -> candle_core::Result<Self> {
+        let bound = (6.0 / (inputs + outputs) as f64).sqrt();
+        let w = (0..inputs * outputs)
+            .map(|_| rng.random_range(-bound..bound) as f32)
+            .collect();
+        Self::new(
+            varmap,
+            name,
+            w,
+            vec![0.0; outputs],
+            (outputs, inputs),
+            device,
+        )
+    }
+
+    pub fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
+        let h = x.matmul(&self.weight)?;
+        if relu {
+            bias_relu(&h, &self.bias)
+        } else {
+            bias_add(&h, &self.bias)
+        }
+    }
+}
+
+fn mlp(layers: &[Dense], x: &Tensor) -> candle_core::Result<Tensor> {
+    let mut h = x.clone();
+    for (i, layer) in layers.iter().enumerate() {
+        h = layer.forward(&h, i + 1 < layers.len())?;
+    }
+    Ok(h)
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FieldConfig {
+    pub grid: HashGridConfig,
+    pub hidden: usize,
+    /// Hidden layers of the SDF network.
+    pub sdf_layers: usize,
+    pub geometry_features: usize,
+    pub color_hidden: usize,
+    pub background_grid: HashGridConfig,
+    pub background_hidden: usize,
+    /// Radius of the sphere the SDF starts as (normalised units).
+    pub init_radius: f32,
+}
+
+impl Default for FieldConfig {
+    fn default() -> Self {
+        Self {
+            grid: HashGridConfig::default(),
+            hidden: 64,
+            sdf_layers: 1,
+            geometry_features: 15,
+            color_hidden: 64,
+            background_grid: HashGridConfig {
+                levels: 12,
+                features_per_level: 2,
+                log2_table_size: 17,
+                base_resolution: 16,
+                finest_resolution: 1024,
+                smoothstep: false,
+            },
+            background_hidden: 64,
+            init_radius: 0.5,
+        }
+    }
+}
+
+/// Real spherical harmonics of degree < 4 (16 values) of unit directions `(n, 3)`.
+pub fn spherical_harmonics(directions: &[[f32; 3]]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(directions.len() * 16);
+    for d in directions {
+        let [x, y, z] = *d;
+        let (xx, yy, zz) = (x * x, y * y, z * z);
+        out.extend_from_slice(&[
+            0.282_094_8,
+            -0.488_602_5 * y,
+            0.488_602_5 * z,
+            -0.488_602_5 * x,
+            1.092_548_4 * x * y,
+            -1.092_548_4 * y * z,
+            0.315_391_57 * (3.0 * zz - 1.0),
+            -1.092_548_4 * x * z,
+            0.546_274_2 * (xx - yy),
+            -0.590_043_6 * y * (3.0 * xx - yy),
+            2.890_611_4 * x * y * z,
+            -0.457_045_8 * y * (5.0 * zz - 1.0),
+            0.373_176_33 * z * (5.0 * zz - 3.0),
+            -0.457_045_8 * x * (5.0 * zz - 1.0),
+            1.445_305_7 * z * (xx - yy),
+            -0.590_043_6 * x * (xx - 3.0 * yy),
+        ]);
+    }
+    out
+}
+
+pub const SH_DIM: usize = 16;
+
+/// The foreground: SDF network on the hash grid plus raw position, colour network on the
+/// geometry feature and the view direction, and NeuS's learned inverse variance.
+#[derive(Debug, Clone)]
+pub struct ForegroundField {
+    grid: HashGrid,
+    sdf_layers: Vec<Dense>,
+    color_layers: Vec<Dense>,
+    /// `inv_s = exp(10 · variance)`.
+    variance: Tensor,
+    features: usize,
+}
+
+impl ForegroundField {
+    pub fn new(
+        config: &FieldConfig,
+        varmap: &VarMap,
+        device: &Device,
+        rng: &mut StdRng,
+    ) -> candle_core::Result<Self> {
+        let grid_layout = crate::hashgrid::GridLayout::new(&config.grid);
+        let mut table = Vec::with_capacity(grid_layout.entries() * config.grid.features_per_level);
+        for _ in 0..grid_layout.entries() * config.grid.features_per_level {
+            table.push(rng.random_range(-1e-4f32..1e-4));
+        }
+        let table = register(
+            varmap,
+            "fg.grid.table",
+            Tensor::from_vec(
+                table,
+                (grid_layout.entries(), config.grid.features_per_level),
+                device,
+            )?,
+        )?;
+        let grid = HashGrid::from_table(&config.grid, table)?;
+        let h = config.hidden;
+        let input = 3 + grid.output_dim();
+        let out = 1 + config.geometry_features;
+        // Geometric initialisation (SAL): the network starts as the SDF of a sphere; the hash
+        // features start switched off so that the sphere is exact.
+        let std_hidden = (2.0 / h as f64).sqrt();
+        let mut w0 = vec![0f32; h * input];
+        for r in 0..h {
+            for c in 0..3 {
+                w0[r * input + c] = normal(rng, 0.0, std_hidden);
+            }
+        }
+        let l0 = Dense::new(varmap, "fg.sdf.0", w0, vec![0.0; h], (h, input), device)?;
+        let mut sdf_layers = vec![l0];
+        for i in 1..config.sdf_layers.max(1) {
+            let w = (0..h * h).map(|_| normal(rng, 0.0, std_hidden)).collect();
+            sdf_layers.push(Dense::new(
+                varmap,
+                &format!("fg.sdf.{i}"),
+                w,
+                vec![0.0; h],
+                (h, h),
+                device,
+            )?);
+        }
+        let mean = (std::f64::consts::PI / h as f64).sqrt();
+        let mut w2 = vec![0f32; out * h];
+        for (i, w) in w2.iter_mut().enumerate() {
+            *w = if i < h {
+                normal(rng, mean, 1e-4)
+            } else {
+                normal(rng, 0.0, 1e-2)
+            };
+        }
+        let mut b2 = vec![0f32; out];
+        b2[0] = -config.init_radius;
+        let last = format!("fg.sdf.{}", config.sdf_layers.max(1));
+        sdf_layers.push(Dense::new(varmap, &last, w2, b2, (out, h), device)?);
+        let ch = config.color_hidden;
+        let color_in = config.geometry_features + SH_DIM;
+        let color_layers = vec![
+            Dense::glorot(varmap, "fg.color.0", color_in, ch, rng, device)?,
+            Dense::glorot(varmap, "fg.color.1", ch, ch, rng, device)?,
+            Dense::glorot(varmap, "fg.color.2", ch, 3, rng, device)?,
+        ];
+        let variance = register(varmap, "fg.variance", Tensor::new(&[0.3f32], device)?)?;
+        Ok(Self {
+            grid,
+            sdf_layers,
+            color_layers,
+            variance,
+            features: config.geometry_features,
+        })
+    }
+
+    /// SDF `(n,)` and geometry feature `(n, F)` at normalised positions `(n, 3)`.
+    pub fn geometry(&self, positions: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let unit = ((positions + 1.0)? * 0.5)?;
+        let encoded = Tensor::cat(&[positions, &self.grid.forward(&unit)?], 1)?;
+        let h = mlp(&self.sdf_layers, &encoded)?;
+        let sdf = h.narrow(1, 0, 1)?.squeeze(1)?;
+        let feature = h.narrow(1, 1, self.features)?;
+        Ok((sdf, feature))
+    }
+
+    pub fn sdf(&self, positions: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.geometry(positions)?.0)
+    }
+
+    /// Colour `(n, 3)` in [0, 1] from geometry features `(n, F)` and direction encodings `(n, 16)`.
+    pub fn color(&self, feature: &Tensor, directions: &Tensor) -> candle_core::Result<Tensor> {
+        let x = Tensor::cat(&[feature, directions], 1)?;
+        candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)
+    }
+
+    /// NeuS's inverse standard deviation, `(1,)`.
+    pub fn inv_s(&self) -> candle_core::Result<Tensor> {
+        (&self.variance * 10.0)?.exp()?.clamp(1.0, 1e5)
+    }
+
+    pub fn grid_table(&self) -> &Tensor {
+        self.grid.table()
+    }
+
+    /// The SDF's gradient by central differences of step `h`, `(n, 3)`.
+    pub fn sdf_gradient(&self, positions: &Tensor, h: f32) -> candle_core::Result<Tensor> {
+        let n = positions.dim(0)?;
+        let device = positions.device();
+        let mut offsets = Vec::with_capacity(6 * 3);
+        for axis in 0..3 {
+            for sign in [1.0f32, -1.0] {
+                let mut o = [0f32; 3];
+                o[axis] = sign * h;
+                offsets.extend_from_slice(&o);
+            }
+        }
+        let offsets = Tensor::from_vec(offsets, (6, 1, 3), device)?;
+        let shifted = positions
+            .unsqueeze(0)?
+            .broadcast_add(&offsets)?
+            .reshape((6 * n, 3))?;
+        let s = self.sdf(&shifted)?.reshape((3, 2, n))?;
+        let plus = s.narrow(1, 0, 1)?.squeeze(1)?;
+        let minus = s.narrow(1, 1, 1)?.squeeze(1)?;
+        ((plus - minus)? / (2.0 * h as f64))?.t()
+    }
+}
+
+/// The background NeRF over the contracted space outside the foreground domain.
+#[derive(Debug, Clone)]
+pub struct BackgroundField {
+    grid: HashGrid,
+    density_layers: Vec<Dense>,
+    color_layers: Vec<Dense>,
+    features: usize,
+}
+
+impl BackgroundField {
+    pub fn new(
+        config: &FieldConfig,
+        varmap: &VarMap,
+        device: &Device,
+        rng: &mut StdRng,
+    ) -> candle_core::Result<Self> {
+        let layout = crate::hashgrid::GridLayout::new(&config.background_grid);
+        let f = config.background_grid.features_per_level;
+        let table: Vec<f32> = (0..layout.entries() * f)
+            .map(|_| rng.random_range(-1e-4f32..1e-4))
+            .collect();
+        let table = register(
+            varmap,
+            "bg.grid.table",
+            Tensor::from_vec(table, (layout.entries(), f), device)?,
+        )?;
+        let grid = HashGrid::from_table(&config.background_grid, table)?;
+        let h = config.background_hidden;
+        let features = 15;
+        let density_layers = vec![
+            Dense::glorot(varmap, "bg.density.0", grid.output_dim(), h, rng, device)?,
+            Dense::glorot(varmap, "bg.density.1", h, 1 + features, rng, device)?,
+        ];
+        let color_layers = vec![
+            Dense::glorot(varmap, "bg.color.0", features + SH_DIM, h, rng, device)?,
+            Dense::glorot(varmap, "bg.color.1", h, 3, rng, device)?,
+        ];
+        Ok(Self {
+            grid,
+            density_layers,
+            color_layers,
+            features,
+        })
+    }
+
+    /// Density `(n,)` and colour `(n, 3)` at contracted positions `(n, 3)` in `[-2, 2]³`, with
+    /// direction encodings `(n, 16)`.
+    pub fn forward(
+        &self,
+        contracted: &Tensor,
+        directions: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let unit = ((contracted * 0.25)? + 0.5)?;
+        let h = mlp(&self.density_layers, &self.grid.forward(&unit)?)?;
+        // Truncated exponential, shifted so that density starts small.
+        let density = (h.narrow(1, 0, 1)?.squeeze(1)? - 1.0)?
+            .clamp(-15.0, 15.0)?
+            .exp()?;
+        let feature = h.narrow(1, 1, self.features)?;
+        let x = Tensor::cat(&[&feature, directions], 1)?;
+        let color = candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)?;
+        Ok((density, color))
+    }
+}
+
+/// Seeded RNG for a model's initialisation.
+pub fn init_rng(seed: u64) -> StdRng {
+    StdRng::seed_from_u64(seed)
+}
+
+/// Whether every value of `t` is finite.
+pub fn all_finite(t: &Tensor) -> candle_core::Result<bool> {
+    let v: Vec<f32> = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+    Ok(v.iter().all(|x| x.is_finite()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn small() -> FieldConfig {
+        FieldConfig {
+            grid: HashGridConfig {
+                levels: 4,
+                log2_table_size: 12,
+                base_resolution: 8,
+                finest_resolution: 64,
+                ..HashGridConfig::default()
+            },
+            background_grid: HashGridConfig {
+                levels: 4,
+                log2_table_size: 12,
+                base_resolution: 8,
+                finest_resolution: 64,
+                ..HashGridConfig::default()
+            },
+            ..FieldConfig::default()
+        }
+    }
+
+    #[test]
+    fn the_sdf_starts_as_a_sphere_with_unit_gradient() {
+        let varmap = VarMap::new();
+        let mut rng = init_rng(1);
+        let field = ForegroundField::new(&small(), &varmap, &Device::Cpu, &mut rng).unwrap();
+        let points = Tensor::new(
+            &[
+                [0.0f32, 0.0, 0.0],
+                [0.8, 0.0, 0.0],
+                [0.0, -0.6, 0.3],
+                [0.4, 0.4, 0.4],
+            ],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let sdf: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
+        let grads: Vec<Vec<f32>> = field
+            .sdf_gradient(&points, 1e-3)
+            .unwrap()
+            .to_vec2()
+            .unwrap();
+        // A random ReLU network is only roughly a sphere: check sign and slope.
+        assert!(sdf[0] < 0.0 && sdf[1] > 0.0, "{sdf:?}");
+        for g in &grads[1..] {
+            let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            assert!((0.5..1.6).contains(&norm), "{grads:?}");
+        }
+    }
+
+    #[test]
+    fn spherical_harmonics_have_the_right_size_and_constant_term() {
+        let sh = spherical_harmonics(&[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]);
+        assert_eq!(sh.len(), 32);
+        assert!((sh[0] - 0.282_094_8).abs() < 1e-6);
+        assert!((sh[2] - 0.488_602_5).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,533 @@
+//! Multiresolution hash encoding (Instant-NGP) as a candle custom op.
+//!
+//! Positions are in the unit cube. Each level has its own slice of one table of shape
+//! `(entries, features_per_level)`: coarse levels whose vertex grid fits are indexed densely,
+//! finer ones through the spatial hash. The op's forward and backward run on the CPU with rayon;
+//! the backward gives the table's gradient (positions get none: normals and the eikonal term
+//! come from finite differences of the field).
+
+use std::sync::Arc;
+
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use candle_nn::{Init, VarBuilder};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+/// Points per rayon task in the forward pass.
+const CHUNK: usize = 512;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HashGridConfig {
+    pub levels: usize,
+    pub features_per_level: usize,
+    pub log2_table_size: u32,
+    pub base_resolution: u32,
+    pub finest_resolution: u32,
+    /// Smoothstep instead of linear interpolation weights inside a cell.
+    pub smoothstep: bool,
+}
+
+impl Default for HashGridConfig {
+    fn default() -> Self {
+        Self {
+            levels: 16,
+            features_per_level: 2,
+            log2_table_size: 19,
+            base_resolution: 16,
+            finest_resolution: 2048,
+            smoothstep: false,
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Level {
+    resolution: u32,
+    offset: usize,
+    size: usize,
+    dense: bool,
+}
+
+/// Where each level lives in the table.
+#[derive(Debug)]
+pub struct GridLayout {
+    levels: Vec<Level>,
+    features: usize,
+    smoothstep: bool,
+    entries: usize,
+}
+
+impl GridLayout {
+    pub fn new(config: &HashGridConfig) -> Self {
+        let table = 1usize << config.log2_table_size;
+        let base = config.base_resolution.max(1) as f64;
+        let finest = (config.finest_resolution as f64).max(base);
+        let growth = if config.levels > 1 {
+            ((finest.ln() - base.ln()) / (config.levels - 1) as f64).exp()
+        } else {
+            1.0
+        };
+        let mut offset = 0;
+        let levels = (0..config.levels)
+            .map(|l| {
+                let resolution = ((base * growth.powi(l as i32)) + 1e-6).floor().max(1.0) as u32;
+                let vertices = (resolution as u64 + 1).pow(3);
+                let dense = vertices <= table as u64;
+                let size = if dense { vertices as usize } else { table };
+                let level = Level {
+                    resolution,
+                    offset,
+                    size,
+                    dense,
+                };
+                offset += size;
+                level
+            })
+            .collect();
+        Self {
+            levels,
+            features: config.features_per_level,
+            smoothstep: config.smoothstep,
+            entries: offset,
+        }
+    }
+
+    /// Rows of the table.
+    pub fn entries(&self) -> usize {
+        self.entries
+    }
+
+    /// Width of the encoding: levels × features per level.
+    pub fn output_dim(&self) -> usize {
+        self.levels.len() * self.features
+    }
+
+    pub fn resolutions(&self) -> Vec<u32> {
+        self.levels.iter().map(|l| l.resolution).collect()
+    }
+
+    /// The encoding of one point, written into `out` (length `output_dim`).
+    fn encode_point(&self, table: &[f32], position: [f32; 3], out: &mut [f32]) {
+        let f = self.features;
+        let mut corners = [(0usize, 0f32); 8];
+        for (li, level) in self.levels.iter().enumerate() {
+            level_corners(level, position, self.smoothstep, &mut corners);
+            let dst = &mut out[li * f..(li + 1) * f];
+            dst.fill(0.0);
+            for &(index, weight) in &corners {
+                let src = &table[index * f..(index + 1) * f];
+                for (d, s) in dst.iter_mut().zip(src) {
+                    *d += weight * s;
+                }
+            }
+        }
+    }
+}
+
+#[inline]
+fn corner_index(level: &Level, c: [u32; 3]) -> usize {
+    if level.dense {
+        let r = level.resolution as usize + 1;
+        c[0] as usize + r * (c[1] as usize + r * c[2] as usize)
+    } else {
+        let h = c[0] ^ c[1].wrapping_mul(2_654_435_761) ^ c[2].wrapping_mul(805_459_861);
+        (h as usize) & (level.size - 1)
+    }
+}
+
+/// Table rows (absolute) and interpolation weights of the 8 corners around `position`.
+#[inline]
+fn level_corners(level: &Level, position: [f32; 3], smoothstep: bool, out: &mut [(usize, f32); 8]) {
+    let r = level.resolution as f32;
+    let mut cell = [0u32; 3];
+    let mut t = [0f32; 3];
+    for a in 0..3 {
+        let p = if position[a].is_finite() {
+            position[a].clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        let x = p * r;
+        let c = (x.floor() as u32).min(level.resolution - 1);
+        let mut frac = x - c as f32;
+        if smoothstep {
+            frac = frac * frac * (3.0 - 2.0 * frac);
+        }
+        cell[a] = c;
+        t[a] = frac;
+    }
+    for (k, slot) in out.iter_mut().enumerate() {
+        let mut weight = 1.0;
+        let mut c = [0u32; 3];
+        for a in 0..3 {
+            let bit = ((k >> a) & 1) as u32;
+            c[a] = cell[a] + bit;
+            weight *= if bit == 1 { t[a] } else { 1.0 - t[a] };
+        }
+        *slot = (level.offset + corner_index(level, c), weight);
+    }
+}
+
+fn contiguous_f32<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    what: &str,
+) -> candle_core::Result<&'a [f32]> {
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        candle_core::bail!("hash grid: {what} must be contiguous")
+    };
+    match storage {
+        CpuStorage::F32(values) => Ok(&values[start..end]),
+        _ => candle_core::bail!("hash grid: {what} must be f32"),
+    }
+}
+
+fn positions_of<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+) -> candle_core::Result<(&'a [f32], usize)> {
+    let (n, three) = layout.shape().dims2()?;
+    if three != 3 {
+        candle_core::bail!(
+            "hash grid: positions must be (n, 3), got {:?}",
+            layout.shape()
+        )
+    }
+    Ok((contiguous_f32(storage, layout, "positions")?, n))
+}
+
+struct Encode {
+    layout: Arc<GridLayout>,
+}
+
+impl CustomOp2 for Encode {
+    fn name(&self) -> &'static str {
+        "hash-grid-encode"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (positions, n) = positions_of(s1, l1)?;
+        let (entries, features) = l2.shape().dims2()?;
+        if entries != self.layout.entries || features != self.layout.features {
+            candle_core::bail!(
+                "hash grid: table must be ({}, {}), got {:?}",
+                self.layout.entries,
+                self.layout.features,
+                l2.shape()
+            )
+        }
+        let table = contiguous_f32(s2, l2, "table")?;
+        let width = self.layout.output_dim();
+        let mut out = vec![0f32; n * width];
+        out.par_chunks_mut(width * CHUNK)
+            .zip(positions.par_chunks(3 * CHUNK))
+            .for_each(|(rows, points)| {
+                for (row, p) in rows.chunks_mut(width).zip(points.chunks_exact(3)) {
+                    self.layout.encode_point(table, [p[0], p[1], p[2]], row);
+                }
+            });
+        Ok((CpuStorage::F32(out), Shape::from((n, width))))
+    }
+
+    fn bwd(
+        &self,
+        positions: &Tensor,
+        _table: &Tensor,
+        _res: &Tensor,
+        grad_res: &Tensor,
+    ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        let grad_table = positions.contiguous()?.apply_op2_no_bwd(
+            &grad_res.contiguous()?,
+            &EncodeBackward {
+                layout: self.layout.clone(),
+            },
+        )?;
+        Ok((None, Some(grad_table)))
+    }
+}
+
+/// The table's gradient from the output's: each level scatters into its own slice, so levels
+/// run in parallel without atomics.
+struct EncodeBackward {
+    layout: Arc<GridLayout>,
+}
+
+impl CustomOp2 for EncodeBackward {
+    fn name(&self) -> &'static str {
+        "hash-grid-encode-backward"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<(CpuStorage, Shape)> {
+        let (positions, n) = positions_of(s1, l1)?;
+        let width = self.layout.output_dim();
+        if l2.shape().dims2()? != (n, width) {
+            candle_core::bail!(
+                "hash grid: output gradient must be ({n}, {width}), got {:?}",
+                l2.shape()
+            )
+        }
+        let grad_out = contiguous_f32(s2, l2, "output gradient")?;
+        let f = self.layout.features;
+        let mut grad = vec![0f32; self.layout.entries * f];
+        let mut slices = Vec::with_capacity(self.layout.levels.len());
+        let mut rest = grad.as_mut_slice();
+        for level in &self.layout.levels {
+            let (head, tail) = rest.split_at_mut(level.size * f);
+            slices.push(head);
+            rest = tail;
+        }
+        let smoothstep = self.layout.smoothstep;
+        slices
+            .into_par_iter()
+            .zip(self.layout.levels.par_iter())
+            .enumerate()
+            .for_each(|(li, (slice, level))| {
+                let mut corners = [(0usize, 0f32); 8];
+                for (i, p) in positions.chunks_exact(3).enumerate() {
+                    let g = &grad_out[i * width + li * f..i * width + (li + 1) * f];
+                    if g.iter().all(|v| *v == 0.0) {
+                        continue;
+                    }
+                    level_corners(level, [p[0], p[1], p[2]], smoothstep, &mut corners);
+                    for &(index, weight) in &corners {
+                        let local = index - level.offset;
+                        let dst = &mut slice[local * f..(local + 1) * f];
+                        for (d, gv) in dst.iter_mut().zip(g) {
+                            *d += weight * gv;
+                        }
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(grad), Shape::from((self.layout.entries, f))))
+    }
+}
+
+/// A hash-grid encoding whose table is a trainable variable.
+#[derive(Debug, Clone)]
+pub struct HashGrid {
+    layout: Arc<GridLayout>,
+    table: Tensor,
+}
+
+impl HashGrid {
+    /// The table is created (or loaded) under `vb` as `table`, initialised uniform in ±1e-4.
+    pub fn new(config: &HashGridConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+        let layout = Arc::new(GridLayout::new(config));
+        let table = vb.get_with_hints(
+            (layout.entries, layout.features),
+            "table",
+            Init::Uniform {
+                lo: -1e-4,
+                up: 1e-4,
+            },
+        )?;
+        Ok(Self { layout, table })
+    }
+
+    pub fn from_table(config: &HashGridConfig, table: Tensor) -> candle_core::Result<Self> {
+        let layout = Arc::new(GridLayout::new(config));
+        if table.dims() != [layout.entries, layout.features] || table.dtype() != DType::F32 {
+            candle_core::bail!(
+                "hash grid: table must be f32 ({}, {}), got {:?} {:?}",
+                layout.entries,
+                layout.features,
+                table.dtype(),
+                table.dims()
+            )
+        }
+        Ok(Self { layout, table })
+    }
+
+    pub fn layout(&self) -> &GridLayout {
+        &self.layout
+    }
+
+    pub fn table(&self) -> &Tensor {
+        &self.table
+    }
+
+    pub fn output_dim(&self) -> usize {
+        self.layout.output_dim()
+    }
+
+    /// Encodes `(n, 3)` positions in the unit cube (clamped) into `(n, levels × features)`.
+    pub fn forward(&self, positions: &Tensor) -> candle_core::Result<Tensor> {
+        positions.contiguous()?.apply_op2(
+            &self.table,
+            Encode {
+                layout: self.layout.clone(),
+            },
+        )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    fn small_config() -> HashGridConfig {
+        HashGridConfig {
+            levels: 4,
+            features_per_level: 2,
+            log2_table_size: 10,
+            base_resolution: 4,
+            finest_resolution: 32,
+            smoothstep: false,
+        }
+    }
+
+    fn random_grid(config: &HashGridConfig, seed: u64) -> (Var, HashGrid) {
+        let layout = GridLayout::new(config);
+        let mut rng = StdRng::seed_from_u64(seed);
+        let values: Vec<f32> = (0..layout.entries() * config.features_per_level)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let var = Var::from_vec(
+            values,
+            (layout.entries(), config.features_per_level),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let grid = HashGrid::from_table(config, var.as_tensor().clone()).unwrap();
+        (var, grid)
+    }
+
+    #[test]
+    fn levels_grow_geometrically_and_coarse_ones_are_dense() {
+        let layout = GridLayout::new(&HashGridConfig::default());
+        let res = layout.resolutions();
+        assert_eq!(res.len(), 16);
+        assert_eq!(res[0], 16);
+        assert!((2040..=2048).contains(&res[15]), "{res:?}");
+        assert!(res.windows(2).all(|w| w[1] > w[0]));
+        assert!(layout.levels[0].dense && !layout.levels[15].dense);
+        assert!(layout.levels.iter().all(|l| l.size <= 1 << 19));
+        assert_eq!(layout.output_dim(), 32);
+    }
+
+    #[test]
+    fn a_vertex_reads_its_table_row_and_interpolation_is_continuous() {
+        let config = HashGridConfig {
+            levels: 1,
+            base_resolution: 4,
+            finest_resolution: 4,
+            ..small_config()
+        };
+        let (var, grid) = random_grid(&config, 1);
+        let table: Vec<Vec<f32>> = var.as_tensor().to_vec2().unwrap();
+        // Vertex (1, 2, 3) of a 5³ dense grid sits at (0.25, 0.5, 0.75).
+        let at = Tensor::new(&[[0.25f32, 0.5, 0.75]], &Device::Cpu).unwrap();
+        let out: Vec<Vec<f32>> = grid.forward(&at).unwrap().to_vec2().unwrap();
+        let row = &table[1 + 5 * (2 + 5 * 3)];
+        assert!((out[0][0] - row[0]).abs() < 1e-5 && (out[0][1] - row[1]).abs() < 1e-5);
+        let eps = 1e-4f32;
+        let pair = Tensor::new(
+            &[[0.5 - eps, 0.3, 0.6], [0.5 + eps, 0.3, 0.6]],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let out: Vec<Vec<f32>> = grid.forward(&pair).unwrap().to_vec2().unwrap();
+        assert!((out[0][0] - out[1][0]).abs() < 1e-2);
+    }
+
+    #[test]
+    fn table_gradient_matches_finite_differences() {
+        for smoothstep in [false, true] {
+            let config = HashGridConfig {
+                smoothstep,
+                ..small_config()
+            };
+            let (var, grid) = random_grid(&config, 2);
+            let mut rng = StdRng::seed_from_u64(3);
+            let n = 64;
+            let points: Vec<f32> = (0..n * 3).map(|_| rng.random_range(0.0..1.0)).collect();
+            let positions = Tensor::from_vec(points, (n, 3), &Device::Cpu).unwrap();
+            let width = grid.output_dim();
+            let weights: Vec<f32> = (0..n * width)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let weights = Tensor::from_vec(weights, (n, width), &Device::Cpu).unwrap();
+            let loss = |g: &HashGrid| {
+                g.forward(&positions)
+                    .unwrap()
+                    .mul(&weights)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+            };
+            let loss_f64 = |g: &HashGrid| -> f64 {
+                let out: Vec<f32> = g
+                    .forward(&positions)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1()
+                    .unwrap();
+                let w: Vec<f32> = weights.flatten_all().unwrap().to_vec1().unwrap();
+                out.iter()
+                    .zip(&w)
+                    .map(|(o, w)| (*o as f64 * *w as f64).powi(2))
+                    .sum()
+            };
+            let grads = loss(&grid).backward().unwrap();
+            let analytic: Vec<Vec<f32>> = grads.get(var.as_tensor()).unwrap().to_vec2().unwrap();
+            let table: Vec<Vec<f32>> = var.as_tensor().to_vec2().unwrap();
+            let entries = table.len();
+            let mut checked = 0;
+            for row in (0..entries).step_by(entries / 97 + 1) {
+                for col in 0..2 {
+                    let h = 1e-2f32;
+                    let mut shifted = table.clone();
+                    shifted[row][col] += h;
+                    let plus = grid_with(&config, &shifted);
+                    shifted[row][col] -= 2.0 * h;
+                    let minus = grid_with(&config, &shifted);
+                    let numeric = ((loss_f64(&plus) - loss_f64(&minus)) / (2.0 * h as f64)) as f32;
+                    let a = analytic[row][col];
+                    assert!(
+                        (numeric - a).abs() <= 1e-3 * (1.0 + a.abs()),
+                        "smoothstep {smoothstep} row {row} col {col}: {a} vs {numeric}"
+                    );
+                    checked += usize::from(a != 0.0);
+                }
+            }
+            assert!(checked > 10, "too few touched rows checked: {checked}");
+        }
+    }
+
+    fn grid_with(config: &HashGridConfig, table: &[Vec<f32>]) -> HashGrid {
+        let flat: Vec<f32> = table.iter().flatten().copied().collect();
+        let t = Tensor::from_vec(flat, (table.len(), table[0].len()), &Device::Cpu).unwrap();
+        HashGrid::from_table(config, t).unwrap()
+    }
+
+    #[test]
+    fn wrong_shapes_are_errors() {
+        let config = small_config();
+        let (_, grid) = random_grid(&config, 4);
+        let bad = Tensor::zeros((5, 2), DType::F32, &Device::Cpu).unwrap();
+        assert!(grid.forward(&bad).is_err());
+        let wrong_table = Tensor::zeros((7, 2), DType::F32, &Device::Cpu).unwrap();
+        assert!(HashGrid::from_table(&config, wrong_table).is_err());
+        let out_of_cube = Tensor::new(&[[-3.0f32, 2.0, f32::NAN]], &Device::Cpu).unwrap();
+        let v: Vec<Vec<f32>> = grid.forward(&out_of_cube).unwrap().to_vec2().unwrap();
+        assert!(v[0].iter().all(|x| x.is_finite()));
+    }
+}

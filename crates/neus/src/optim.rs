@@ -1,0 +1,124 @@
+//! Adam on host memory. Hash-grid tables are updated lazily: an entry whose gradient is
+//! exactly zero this step (no sample touched it) keeps its value and moments, as Instant-NGP
+//! does, which also keeps a large table's step cheap.
+
+use candle_core::backprop::GradStore;
+use candle_core::{Tensor, Var};
+use rayon::prelude::*;
+
+struct Slot {
+    var: Var,
+    first: Vec<f32>,
+    second: Vec<f32>,
+    sparse: bool,
+    lr_scale: f64,
+    eps: f32,
+}
+
+pub struct Adam {
+    slots: Vec<Slot>,
+    beta1: f32,
+    beta2: f32,
+    steps: i32,
+}
+
+impl Adam {
+    pub fn new() -> Self {
+        Self {
+            slots: Vec::new(),
+            beta1: 0.9,
+            beta2: 0.99,
+            steps: 0,
+        }
+    }
+
+    /// Adds a variable; `sparse` for hash tables, `lr_scale` multiplies the step's rate.
+    pub fn add(&mut self, var: Var, sparse: bool, lr_scale: f64) {
+        let n = var.elem_count();
+        self.slots.push(Slot {
+            var,
+            first: vec![0.0; n],
+            second: vec![0.0; n],
+            sparse,
+            lr_scale,
+            eps: if sparse { 1e-15 } else { 1e-8 },
+        });
+    }
+
+    pub fn step(&mut self, grads: &GradStore, lr: f64) -> candle_core::Result<()> {
+        self.steps += 1;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(self.steps);
+        let c2 = 1.0 - b2.powi(self.steps);
+        for slot in &mut self.slots {
+            let Some(grad) = grads.get(slot.var.as_tensor()) else {
+                continue;
+            };
+            let g: Vec<f32> = grad.flatten_all()?.to_vec1()?;
+            let mut theta: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
+            let rate = (lr * slot.lr_scale) as f32;
+            let (sparse, eps) = (slot.sparse, slot.eps);
+            theta
+                .par_chunks_mut(4096)
+                .zip(slot.first.par_chunks_mut(4096))
+                .zip(slot.second.par_chunks_mut(4096))
+                .zip(g.par_chunks(4096))
+                .for_each(|(((p, m), v), g)| {
+                    for i in 0..p.len() {
+                        let gi = g[i];
+                        if sparse && gi == 0.0 {
+                            continue;
+                        }
+                        m[i] = b1 * m[i] + (1.0 - b1) * gi;
+                        v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
+                        let m_hat = m[i] / c1;
+                        let v_hat = v[i] / c2;
+                        p[i] -= rate * m_hat / (v_hat.sqrt() + eps);
+                    }
+                });
+            let shape = slot.var.shape().clone();
+            slot.var
+                .set(&Tensor::from_vec(theta, shape, slot.var.device())?)?;
+        }
+        Ok(())
+    }
+}
+
+impl Default for Adam {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn minimises_a_quadratic_and_sparse_entries_without_gradient_stay() {
+        let dense = Var::new(&[3.0f32, -2.0], &Device::Cpu).unwrap();
+        let table = Var::new(&[1.0f32, 5.0], &Device::Cpu).unwrap();
+        let mut adam = Adam::new();
+        adam.add(dense.clone(), false, 1.0);
+        adam.add(table.clone(), true, 1.0);
+        let mask = Tensor::new(&[1.0f32, 0.0], &Device::Cpu).unwrap();
+        for _ in 0..500 {
+            let loss = (dense.as_tensor().sqr().unwrap().sum_all().unwrap()
+                + table
+                    .as_tensor()
+                    .mul(&mask)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap())
+            .unwrap();
+            adam.step(&loss.backward().unwrap(), 0.05).unwrap();
+        }
+        let d: Vec<f32> = dense.as_tensor().to_vec1().unwrap();
+        let t: Vec<f32> = table.as_tensor().to_vec1().unwrap();
+        assert!(d.iter().all(|x| x.abs() < 0.05), "{d:?}");
+        assert!(t[0].abs() < 0.05 && t[1] == 5.0, "{t:?}");
+    }
+}

@@ -1,0 +1,209 @@
+//! Training on the tiny ray-traced ball scene.
+
+use nalgebra::Vector3;
+
+use crate::ball::{RADIUS, center, domain, images, priors, render_view, view};
+use crate::*;
+
+fn tiny_config(iterations: usize) -> TrainConfig {
+    let grid = HashGridConfig {
+        levels: 8,
+        features_per_level: 2,
+        log2_table_size: 14,
+        base_resolution: 8,
+        finest_resolution: 128,
+        smoothstep: false,
+    };
+    TrainConfig {
+        iterations,
+        rays_per_batch: 256,
+        field: FieldConfig {
+            grid: grid.clone(),
+            hidden: 32,
+            color_hidden: 32,
+            background_grid: HashGridConfig {
+                levels: 6,
+                log2_table_size: 14,
+                finest_resolution: 128,
+                ..grid
+            },
+            background_hidden: 32,
+            ..FieldConfig::default()
+        },
+        render: RenderConfig {
+            foreground_samples: 32,
+            background_samples: 16,
+            ..RenderConfig::default()
+        },
+        learning_rate: 5e-3,
+        warmup: 20,
+        eikonal_points: 256,
+        prior_points: 256,
+        occupancy_resolution: 32,
+        occupancy_start: 100,
+        occupancy_every: 20,
+        mesh_resolution: 48,
+        ..TrainConfig::preset(Preset::Preview)
+    }
+}
+
+fn iou(a: &[bool], b: &[bool]) -> f64 {
+    let inter = a.iter().zip(b).filter(|(x, y)| **x && **y).count();
+    let union = a.iter().zip(b).filter(|(x, y)| **x || **y).count();
+    inter as f64 / union.max(1) as f64
+}
+
+#[test]
+fn a_few_hundred_steps_give_masks_of_unseen_views_and_a_mesh_of_the_ball() {
+    let size = (64, 48);
+    let domain = domain();
+    let mut trainer = Trainer::new(
+        images(16, size),
+        domain,
+        priors(&domain),
+        tiny_config(400),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let mut last = StepStats::default();
+    while !trainer.is_done() {
+        last = trainer.train_step().unwrap();
+    }
+    trainer.check_surface().unwrap();
+    // Views between the training ones.
+    let mut ious = Vec::new();
+    for i in [1, 7] {
+        let v = view(2 * i + 1, 32, size);
+        let (_, truth) = render_view(&v);
+        let mask = render_mask(&trainer.model, &trainer.occupancy, &v, 4).unwrap();
+        ious.push(iou(&mask, &truth));
+    }
+    eprintln!("held-out mask IoU {ious:?}, {last:?}");
+    assert!(
+        ious.iter().all(|v| *v >= 0.8),
+        "held-out mask IoU {ious:?}, {last:?}"
+    );
+    assert!(last.psnr > 15.0, "{last:?}");
+    let mesh = extract_mesh(&trainer.model, 48).unwrap();
+    assert!(!mesh.faces.is_empty());
+    let (lo, hi) = mesh.bounds().unwrap();
+    let extent = hi - lo;
+    assert!(
+        (extent.x - 2.0 * RADIUS).abs() < 0.08 && (extent.y - 2.0 * RADIUS).abs() < 0.08,
+        "{extent:?}"
+    );
+    let mean_radius: f64 = mesh
+        .vertices
+        .iter()
+        .map(|v| (v - center()).norm())
+        .sum::<f64>()
+        / mesh.vertices.len() as f64;
+    assert!(
+        (mean_radius - RADIUS).abs() < 0.03,
+        "mean radius {mean_radius}"
+    );
+    assert!(
+        mesh.colors
+            .as_ref()
+            .is_some_and(|c| c.len() == mesh.vertices.len())
+    );
+}
+
+#[test]
+fn checkpoints_resume_the_step_and_refuse_other_settings() {
+    let size = (32, 24);
+    let domain = domain();
+    let mut trainer = Trainer::new(
+        images(4, size),
+        domain,
+        priors(&domain),
+        tiny_config(20),
+        &Device::Cpu,
+    )
+    .unwrap();
+    for _ in 0..5 {
+        trainer.train_step().unwrap();
+    }
+    let dir = std::env::temp_dir().join(format!("neus-ckpt-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("checkpoint.safetensors");
+    trainer.save_checkpoint(&path).unwrap();
+    let probe = [[0.1f32, 0.2, 0.3], [0.0, 0.0, 0.0]];
+    let before = trainer.model.sdf_values(&probe, 16).unwrap();
+
+    let mut resumed = Trainer::new(
+        images(4, size),
+        domain,
+        priors(&domain),
+        tiny_config(20),
+        &Device::Cpu,
+    )
+    .unwrap();
+    resumed.load_checkpoint(&path).unwrap();
+    assert_eq!(resumed.step_index(), 5);
+    assert_eq!(resumed.model.sdf_values(&probe, 16).unwrap(), before);
+
+    let mut other = Trainer::new(
+        images(4, size),
+        domain,
+        priors(&domain),
+        tiny_config(30),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert!(matches!(
+        other.load_checkpoint(&path),
+        Err(NeusError::Checkpoint(_))
+    ));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn an_empty_field_and_bad_inputs_are_reported() {
+    let size = (32, 24);
+    let domain = domain();
+    let mut config = tiny_config(1);
+    config.field.init_radius = -5.0;
+    let trainer = Trainer::new(
+        images(2, size),
+        domain,
+        Priors::default(),
+        config,
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert!(matches!(
+        trainer.check_surface(),
+        Err(NeusError::Diverged(_))
+    ));
+    assert!(matches!(
+        Trainer::new(
+            Vec::new(),
+            domain,
+            Priors::default(),
+            tiny_config(1),
+            &Device::Cpu
+        ),
+        Err(NeusError::NoViews)
+    ));
+    let mut bad = images(1, size);
+    bad[0].rgb.pop();
+    assert!(matches!(
+        Trainer::new(bad, domain, Priors::default(), tiny_config(1), &Device::Cpu),
+        Err(NeusError::BadImage(_))
+    ));
+    let far = Domain::from_bounds(
+        Vector3::new(50.0, 50.0, 50.0),
+        Vector3::new(51.0, 51.0, 51.0),
+    );
+    assert!(matches!(
+        Trainer::new(
+            images(2, size),
+            far,
+            Priors::default(),
+            tiny_config(1),
+            &Device::Cpu
+        ),
+        Err(NeusError::RegionNotSeen)
+    ));
+}

@@ -1,0 +1,569 @@
+//! Training: ray batches from the views, the losses of the paper's eq. 7, the schedule, and
+//! checkpoints.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::composite::{FOREGROUND_OPACITY, RED};
+use crate::error::NeusError;
+use crate::field::{FieldConfig, all_finite};
+use crate::hashgrid::HashGridConfig;
+use crate::model::{RayBatch, RenderConfig, SceneModel};
+use crate::optim::Adam;
+use crate::scene::{Domain, OccupancyGrid, View};
+
+/// One view with its image: `rgb` holds `width × height × 3` values in [0, 1], rows top first.
+#[derive(Debug, Clone)]
+pub struct TrainingImage {
+    pub view: View,
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<f32>,
+}
+
+/// A point prior in normalised coordinates with its threshold (normalised units): for
+/// foreground points the SDF's magnitude should stay below it (eq. 6), for ground points above
+/// it (eq. 5).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PointPrior {
+    pub position: [f32; 3],
+    pub threshold: f32,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct Priors {
+    pub foreground: Vec<PointPrior>,
+    pub ground: Vec<PointPrior>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Preset {
+    Preview,
+    Standard,
+    High,
+}
+
+impl Preset {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Preset::Preview => "preview",
+            Preset::Standard => "standard",
+            Preset::High => "high",
+        }
+    }
+
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "preview" => Some(Preset::Preview),
+            "standard" => Some(Preset::Standard),
+            "high" => Some(Preset::High),
+            _ => None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub iterations: usize,
+    pub rays_per_batch: usize,
+    pub field: FieldConfig,
+    pub render: RenderConfig,
+    pub learning_rate: f64,
+    /// Hash tables learn this many times faster than the MLPs.
+    pub grid_lr_scale: f64,
+    pub warmup: usize,
+    pub eikonal_weight: f64,
+    pub eikonal_points: usize,
+    /// Weight of `L_fg` and `L_g`, cosine-annealed to zero over `prior_anneal` of training.
+    pub prior_weight: f64,
+    pub prior_anneal: f64,
+    pub prior_points: usize,
+    /// Weight of the beta prior on foreground opacity.
+    pub opacity_weight: f64,
+    pub occupancy_resolution: usize,
+    pub occupancy_every: usize,
+    pub occupancy_start: usize,
+    pub mesh_resolution: usize,
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    pub fn preset(preset: Preset) -> Self {
+        let base = Self {
+            iterations: 2000,
+            rays_per_batch: 512,
+            field: FieldConfig::default(),
+            render: RenderConfig::default(),
+            learning_rate: 1e-3,
+            grid_lr_scale: 10.0,
+            warmup: 100,
+            eikonal_weight: 0.1,
+            eikonal_points: 1024,
+            prior_weight: 0.1,
+            prior_anneal: 0.25,
+            prior_points: 1024,
+            opacity_weight: 0.01,
+            occupancy_resolution: 64,
+            occupancy_every: 16,
+            occupancy_start: 200,
+            mesh_resolution: 192,
+            seed: 0,
+        };
+        match preset {
+            Preset::Preview => Self {
+                field: FieldConfig {
+                    grid: HashGridConfig {
+                        log2_table_size: 17,
+                        finest_resolution: 1024,
+                        ..HashGridConfig::default()
+                    },
+                    ..FieldConfig::default()
+                },
+                ..base
+            },
+            Preset::Standard => Self {
+                iterations: 8000,
+                rays_per_batch: 1024,
+                mesh_resolution: 256,
+                ..base
+            },
+            Preset::High => Self {
+                iterations: 20000,
+                rays_per_batch: 2048,
+                render: RenderConfig {
+                    foreground_samples: 96,
+                    ..RenderConfig::default()
+                },
+                mesh_resolution: 384,
+                ..base
+            },
+        }
+    }
+}
+
+/// Losses of one step.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StepStats {
+    pub step: usize,
+    pub loss: f32,
+    pub color_l1: f32,
+    pub psnr: f32,
+    pub eikonal: f32,
+    pub foreground_prior: f32,
+    pub ground_prior: f32,
+    pub inv_s: f32,
+    /// Wall time of the step's parts: occupancy update, sampling and rendering (forward),
+    /// regularisers (forward), backward, optimiser.
+    pub seconds: StepSeconds,
+}
+
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct StepSeconds {
+    pub occupancy: f64,
+    pub render: f64,
+    pub regularizers: f64,
+    pub backward: f64,
+    pub optimizer: f64,
+}
+
+pub struct Trainer {
+    pub model: SceneModel,
+    pub occupancy: OccupancyGrid,
+    pub config: TrainConfig,
+    images: Vec<TrainingImage>,
+    /// (image, pixel) of every pixel whose ray meets the domain.
+    pool: Vec<(u32, u32)>,
+    priors: Priors,
+    adam: Adam,
+    step: usize,
+    rng: StdRng,
+}
+
+impl Trainer {
+    pub fn new(
+        images: Vec<TrainingImage>,
+        domain: Domain,
+        priors: Priors,
+        config: TrainConfig,
+        device: &Device,
+    ) -> Result<Self, NeusError> {
+        if images.is_empty() {
+            return Err(NeusError::NoViews);
+        }
+        for (i, im) in images.iter().enumerate() {
+            if im.rgb.len() != im.width as usize * im.height as usize * 3 {
+                return Err(NeusError::BadImage(format!(
+                    "image {i}: {} values for {}x{}",
+                    im.rgb.len(),
+                    im.width,
+                    im.height
+                )));
+            }
+        }
+        let model = SceneModel::new(
+            &config.field,
+            config.render.clone(),
+            domain,
+            device,
+            config.seed,
+        )?;
+        let occupancy = OccupancyGrid::full(config.occupancy_resolution, &domain);
+        let mut pool = Vec::new();
+        for (i, im) in images.iter().enumerate() {
+            for y in 0..im.height {
+                for x in 0..im.width {
+                    let (o, d) = im.view.ray(&domain, f64::from(x), f64::from(y));
+                    if domain.intersect(o, d).is_some() {
+                        pool.push((i as u32, y * im.width + x));
+                    }
+                }
+            }
+        }
+        if pool.is_empty() {
+            return Err(NeusError::RegionNotSeen);
+        }
+        let mut adam = Adam::new();
+        let data = model.varmap.data().lock().expect("varmap lock poisoned");
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for name in names {
+            let table = name.ends_with("grid.table");
+            adam.add(
+                data[name].clone(),
+                table,
+                if table { config.grid_lr_scale } else { 1.0 },
+            );
+        }
+        drop(data);
+        let rng = StdRng::seed_from_u64(config.seed ^ 0x9e37_79b9_7f4a_7c15);
+        Ok(Self {
+            model,
+            occupancy,
+            config,
+            images,
+            pool,
+            priors,
+            adam,
+            step: 0,
+            rng,
+        })
+    }
+
+    pub fn step_index(&self) -> usize {
+        self.step
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.step >= self.config.iterations
+    }
+
+    fn learning_rate(&self) -> f64 {
+        let c = &self.config;
+        let s = self.step as f64;
+        let warm = (s / c.warmup.max(1) as f64).min(1.0);
+        // Exponential decay to a tenth by the end.
+        let progress = (s / c.iterations.max(1) as f64).min(1.0);
+        c.learning_rate * warm.max(0.01) * 0.1f64.powf(progress)
+    }
+
+    fn prior_weight(&self) -> f64 {
+        let c = &self.config;
+        let end = c.prior_anneal * c.iterations as f64;
+        if end <= 0.0 || self.step as f64 >= end {
+            return 0.0;
+        }
+        c.prior_weight * 0.5 * (1.0 + (std::f64::consts::PI * self.step as f64 / end).cos())
+    }
+
+    /// Re-marks the occupancy grid from the current SDF.
+    pub fn update_occupancy(&mut self) -> candle_core::Result<()> {
+        let centers = self.occupancy.cell_centers();
+        let sdf = self.model.sdf_values(&centers, 65_536)?;
+        let inv_s = self.model.foreground.inv_s()?.to_vec1::<f32>()?[0];
+        let threshold = self.occupancy.cell_diagonal().max(4.0 / inv_s);
+        self.occupancy.update(&sdf, threshold);
+        Ok(())
+    }
+
+    fn sample_rays(&mut self) -> (RayBatch, Vec<f32>) {
+        let n = self.config.rays_per_batch;
+        let mut rays = RayBatch::default();
+        let mut target = Vec::with_capacity(n * 3);
+        while rays.len() < n {
+            let (image, pixel) = self.pool[self.rng.random_range(0..self.pool.len())];
+            let im = &self.images[image as usize];
+            let (x, y) = (pixel % im.width, pixel / im.width);
+            let jx = self.rng.random_range(-0.5..0.5);
+            let jy = self.rng.random_range(-0.5..0.5);
+            let (o, d) = im
+                .view
+                .ray(&self.model.domain, f64::from(x) + jx, f64::from(y) + jy);
+            if rays.push(&self.model.domain, &self.occupancy, o, d) {
+                let p = pixel as usize * 3;
+                target.extend_from_slice(&im.rgb[p..p + 3]);
+            }
+        }
+        (rays, target)
+    }
+
+    fn random_domain_points(&mut self, n: usize) -> Vec<f32> {
+        let half = self.model.domain.normalized_half();
+        let mut out = Vec::with_capacity(n * 3);
+        let fg = &self.priors.foreground;
+        for i in 0..n {
+            if i % 2 == 1 && !fg.is_empty() {
+                let p = fg[self.rng.random_range(0..fg.len())].position;
+                for v in p {
+                    out.push(v + self.rng.random_range(-0.05..0.05));
+                }
+            } else {
+                for h in half {
+                    out.push(self.rng.random_range(-h..h));
+                }
+            }
+        }
+        out
+    }
+
+    fn prior_batch(&mut self, ground: bool) -> Option<(Tensor, Tensor)> {
+        let list = if ground {
+            &self.priors.ground
+        } else {
+            &self.priors.foreground
+        };
+        if list.is_empty() {
+            return None;
+        }
+        let n = self.config.prior_points.min(list.len());
+        let mut positions = Vec::with_capacity(n * 3);
+        let mut thresholds = Vec::with_capacity(n);
+        for _ in 0..n {
+            let p = list[self.rng.random_range(0..list.len())];
+            positions.extend_from_slice(&p.position);
+            thresholds.push(p.threshold);
+        }
+        let device = &self.model.device;
+        Some((
+            Tensor::from_vec(positions, (n, 3), device).ok()?,
+            Tensor::from_vec(thresholds, n, device).ok()?,
+        ))
+    }
+
+    /// One optimisation step.
+    pub fn train_step(&mut self) -> Result<StepStats, NeusError> {
+        let c = self.config.clone();
+        let mut seconds = StepSeconds::default();
+        let mut clock = std::time::Instant::now();
+        let mut lap = |slot: &mut f64| {
+            *slot = clock.elapsed().as_secs_f64();
+            clock = std::time::Instant::now();
+        };
+        if self.step >= c.occupancy_start && self.step % c.occupancy_every == 0 {
+            self.update_occupancy()?;
+        }
+        lap(&mut seconds.occupancy);
+        let (rays, target) = self.sample_rays();
+        let device = self.model.device.clone();
+        let r = rays.len();
+        let target = Tensor::from_vec(target, (r, 3), &device)?;
+        let mut jitter = StdRng::seed_from_u64(self.rng.random());
+        let rendered = self.model.render(&rays, Some(&mut jitter), true)?;
+        let rgb = rendered.composite.narrow(1, RED, 3)?;
+        let residual = (rgb - &target)?;
+        let color_l1 = residual.abs()?.mean_all()?;
+        let mse: f32 = residual.detach().sqr()?.mean_all()?.to_scalar()?;
+        let mut loss = color_l1.clone();
+
+        lap(&mut seconds.render);
+        let eik_points = self.random_domain_points(c.eikonal_points);
+        let eik_points = Tensor::from_vec(eik_points, (c.eikonal_points, 3), &device)?;
+        let grad = self.model.foreground.sdf_gradient(&eik_points, 4e-3)?;
+        let eikonal = ((grad.sqr()?.sum(1)? + 1e-10)?.sqrt()? - 1.0)?
+            .sqr()?
+            .mean_all()?;
+        loss = (loss + (&eikonal * c.eikonal_weight)?)?;
+
+        let prior_w = self.prior_weight();
+        let mut fg_prior = 0f32;
+        let mut ground_prior = 0f32;
+        if prior_w > 0.0 {
+            if let Some((p, tau)) = self.prior_batch(false) {
+                let term = (self.model.foreground.sdf(&p)?.abs()? - tau)?
+                    .relu()?
+                    .mean_all()?;
+                fg_prior = term.to_scalar()?;
+                loss = (loss + (term * prior_w)?)?;
+            }
+            if let Some((p, theta)) = self.prior_batch(true) {
+                let term = (theta - self.model.foreground.sdf(&p)?.abs()?)?
+                    .relu()?
+                    .mean_all()?;
+                ground_prior = term.to_scalar()?;
+                loss = (loss + (term * prior_w)?)?;
+            }
+        }
+        if c.opacity_weight > 0.0 {
+            let o = rendered
+                .composite
+                .narrow(1, FOREGROUND_OPACITY, 1)?
+                .clamp(0.0, 1.0)?;
+            let eps = 1e-2;
+            let beta = ((&o + eps)?.log()? + ((1.0 - &o)? + eps)?.log()?)?.mean_all()?;
+            loss = (loss + (beta * c.opacity_weight)?)?;
+        }
+        let loss_value: f32 = loss.to_scalar()?;
+        if !loss_value.is_finite() {
+            return Err(NeusError::Diverged(format!(
+                "loss is {loss_value} at step {}",
+                self.step
+            )));
+        }
+        lap(&mut seconds.regularizers);
+        let grads = loss.backward()?;
+        lap(&mut seconds.backward);
+        self.adam.step(&grads, self.learning_rate())?;
+        lap(&mut seconds.optimizer);
+        self.step += 1;
+        let l1: f32 = color_l1.to_scalar()?;
+        Ok(StepStats {
+            step: self.step,
+            loss: loss_value,
+            color_l1: l1,
+            psnr: -10.0 * mse.max(1e-10).log10(),
+            eikonal: eikonal.to_scalar()?,
+            foreground_prior: fg_prior,
+            ground_prior,
+            inv_s: self.model.foreground.inv_s()?.to_vec1::<f32>()?[0],
+            seconds,
+        })
+    }
+
+    /// After training: the SDF must cross zero inside the domain.
+    pub fn check_surface(&self) -> Result<(), NeusError> {
+        let centers = self.occupancy_probe();
+        let sdf = self.model.sdf_values(&centers, 65_536)?;
+        if sdf.iter().any(|s| !s.is_finite()) {
+            return Err(NeusError::Diverged("the SDF has non-finite values".into()));
+        }
+        let inside = sdf.iter().filter(|s| **s < 0.0).count();
+        if inside == 0 {
+            return Err(NeusError::Diverged(
+                "the SDF is empty: no surface inside the region".into(),
+            ));
+        }
+        if inside == sdf.len() {
+            return Err(NeusError::Diverged(
+                "the SDF is full: the whole region is inside".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    fn occupancy_probe(&self) -> Vec<[f32; 3]> {
+        OccupancyGrid::full(32, &self.model.domain).cell_centers()
+    }
+
+    /// Writes the weights (safetensors) and the step reached (JSON beside them).
+    pub fn save_checkpoint(&self, path: &Path) -> Result<(), NeusError> {
+        let tmp = path.with_extension("safetensors.tmp");
+        self.model.varmap.save(&tmp)?;
+        std::fs::rename(&tmp, path)
+            .map_err(|e| NeusError::Io(format!("{}: {e}", path.display())))?;
+        let domain = &self.model.domain;
+        let meta = ModelMeta {
+            step: self.step,
+            config: self.config.clone(),
+            domain_min: (domain.center - domain.half_extents).into(),
+            domain_max: (domain.center + domain.half_extents).into(),
+        };
+        let meta_path = path.with_extension("json");
+        std::fs::write(
+            &meta_path,
+            serde_json::to_vec_pretty(&meta).map_err(|e| NeusError::Io(e.to_string()))?,
+        )
+        .map_err(|e| NeusError::Io(format!("{}: {e}", meta_path.display())))?;
+        Ok(())
+    }
+
+    /// Loads weights and the step from a checkpoint written with the same configuration; the
+    /// optimiser's moments start afresh.
+    pub fn load_checkpoint(&mut self, path: &Path) -> Result<(), NeusError> {
+        let meta_path = path.with_extension("json");
+        let meta = ModelMeta::read(&meta_path)?;
+        if meta.config != self.config || !meta.domain().approx_eq(&self.model.domain) {
+            return Err(NeusError::Checkpoint("written with other settings".into()));
+        }
+        self.model.varmap.load(path)?;
+        self.step = meta.step;
+        if self.step >= self.config.occupancy_start {
+            self.update_occupancy()?;
+        }
+        Ok(())
+    }
+
+    pub fn all_weights_finite(&self) -> Result<bool, NeusError> {
+        let data = self
+            .model
+            .varmap
+            .data()
+            .lock()
+            .expect("varmap lock poisoned");
+        for var in data.values() {
+            if !all_finite(var.as_tensor())? {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+}
+
+/// What accompanies a checkpoint's weights (`<name>.json` beside `<name>.safetensors`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ModelMeta {
+    pub step: usize,
+    pub config: TrainConfig,
+    pub domain_min: [f64; 3],
+    pub domain_max: [f64; 3],
+}
+
+impl ModelMeta {
+    pub fn read(path: &Path) -> Result<Self, NeusError> {
+        let bytes =
+            std::fs::read(path).map_err(|e| NeusError::Io(format!("{}: {e}", path.display())))?;
+        serde_json::from_slice(&bytes)
+            .map_err(|e| NeusError::Checkpoint(format!("{}: {e}", path.display())))
+    }
+
+    pub fn domain(&self) -> Domain {
+        Domain::from_bounds(self.domain_min.into(), self.domain_max.into())
+    }
+}
+
+/// A trained model from weights written by [`Trainer::save_checkpoint`], with its occupancy
+/// grid rebuilt from the SDF.
+pub fn load_model(
+    path: &Path,
+    device: &Device,
+) -> Result<(SceneModel, OccupancyGrid, ModelMeta), NeusError> {
+    let meta = ModelMeta::read(&path.with_extension("json"))?;
+    let domain = meta.domain();
+    let mut model = SceneModel::new(
+        &meta.config.field,
+        meta.config.render.clone(),
+        domain,
+        device,
+        meta.config.seed,
+    )?;
+    model.varmap.load(path)?;
+    let mut occupancy = OccupancyGrid::full(meta.config.occupancy_resolution, &domain);
+    let centers = occupancy.cell_centers();
+    let sdf = model.sdf_values(&centers, 65_536)?;
+    let inv_s = model.foreground.inv_s()?.to_vec1::<f32>()?[0];
+    occupancy.update(&sdf, occupancy.cell_diagonal().max(4.0 / inv_s));
+    Ok((model, occupancy, meta))
+}

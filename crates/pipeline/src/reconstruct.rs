@@ -1,0 +1,532 @@
+//! `reconstruct` and `extract`: NeuS in the object's region on a decompose folder (paper
+//! §4.2), then a mask per frame and the object's mesh.
+//!
+//! The reconstruct folder holds everything of the decompose folder that later stages need
+//! (`images/`, `cameras.json`, `box.json`, `region.json`, `points.ply`, `ingest.json`), the
+//! trained weights `model.safetensors` with `model.json`, and `report.json`. The extract folder
+//! carries the same files but the weights, and adds, in the same object frame:
+//!
+//! - `masks/NNN.png` for every frame (`NNN` its `source_index`), at the input's resolution:
+//!   foreground opacity above 0.5; `cameras.json`'s frames name their mask;
+//! - `mesh.ply` (binary, vertex colours), `mesh.glb` (glTF's y-up) and `mesh.obj`: the SDF's
+//!   zero level inside the region, largest connected component.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use autorecon_api::ErrorCode;
+use autorecon_geometry::knn::PointIndex;
+use autorecon_geometry::{BoxFile, CamerasFile, PointCloud, Vector3, ply};
+use autorecon_neus::{
+    Device, Domain, NeusError, PointPrior, Preset, Priors, TrainConfig, Trainer, TrainingImage,
+    View, extract_mesh, load_model, render_mask,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::decompose::{BOX_FILE, REGION_FILE, SFM_REPORT_FILE};
+use crate::ingest::INGEST_FILE;
+use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
+use autorecon_api::Stage;
+
+pub const MODEL_FILE: &str = "model.safetensors";
+pub const MESH_PLY: &str = "mesh.ply";
+pub const MESH_GLB: &str = "mesh.glb";
+pub const MESH_OBJ: &str = "mesh.obj";
+pub const MASKS_DIR: &str = "masks";
+
+/// The decompose stage's report, as the reconstruct folder carries it.
+pub const DECOMPOSE_REPORT_FILE: &str = "decompose-report.json";
+
+/// Files of the decompose folder that travel on.
+const CARRIED: &[&str] = &[
+    "cameras.json",
+    "points.ply",
+    BOX_FILE,
+    REGION_FILE,
+    INGEST_FILE,
+    SFM_REPORT_FILE,
+    DECOMPOSE_REPORT_FILE,
+];
+
+#[derive(Debug, Clone)]
+pub struct ReconstructOptions {
+    pub preset: Preset,
+    /// Overrides the preset's iteration count (tests, quick looks).
+    pub iterations: Option<usize>,
+    pub seed: u64,
+    /// Where checkpoints go while training; a checkpoint found there with the same settings
+    /// is resumed.
+    pub checkpoint_dir: Option<PathBuf>,
+    /// Steps between checkpoints.
+    pub checkpoint_every: usize,
+}
+
+impl Default for ReconstructOptions {
+    fn default() -> Self {
+        Self {
+            preset: Preset::Preview,
+            iterations: None,
+            seed: 0,
+            checkpoint_dir: None,
+            checkpoint_every: 250,
+        }
+    }
+}
+
+impl ReconstructOptions {
+    pub fn train_config(&self) -> TrainConfig {
+        let mut config = TrainConfig::preset(self.preset);
+        if let Some(n) = self.iterations {
+            config.iterations = n;
+        }
+        config.seed = self.seed;
+        config
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct ReconstructReport {
+    pub preset: String,
+    pub iterations: usize,
+    pub resumed_from_step: usize,
+    pub rays_per_batch: usize,
+    pub frames: usize,
+    pub foreground_priors: usize,
+    pub ground_priors: usize,
+    pub final_psnr: f32,
+    pub final_inv_s: f32,
+    pub train_seconds: f64,
+    pub masks: usize,
+    pub mesh_vertices: usize,
+    pub mesh_faces: usize,
+    pub extract_seconds: f64,
+}
+
+fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
+    StageError::Internal(format!("{what}: {err}"))
+}
+
+fn neus_error(err: NeusError) -> StageError {
+    match err {
+        NeusError::Diverged(m) => StageError::Input {
+            code: ErrorCode::ReconstructionDiverged,
+            message: format!(
+                "reconstruction diverged ({m}): the capture may be too short, blurred or poorly lit; film the object again from all sides"
+            ),
+        },
+        NeusError::RegionNotSeen => StageError::Input {
+            code: ErrorCode::NoObjectFound,
+            message: "no frame sees the object's region: film the object so that it stays in view"
+                .into(),
+        },
+        other => StageError::Internal(format!("reconstruct: {other}")),
+    }
+}
+
+fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
+    if to.exists() {
+        std::fs::remove_file(to)?;
+    }
+    if std::fs::hard_link(from, to).is_err() {
+        std::fs::copy(from, to)?;
+    }
+    Ok(())
+}
+
+/// Carries the decompose folder's files and frames into `out_dir` (no-op when they are the same).
+fn carry(from: &Path, out_dir: &Path, cameras: &CamerasFile) -> Result<(), StageError> {
+    if from == out_dir {
+        return Ok(());
+    }
+    for name in CARRIED {
+        let src = from.join(name);
+        if src.is_file() {
+            link_or_copy(&src, &out_dir.join(name))?;
+        }
+    }
+    for frame in &cameras.frames {
+        let dst = out_dir.join(&frame.file);
+        if let Some(parent) = dst.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        link_or_copy(&from.join(&frame.file), &dst)?;
+    }
+    Ok(())
+}
+
+/// The foreground domain: the region's bounds in the object frame, floor raised to the ground.
+fn domain_of(dir: &Path) -> Result<Domain, StageError> {
+    let region = BoxFile::read(&dir.join(REGION_FILE)).map_err(|e| internal("region.json", e))?;
+    let mut lo = Vector3::repeat(f64::INFINITY);
+    let mut hi = Vector3::repeat(f64::NEG_INFINITY);
+    for c in &region.corners {
+        let c = Vector3::from(*c);
+        lo = lo.inf(&c);
+        hi = hi.sup(&c);
+    }
+    // The object frame's ground is z = 0; below it is the background's.
+    lo.z = lo.z.max(0.0);
+    if !(hi - lo).iter().all(|v| *v > 0.0 && v.is_finite()) {
+        return Err(StageError::Input {
+            code: ErrorCode::NoObjectFound,
+            message: "the object's region is empty".into(),
+        });
+    }
+    Ok(Domain::from_bounds(lo, hi))
+}
+
+fn load_images(dir: &Path, cameras: &CamerasFile) -> Result<Vec<TrainingImage>, StageError> {
+    let k = cameras.intrinsics();
+    cameras
+        .frames
+        .iter()
+        .map(|frame| {
+            let path = dir.join(&frame.file);
+            let img = image::open(&path)
+                .map_err(|e| internal(&format!("reading {}", path.display()), e))?
+                .to_rgb8();
+            let intrinsics = k.scaled(img.width(), img.height());
+            let rgb = img.as_raw().iter().map(|v| f32::from(*v) / 255.0).collect();
+            Ok(TrainingImage {
+                view: View {
+                    intrinsics,
+                    pose: autorecon_geometry::Pose::from_rows(&frame.world_to_camera),
+                },
+                width: img.width(),
+                height: img.height(),
+                rgb,
+            })
+        })
+        .collect()
+}
+
+/// `μ + λσ` of each point's distances to its `k` nearest neighbours among `points`.
+fn neighbour_thresholds(points: &[Vector3<f64>], k: usize, lambda: f64) -> Vec<f64> {
+    if points.len() < 2 {
+        return vec![0.0; points.len()];
+    }
+    let index = PointIndex::new(points);
+    points
+        .iter()
+        .map(|p| {
+            let d: Vec<f64> = index
+                .k_nearest(p, k + 1)
+                .into_iter()
+                .map(|(_, d)| d)
+                .filter(|d| *d > 0.0)
+                .collect();
+            if d.is_empty() {
+                return 0.0;
+            }
+            let mean = d.iter().sum::<f64>() / d.len() as f64;
+            let var = d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / d.len() as f64;
+            mean + lambda * var.sqrt()
+        })
+        .collect()
+}
+
+/// The paper's point priors: object points inside the domain (eq. 6) and ground points under
+/// and around it (eq. 5), with thresholds from their 8 nearest neighbours (λ = 1).
+fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
+    let path = dir.join("points.ply");
+    let cloud: PointCloud = ply::read_points(&path).map_err(|e| internal("points.ply", e))?;
+    let labels = cloud
+        .scalar("label")
+        .ok_or_else(|| internal("points.ply", "no label scalar"))?;
+    let box_file = BoxFile::read(&dir.join(BOX_FILE)).map_err(|e| internal("box.json", e))?;
+    let height = 2.0 * box_file.half_extents[2];
+    let lo = domain.center - domain.half_extents;
+    let hi = domain.center + domain.half_extents;
+    let mut fg = Vec::new();
+    let mut ground = Vec::new();
+    for (p, label) in cloud.positions.iter().zip(labels) {
+        let inside_xy = p.x >= lo.x && p.x <= hi.x && p.y >= lo.y && p.y <= hi.y;
+        if *label > 0.0 {
+            if inside_xy && p.z >= lo.z && p.z <= hi.z {
+                fg.push(*p);
+            }
+        } else if inside_xy && p.z.abs() <= 0.02 * height {
+            ground.push(*p);
+        }
+    }
+    let to_priors = |points: &[Vector3<f64>]| -> Vec<PointPrior> {
+        neighbour_thresholds(points, 8, 1.0)
+            .into_iter()
+            .zip(points)
+            .map(|(t, p)| PointPrior {
+                position: domain.to_normalized(p),
+                threshold: (t / domain.scale) as f32,
+            })
+            .collect()
+    };
+    Ok(Priors {
+        foreground: to_priors(&fg),
+        ground: to_priors(&ground),
+    })
+}
+
+/// Trains the model on the decompose folder `input`, writing the reconstruct folder `out_dir`
+/// (progress 0–1 of this stage).
+pub fn run_train(
+    input: &Path,
+    out_dir: &Path,
+    options: &ReconstructOptions,
+    progress: &mut dyn StageProgress,
+) -> Result<ReconstructReport, StageError> {
+    let started = Instant::now();
+    let cameras =
+        CamerasFile::read(&input.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
+    if cameras.frames.is_empty() {
+        return Err(StageError::Input {
+            code: ErrorCode::TooFewFrames,
+            message: "the decompose folder has no frames".into(),
+        });
+    }
+    std::fs::create_dir_all(out_dir)?;
+    carry(input, out_dir, &cameras)?;
+    let decompose_report = input.join(crate::REPORT_FILE);
+    if decompose_report.is_file() && !input.join(DECOMPOSE_REPORT_FILE).is_file() {
+        link_or_copy(&decompose_report, &out_dir.join(DECOMPOSE_REPORT_FILE))?;
+    }
+    let domain = domain_of(input)?;
+    let priors = priors_of(input, &domain)?;
+    progress.report(0.0, "reconstruct: loading frames");
+    let images = load_images(input, &cameras)?;
+    let config = options.train_config();
+    let mut trainer = Trainer::new(images, domain, priors.clone(), config.clone(), &Device::Cpu)
+        .map_err(neus_error)?;
+    let checkpoint = options
+        .checkpoint_dir
+        .as_ref()
+        .map(|d| d.join("reconstruct.safetensors"));
+    let mut resumed_from = 0;
+    if let Some(path) = &checkpoint
+        && path.is_file()
+    {
+        match trainer.load_checkpoint(path) {
+            Ok(()) => {
+                resumed_from = trainer.step_index();
+                tracing::info!(
+                    step = resumed_from,
+                    "reconstruct resumed from its checkpoint"
+                );
+            }
+            Err(err) => tracing::warn!(error = %err, "ignoring the checkpoint"),
+        }
+    }
+    let mut last = None;
+    while !trainer.is_done() {
+        if progress.should_stop() {
+            return Err(StageError::Stopped);
+        }
+        let stats = trainer.train_step().map_err(neus_error)?;
+        let step = stats.step;
+        if step % 25 == 0 || step == config.iterations {
+            progress.report(
+                step as f64 / config.iterations as f64,
+                &format!(
+                    "reconstruct: step {step}/{}, psnr {:.1}",
+                    config.iterations, stats.psnr
+                ),
+            );
+        }
+        if let Some(path) = &checkpoint
+            && step % options.checkpoint_every.max(1) == 0
+            && step < config.iterations
+        {
+            if let Some(dir) = path.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            trainer.save_checkpoint(path).map_err(neus_error)?;
+        }
+        last = Some(stats);
+    }
+    trainer.check_surface().map_err(neus_error)?;
+    trainer
+        .save_checkpoint(&out_dir.join(MODEL_FILE))
+        .map_err(neus_error)?;
+    let last = last.unwrap_or_default();
+    let report = ReconstructReport {
+        preset: options.preset.as_str().into(),
+        iterations: config.iterations,
+        resumed_from_step: resumed_from,
+        rays_per_batch: config.rays_per_batch,
+        frames: cameras.frames.len(),
+        foreground_priors: priors.foreground.len(),
+        ground_priors: priors.ground.len(),
+        final_psnr: last.psnr,
+        final_inv_s: last.inv_s,
+        train_seconds: started.elapsed().as_secs_f64(),
+        masks: 0,
+        mesh_vertices: 0,
+        mesh_faces: 0,
+        extract_seconds: 0.0,
+    };
+    write_report(out_dir, &report)?;
+    if let Some(path) = &checkpoint {
+        let _ = std::fs::remove_file(path);
+        let _ = std::fs::remove_file(path.with_extension("json"));
+    }
+    Ok(report)
+}
+
+fn write_report(out_dir: &Path, report: &ReconstructReport) -> Result<(), StageError> {
+    let json = serde_json::to_vec_pretty(report).map_err(|e| internal("report.json", e))?;
+    std::fs::write(out_dir.join(crate::REPORT_FILE), json)?;
+    Ok(())
+}
+
+/// Masks and meshes from a reconstruct folder `input`, into `out_dir` (may be `input`).
+pub fn run_extract(
+    input: &Path,
+    out_dir: &Path,
+    progress: &mut dyn StageProgress,
+) -> Result<ReconstructReport, StageError> {
+    let started = Instant::now();
+    let mut cameras =
+        CamerasFile::read(&input.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
+    std::fs::create_dir_all(out_dir)?;
+    carry(input, out_dir, &cameras)?;
+    let mut report: ReconstructReport =
+        serde_json::from_slice(&std::fs::read(input.join(crate::REPORT_FILE))?)
+            .map_err(|e| internal("report.json", e))?;
+    let (model, occupancy, meta) =
+        load_model(&input.join(MODEL_FILE), &Device::Cpu).map_err(neus_error)?;
+    let ingest = crate::sfm::read_ingest(input).ok();
+    let (mask_w, mask_h) = ingest
+        .as_ref()
+        .map_or((cameras.width, cameras.height), |i| {
+            (i.source_width, i.source_height)
+        });
+    let k = cameras.intrinsics().scaled(mask_w, mask_h);
+    let masks_dir = out_dir.join(MASKS_DIR);
+    std::fs::create_dir_all(&masks_dir)?;
+    let n = cameras.frames.len();
+    for (i, frame) in cameras.frames.iter_mut().enumerate() {
+        if progress.should_stop() {
+            return Err(StageError::Stopped);
+        }
+        let view = View {
+            intrinsics: k,
+            pose: autorecon_geometry::Pose::from_rows(&frame.world_to_camera),
+        };
+        let mask = render_mask(&model, &occupancy, &view, 4).map_err(|e| neus_error(e.into()))?;
+        let index = frame.source_index.unwrap_or(i as u64);
+        let name = format!("{MASKS_DIR}/{index:03}.png");
+        let img = image::GrayImage::from_fn(mask_w, mask_h, |x, y| {
+            image::Luma([if mask[(y * mask_w + x) as usize] {
+                255
+            } else {
+                0
+            }])
+        });
+        img.save_with_format(out_dir.join(&name), image::ImageFormat::Png)
+            .map_err(|e| internal(&name, e))?;
+        frame.mask = Some(name);
+        progress.report(
+            (i + 1) as f64 / (n + 1) as f64,
+            &format!("extract: mask {}/{n}", i + 1),
+        );
+    }
+    let cameras_path = out_dir.join("cameras.json");
+    if cameras_path.exists() {
+        std::fs::remove_file(&cameras_path)?;
+    }
+    cameras
+        .write(&cameras_path)
+        .map_err(|e| internal("cameras.json", e))?;
+    progress.report(n as f64 / (n + 1) as f64, "extract: mesh");
+    let mesh =
+        extract_mesh(&model, meta.config.mesh_resolution).map_err(|e| neus_error(e.into()))?;
+    if mesh.faces.is_empty() {
+        return Err(neus_error(NeusError::Diverged("the mesh is empty".into())));
+    }
+    ply::write_mesh(&out_dir.join(MESH_PLY), &mesh, true).map_err(|e| internal(MESH_PLY, e))?;
+    autorecon_geometry::glb::write_glb(&out_dir.join(MESH_GLB), &mesh)
+        .map_err(|e| internal(MESH_GLB, e))?;
+    autorecon_geometry::obj::write_obj(&out_dir.join(MESH_OBJ), &mesh)
+        .map_err(|e| internal(MESH_OBJ, e))?;
+    report.masks = n;
+    report.mesh_vertices = mesh.vertices.len();
+    report.mesh_faces = mesh.faces.len();
+    report.extract_seconds = started.elapsed().as_secs_f64();
+    write_report(out_dir, &report)?;
+    progress.report(1.0, "extract: done");
+    Ok(report)
+}
+
+/// Both: `autorecon reconstruct DECOMPOSE_DIR --out DIR`.
+pub fn run_reconstruct(
+    input: &Path,
+    out_dir: &Path,
+    options: &ReconstructOptions,
+    progress: &mut dyn StageProgress,
+) -> Result<ReconstructReport, StageError> {
+    run_train(input, out_dir, options, progress)?;
+    run_extract(out_dir, out_dir, progress)
+}
+
+fn preset_of(preset: autorecon_api::Preset) -> Preset {
+    match preset {
+        autorecon_api::Preset::Preview => Preset::Preview,
+        autorecon_api::Preset::Standard => Preset::Standard,
+        autorecon_api::Preset::High => Preset::High,
+    }
+}
+
+/// The service's `reconstruct` stage: trains on the `decompose` folder. Checkpoints go to
+/// `<work dir>/checkpoints/`, outside the stage folder, so that a run cut short resumes.
+pub(crate) fn run_train_stage(
+    ctx: &StageContext<'_>,
+    dir: &Path,
+    progress: &mut dyn StageProgress,
+) -> Result<StageOutput, StageError> {
+    let options = ReconstructOptions {
+        preset: preset_of(ctx.options.preset),
+        iterations: ctx.options.iterations.map(|n| n as usize),
+        checkpoint_dir: Some(ctx.work_dir.join("checkpoints")),
+        ..ReconstructOptions::default()
+    };
+    let report = run_train(&ctx.stage_dir(Stage::Decompose), dir, &options, progress)?;
+    tracing::info!(
+        job_id = ctx.job_id,
+        preset = %report.preset,
+        iterations = report.iterations,
+        resumed_from_step = report.resumed_from_step,
+        psnr = report.final_psnr,
+        seconds = report.train_seconds,
+        "reconstruct finished"
+    );
+    Ok(StageOutput::default())
+}
+
+/// The service's `extract` stage: masks and meshes from the `reconstruct` folder.
+pub(crate) fn run_extract_stage(
+    ctx: &StageContext<'_>,
+    dir: &Path,
+    progress: &mut dyn StageProgress,
+) -> Result<StageOutput, StageError> {
+    let report = run_extract(&ctx.stage_dir(Stage::Reconstruct), dir, progress)?;
+    let cameras =
+        CamerasFile::read(&dir.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
+    let publish = |name: &str| Published {
+        name: name.into(),
+        file: name.into(),
+        content_type: crate::content_type_for(name).into(),
+    };
+    let mut published: Vec<Published> = cameras
+        .frames
+        .iter()
+        .filter_map(|f| f.mask.as_deref())
+        .map(publish)
+        .collect();
+    published.extend([MESH_PLY, MESH_GLB, MESH_OBJ].map(publish));
+    tracing::info!(
+        job_id = ctx.job_id,
+        masks = report.masks,
+        faces = report.mesh_faces,
+        seconds = report.extract_seconds,
+        "extract finished"
+    );
+    Ok(StageOutput { published })
+}
