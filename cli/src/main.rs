@@ -18,6 +18,11 @@ use clap::{Args, Parser, Subcommand};
 use tokio_util::sync::CancellationToken;
 
 use autorecon_artifacts::ArtifactStore;
+
+// The pipeline allocates and frees large buffers at every training step; glibc's allocator
+// hands them back to the kernel and faults them in again, mimalloc keeps them.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use autorecon_jobs::{JobStore, KeyLimits};
 use autorecon_server::{AppState, ServerConfig};
 use autorecon_webhooks::Backoff;

@@ -54,6 +54,7 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
         "mesh.obj",
         "cameras.json",
         "box.json",
+        "coarse-box.json",
         "points.ply",
         "report.json",
         "model.safetensors",
@@ -78,6 +79,9 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
     assert!(mask_iou >= 0.8, "mask IoU {mask_iou}: {scores}");
     let chamfer = scores["chamfer"]["chamfer_l2_pct"].as_f64();
     assert!(chamfer.is_some(), "no chamfer score: {scores}");
+    // box.json is now the mesh's box; it must still find the object.
+    let box_iou = scores["box_iou"].as_f64().unwrap();
+    assert!(box_iou >= 0.5, "mesh box IoU {box_iou}: {scores}");
 }
 
 #[test]

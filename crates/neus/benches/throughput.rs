@@ -3,7 +3,8 @@
 //! alone on the same sizes (hash grid forward + backward, the MLPs forward + backward, the
 //! compositing op), as shares of a step, and the process's peak memory. Medians of `RUNS`.
 //!
-//! `NEUS_BENCH_STEPS` sets how many steps are timed (default 30).
+//! `NEUS_BENCH_STEPS` sets how many steps are timed (default 30), after `NEUS_BENCH_WARMUP`
+//! untimed ones (default 150).
 
 use std::time::{Duration, Instant};
 
@@ -14,6 +15,10 @@ use autorecon_neus::{Device, Preset, TrainConfig, Trainer};
 use candle_core::{Tensor, Var};
 
 const RUNS: usize = 7;
+
+// As the binary: large tensors come and go every step.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn median(mut v: Vec<Duration>) -> Duration {
     v.sort();
@@ -57,9 +62,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         config.clone(),
         &Device::Cpu,
     )?;
-    // Past the occupancy grid's start, so steps are timed as most of training runs.
+    // Past the occupancy grid's start and the first steps, so that steps are timed as most of
+    // training runs (a surface that stops rays early, a narrowed occupancy grid).
+    let warmup: usize = std::env::var("NEUS_BENCH_WARMUP")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(150);
     trainer.config.occupancy_start = 0;
-    trainer.update_occupancy()?;
+    for _ in 0..warmup {
+        trainer.train_step()?;
+    }
     let mut step_times = Vec::with_capacity(steps);
     let mut parts = Vec::with_capacity(steps);
     for _ in 0..steps {

@@ -8,6 +8,8 @@
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::cpu::contiguous_f32;
+
 /// Columns of the composite's output.
 pub const RED: usize = 0;
 pub const OPACITY: usize = 3;
@@ -15,20 +17,6 @@ pub const FOREGROUND_OPACITY: usize = 4;
 
 /// Rays per rayon task.
 const CHUNK: usize = 64;
-
-fn slice_f32<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("composite: {what} must be contiguous")
-    };
-    match storage {
-        CpuStorage::F32(values) => Ok(&values[start..end]),
-        _ => candle_core::bail!("composite: {what} must be f32"),
-    }
-}
 
 fn check_shapes(alpha: &Layout, rgb: &Layout) -> candle_core::Result<(usize, usize)> {
     let (rays, samples) = alpha.shape().dims2()?;
@@ -58,8 +46,8 @@ impl CustomOp2 for Composite {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (rays, samples) = check_shapes(l1, l2)?;
-        let alpha = slice_f32(s1, l1, "alpha")?;
-        let rgb = slice_f32(s2, l2, "rgb")?;
+        let alpha = contiguous_f32(s1, l1, "composite: alpha")?;
+        let rgb = contiguous_f32(s2, l2, "composite: rgb")?;
         let mut out = vec![0f32; rays * 5];
         out.par_chunks_mut(5 * CHUNK)
             .enumerate()
@@ -132,9 +120,9 @@ impl CustomOp3 for CompositeBackward {
         if l3.shape().dims() != [rays, 5] {
             candle_core::bail!("composite: output gradient must be ({rays}, 5)")
         }
-        let alpha = slice_f32(s1, l1, "alpha")?;
-        let rgb = slice_f32(s2, l2, "rgb")?;
-        let grad = slice_f32(s3, l3, "output gradient")?;
+        let alpha = contiguous_f32(s1, l1, "composite: alpha")?;
+        let rgb = contiguous_f32(s2, l2, "composite: rgb")?;
+        let grad = contiguous_f32(s3, l3, "composite: output gradient")?;
         let mut out = vec![0f32; rays * samples * 4];
         out.par_chunks_mut(samples * 4 * CHUNK)
             .enumerate()

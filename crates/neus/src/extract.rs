@@ -106,7 +106,7 @@ pub fn render_mask(
 }
 
 /// The mesh of the SDF's zero level inside the domain, `resolution` cells along its longest
-/// side, largest connected component only, in the object frame, with vertex colours from the
+/// side, closed where it meets the domain's faces, largest connected component only, in the object frame, with vertex colours from the
 /// colour field seen along each vertex's inward normal.
 pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Result<TriMesh> {
     let half = model.domain.normalized_half();
@@ -128,10 +128,25 @@ pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Resul
         }
     }
     let values = model.sdf_values(&points, 65_536)?;
+    // One layer of "outside" around the grid closes the surface where the object meets the
+    // domain's faces (its floor: the ground it stands on).
+    let padded_dims = [dims[0] + 2, dims[1] + 2, dims[2] + 2];
+    let mut padded = vec![spacing[0].max(spacing[1]).max(spacing[2]); padded_dims.iter().product()];
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            let src = &values[dims[0] * (j + dims[1] * k)..][..dims[0]];
+            let at = 1 + padded_dims[0] * ((j + 1) + padded_dims[1] * (k + 1));
+            padded[at..at + dims[0]].copy_from_slice(src);
+        }
+    }
     let normalized = marching_cubes(
-        &values,
-        dims,
-        Vector3::new(origin[0] as f64, origin[1] as f64, origin[2] as f64),
+        &padded,
+        padded_dims,
+        Vector3::new(
+            (origin[0] - spacing[0]) as f64,
+            (origin[1] - spacing[1]) as f64,
+            (origin[2] - spacing[2]) as f64,
+        ),
         Vector3::new(spacing[0] as f64, spacing[1] as f64, spacing[2] as f64),
         0.0,
     );

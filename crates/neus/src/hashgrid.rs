@@ -13,6 +13,8 @@ use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::cpu::contiguous_f32;
+
 /// Points per rayon task in the forward pass.
 const CHUNK: usize = 512;
 
@@ -168,20 +170,6 @@ fn level_corners(level: &Level, position: [f32; 3], smoothstep: bool, out: &mut 
     }
 }
 
-fn contiguous_f32<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("hash grid: {what} must be contiguous")
-    };
-    match storage {
-        CpuStorage::F32(values) => Ok(&values[start..end]),
-        _ => candle_core::bail!("hash grid: {what} must be f32"),
-    }
-}
-
 fn positions_of<'a>(
     storage: &'a CpuStorage,
     layout: &Layout,
@@ -193,7 +181,7 @@ fn positions_of<'a>(
             layout.shape()
         )
     }
-    Ok((contiguous_f32(storage, layout, "positions")?, n))
+    Ok((contiguous_f32(storage, layout, "hash grid: positions")?, n))
 }
 
 struct Encode {
@@ -222,7 +210,7 @@ impl CustomOp2 for Encode {
                 l2.shape()
             )
         }
-        let table = contiguous_f32(s2, l2, "table")?;
+        let table = contiguous_f32(s2, l2, "hash grid: table")?;
         let width = self.layout.output_dim();
         let mut out = vec![0f32; n * width];
         out.par_chunks_mut(width * CHUNK)
@@ -278,7 +266,7 @@ impl CustomOp2 for EncodeBackward {
                 l2.shape()
             )
         }
-        let grad_out = contiguous_f32(s2, l2, "output gradient")?;
+        let grad_out = contiguous_f32(s2, l2, "hash grid: output gradient")?;
         let f = self.layout.features;
         let mut grad = vec![0f32; self.layout.entries * f];
         let mut slices = Vec::with_capacity(self.layout.levels.len());

@@ -9,6 +9,7 @@
 
 pub mod ball;
 pub mod composite;
+mod cpu;
 pub mod error;
 pub mod extract;
 pub mod field;

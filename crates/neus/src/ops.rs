@@ -5,22 +5,10 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::cpu::contiguous_f32;
+
 /// Rows per rayon task.
 const ROWS: usize = 256;
-
-fn slice_f32<'a>(
-    storage: &'a CpuStorage,
-    layout: &Layout,
-    what: &str,
-) -> candle_core::Result<&'a [f32]> {
-    let Some((start, end)) = layout.contiguous_offsets() else {
-        candle_core::bail!("{what} must be contiguous")
-    };
-    match storage {
-        CpuStorage::F32(values) => Ok(&values[start..end]),
-        _ => candle_core::bail!("{what} must be f32"),
-    }
-}
 
 fn dims(h: &Layout, b: &Layout) -> candle_core::Result<(usize, usize)> {
     let (rows, cols) = h.shape().dims2()?;
@@ -47,8 +35,8 @@ impl CustomOp2 for BiasAct {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (rows, cols) = dims(l1, l2)?;
-        let h = slice_f32(s1, l1, "input")?;
-        let b = slice_f32(s2, l2, "bias")?;
+        let h = contiguous_f32(s1, l1, "input")?;
+        let b = contiguous_f32(s2, l2, "bias")?;
         let mut out = vec![0f32; rows * cols];
         let relu = self.relu;
         out.par_chunks_mut(cols * ROWS)
@@ -97,8 +85,8 @@ impl CustomOp2 for ReluMask {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let out_values = slice_f32(s1, l1, "relu output")?;
-        let grad = slice_f32(s2, l2, "gradient")?;
+        let out_values = contiguous_f32(s1, l1, "relu output")?;
+        let grad = contiguous_f32(s2, l2, "gradient")?;
         if out_values.len() != grad.len() {
             candle_core::bail!("relu mask: sizes differ")
         }
@@ -125,7 +113,7 @@ impl CustomOp1 for ColumnSum {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> candle_core::Result<(CpuStorage, Shape)> {
         let (_, cols) = l.shape().dims2()?;
-        let x = slice_f32(s, l, "matrix")?;
+        let x = contiguous_f32(s, l, "matrix")?;
         let sum = x
             .par_chunks(cols * ROWS * 4)
             .map(|block| {

@@ -152,7 +152,11 @@ impl OccupancyGrid {
     /// a surface between two centres is never cut away.
     pub fn update(&mut self, sdf_at_centers: &[f32], threshold: f32) {
         let r = self.resolution;
-        let seed: Vec<bool> = sdf_at_centers.iter().map(|s| !(*s >= threshold)).collect();
+        // NaN counts as occupied.
+        let seed: Vec<bool> = sdf_at_centers
+            .iter()
+            .map(|s| s.is_nan() || *s < threshold)
+            .collect();
         let mut grown = seed.clone();
         for k in 0..r {
             for j in 0..r {

@@ -363,7 +363,7 @@ impl Trainer {
             *slot = clock.elapsed().as_secs_f64();
             clock = std::time::Instant::now();
         };
-        if self.step >= c.occupancy_start && self.step % c.occupancy_every == 0 {
+        if self.step >= c.occupancy_start && self.step.is_multiple_of(c.occupancy_every) {
             self.update_occupancy()?;
         }
         lap(&mut seconds.occupancy);
@@ -372,7 +372,7 @@ impl Trainer {
         let r = rays.len();
         let target = Tensor::from_vec(target, (r, 3), &device)?;
         let mut jitter = StdRng::seed_from_u64(self.rng.random());
-        let rendered = self.model.render(&rays, Some(&mut jitter), true)?;
+        let rendered = self.model.render(&rays, Some(&mut jitter))?;
         let rgb = rendered.composite.narrow(1, RED, 3)?;
         let residual = (rgb - &target)?;
         let color_l1 = residual.abs()?.mean_all()?;
@@ -443,8 +443,13 @@ impl Trainer {
         })
     }
 
-    /// After training: the SDF must cross zero inside the domain.
+    /// After training: finite weights, and an SDF that crosses zero inside the domain.
     pub fn check_surface(&self) -> Result<(), NeusError> {
+        if !self.all_weights_finite()? {
+            return Err(NeusError::Diverged(
+                "the weights have non-finite values".into(),
+            ));
+        }
         let centers = self.occupancy_probe();
         let sdf = self.model.sdf_values(&centers, 65_536)?;
         if sdf.iter().any(|s| !s.is_finite()) {

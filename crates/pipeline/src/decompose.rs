@@ -175,7 +175,8 @@ fn canonical(b: &OrientedBox) -> OrientedBox {
     }
 }
 
-fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
+/// Hard-links `from` to `to` (replacing it), copying where linking fails.
+pub(crate) fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
     if to.exists() {
         std::fs::remove_file(to)?;
     }
@@ -360,7 +361,8 @@ pub fn run_decompose(
     Ok(report)
 }
 
-fn write_report(out_dir: &Path, report: &DecomposeReport) -> Result<(), StageError> {
+/// Writes a stage's `report.json`.
+pub(crate) fn write_report(out_dir: &Path, report: &impl Serialize) -> Result<(), StageError> {
     let json = serde_json::to_vec_pretty(report).map_err(|e| internal("report.json", e))?;
     std::fs::write(out_dir.join(crate::REPORT_FILE), json)?;
     Ok(())

@@ -9,21 +9,24 @@
 //! - `masks/NNN.png` for every frame (`NNN` its `source_index`), at the input's resolution:
 //!   foreground opacity above 0.5; `cameras.json`'s frames name their mask;
 //! - `mesh.ply` (binary, vertex colours), `mesh.glb` (glTF's y-up) and `mesh.obj`: the SDF's
-//!   zero level inside the region, largest connected component.
+//!   zero level inside the region, largest connected component;
+//! - `box.json`: the mesh's tight upright box; the decompose stage's is `coarse-box.json`.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use autorecon_api::ErrorCode;
 use autorecon_geometry::knn::PointIndex;
-use autorecon_geometry::{BoxFile, CamerasFile, PointCloud, Vector3, ply};
+use autorecon_geometry::{
+    BoxFile, CamerasFile, Plane, PointCloud, Vector3, ply, snap_to_plane, tight_upright_box,
+};
 use autorecon_neus::{
     Device, Domain, NeusError, PointPrior, Preset, Priors, TrainConfig, Trainer, TrainingImage,
     View, extract_mesh, load_model, render_mask,
 };
 use serde::{Deserialize, Serialize};
 
-use crate::decompose::{BOX_FILE, REGION_FILE, SFM_REPORT_FILE};
+use crate::decompose::{BOX_FILE, REGION_FILE, SFM_REPORT_FILE, link_or_copy, write_report};
 use crate::ingest::INGEST_FILE;
 use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 use autorecon_api::Stage;
@@ -33,6 +36,8 @@ pub const MESH_PLY: &str = "mesh.ply";
 pub const MESH_GLB: &str = "mesh.glb";
 pub const MESH_OBJ: &str = "mesh.obj";
 pub const MASKS_DIR: &str = "masks";
+/// The decompose stage's box, beside the mesh's own `box.json`.
+pub const COARSE_BOX_FILE: &str = "coarse-box.json";
 
 /// The decompose stage's report, as the reconstruct folder carries it.
 pub const DECOMPOSE_REPORT_FILE: &str = "decompose-report.json";
@@ -121,16 +126,6 @@ fn neus_error(err: NeusError) -> StageError {
         },
         other => StageError::Internal(format!("reconstruct: {other}")),
     }
-}
-
-fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
-    if to.exists() {
-        std::fs::remove_file(to)?;
-    }
-    if std::fs::hard_link(from, to).is_err() {
-        std::fs::copy(from, to)?;
-    }
-    Ok(())
 }
 
 /// Carries the decompose folder's files and frames into `out_dir` (no-op when they are the same).
@@ -370,12 +365,6 @@ pub fn run_train(
     Ok(report)
 }
 
-fn write_report(out_dir: &Path, report: &ReconstructReport) -> Result<(), StageError> {
-    let json = serde_json::to_vec_pretty(report).map_err(|e| internal("report.json", e))?;
-    std::fs::write(out_dir.join(crate::REPORT_FILE), json)?;
-    Ok(())
-}
-
 /// Masks and meshes from a reconstruct folder `input`, into `out_dir` (may be `input`).
 pub fn run_extract(
     input: &Path,
@@ -441,6 +430,7 @@ pub fn run_extract(
     if mesh.faces.is_empty() {
         return Err(neus_error(NeusError::Diverged("the mesh is empty".into())));
     }
+    write_mesh_box(out_dir, &mesh)?;
     ply::write_mesh(&out_dir.join(MESH_PLY), &mesh, true).map_err(|e| internal(MESH_PLY, e))?;
     autorecon_geometry::glb::write_glb(&out_dir.join(MESH_GLB), &mesh)
         .map_err(|e| internal(MESH_GLB, e))?;
@@ -455,15 +445,30 @@ pub fn run_extract(
     Ok(report)
 }
 
-/// Both: `autorecon reconstruct DECOMPOSE_DIR --out DIR`.
+/// Both: `autorecon reconstruct DECOMPOSE_DIR --out DIR`. On failure the outputs written so
+/// far (weights, masks, meshes, report) are removed; checkpoints stay for a rerun.
 pub fn run_reconstruct(
     input: &Path,
     out_dir: &Path,
     options: &ReconstructOptions,
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
-    run_train(input, out_dir, options, progress)?;
-    run_extract(out_dir, out_dir, progress)
+    let result = run_train(input, out_dir, options, progress)
+        .and_then(|_| run_extract(out_dir, out_dir, progress));
+    if result.is_err() {
+        for name in [
+            MODEL_FILE,
+            "model.json",
+            MESH_PLY,
+            MESH_GLB,
+            MESH_OBJ,
+            crate::REPORT_FILE,
+        ] {
+            let _ = std::fs::remove_file(out_dir.join(name));
+        }
+        let _ = std::fs::remove_dir_all(out_dir.join(MASKS_DIR));
+    }
+    result
 }
 
 fn preset_of(preset: autorecon_api::Preset) -> Preset {
@@ -529,4 +534,22 @@ pub(crate) fn run_extract_stage(
         "extract finished"
     );
     Ok(StageOutput { published })
+}
+
+/// `box.json` becomes the tight upright box of the mesh (FORMAT.md's definition, on the
+/// ground `z = 0`), a better estimate than the coarse box from the sparse cloud, which is
+/// kept as `coarse-box.json`.
+fn write_mesh_box(out_dir: &Path, mesh: &autorecon_geometry::TriMesh) -> Result<(), StageError> {
+    let ground = Plane::from_coefficients([0.0, 0.0, 1.0, 0.0]).expect("z = 0 is a plane");
+    let fitted = snap_to_plane(&tight_upright_box(&mesh.vertices, &ground), &ground);
+    let box_path = out_dir.join(BOX_FILE);
+    let coarse_path = out_dir.join(COARSE_BOX_FILE);
+    if !coarse_path.exists() {
+        std::fs::rename(&box_path, &coarse_path)?;
+    } else if box_path.exists() {
+        std::fs::remove_file(&box_path)?;
+    }
+    BoxFile::from_box(&fitted, Some(ground.coefficients()))
+        .write(&box_path)
+        .map_err(|e| internal(BOX_FILE, e))
 }
