@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use rand_distr_normal::normal;
 use serde::{Deserialize, Serialize};
 
-use crate::hashgrid::{HashGrid, HashGridConfig};
+use crate::hashgrid::{GridLayout, HashGrid, HashGridConfig};
 use crate::ops::{bias_add, bias_relu};
 
 /// Registers a tensor as a named trainable variable of `varmap`.
@@ -23,6 +23,27 @@ pub(crate) fn register(varmap: &VarMap, name: &str, value: Tensor) -> candle_cor
         .expect("varmap lock poisoned")
         .insert(name.to_string(), var);
     Ok(tensor)
+}
+
+/// A hash grid whose table is registered as `name`, seeded uniform in ±1e-4.
+fn seeded_grid(
+    config: &HashGridConfig,
+    varmap: &VarMap,
+    name: &str,
+    device: &Device,
+    rng: &mut StdRng,
+) -> candle_core::Result<HashGrid> {
+    let layout = GridLayout::new(config);
+    let f = config.features_per_level;
+    let table: Vec<f32> = (0..layout.entries() * f)
+        .map(|_| rng.random_range(-1e-4f32..1e-4))
+        .collect();
+    let table = register(
+        varmap,
+        name,
+        Tensor::from_vec(table, (layout.entries(), f), device)?,
+    )?;
+    HashGrid::from_table(config, table)
 }
 
 /// Box–Muller, so that initialisation is seeded without another dependency.
@@ -189,21 +210,7 @@ impl ForegroundField {
         device: &Device,
         rng: &mut StdRng,
     ) -> candle_core::Result<Self> {
-        let grid_layout = crate::hashgrid::GridLayout::new(&config.grid);
-        let mut table = Vec::with_capacity(grid_layout.entries() * config.grid.features_per_level);
-        for _ in 0..grid_layout.entries() * config.grid.features_per_level {
-            table.push(rng.random_range(-1e-4f32..1e-4));
-        }
-        let table = register(
-            varmap,
-            "fg.grid.table",
-            Tensor::from_vec(
-                table,
-                (grid_layout.entries(), config.grid.features_per_level),
-                device,
-            )?,
-        )?;
-        let grid = HashGrid::from_table(&config.grid, table)?;
+        let grid = seeded_grid(&config.grid, varmap, "fg.grid.table", device, rng)?;
         let h = config.hidden;
         let input = 3 + grid.output_dim();
         let out = 1 + config.geometry_features;
@@ -284,10 +291,6 @@ impl ForegroundField {
         (&self.variance * 10.0)?.exp()?.clamp(1.0, 1e5)
     }
 
-    pub fn grid_table(&self) -> &Tensor {
-        self.grid.table()
-    }
-
     /// The SDF's gradient by central differences of step `h`, `(n, 3)`.
     pub fn sdf_gradient(&self, positions: &Tensor, h: f32) -> candle_core::Result<Tensor> {
         let n = positions.dim(0)?;
@@ -328,17 +331,13 @@ impl BackgroundField {
         device: &Device,
         rng: &mut StdRng,
     ) -> candle_core::Result<Self> {
-        let layout = crate::hashgrid::GridLayout::new(&config.background_grid);
-        let f = config.background_grid.features_per_level;
-        let table: Vec<f32> = (0..layout.entries() * f)
-            .map(|_| rng.random_range(-1e-4f32..1e-4))
-            .collect();
-        let table = register(
+        let grid = seeded_grid(
+            &config.background_grid,
             varmap,
             "bg.grid.table",
-            Tensor::from_vec(table, (layout.entries(), f), device)?,
+            device,
+            rng,
         )?;
-        let grid = HashGrid::from_table(&config.background_grid, table)?;
         let h = config.background_hidden;
         let features = 15;
         let density_layers = vec![

@@ -9,7 +9,6 @@
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
-use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -310,20 +309,6 @@ pub struct HashGrid {
 }
 
 impl HashGrid {
-    /// The table is created (or loaded) under `vb` as `table`, initialised uniform in ±1e-4.
-    pub fn new(config: &HashGridConfig, vb: VarBuilder) -> candle_core::Result<Self> {
-        let layout = Arc::new(GridLayout::new(config));
-        let table = vb.get_with_hints(
-            (layout.entries, layout.features),
-            "table",
-            Init::Uniform {
-                lo: -1e-4,
-                up: 1e-4,
-            },
-        )?;
-        Ok(Self { layout, table })
-    }
-
     pub fn from_table(config: &HashGridConfig, table: Tensor) -> candle_core::Result<Self> {
         let layout = Arc::new(GridLayout::new(config));
         if table.dims() != [layout.entries, layout.features] || table.dtype() != DType::F32 {

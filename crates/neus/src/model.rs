@@ -308,6 +308,16 @@ impl SceneModel {
             .collect())
     }
 
+    /// Re-marks `grid` from the current SDF: cells within a cell diagonal (or four inverse
+    /// scales, whichever is wider) of the surface, or inside it.
+    pub fn mark_occupancy(&self, grid: &mut OccupancyGrid) -> candle_core::Result<()> {
+        let sdf = self.sdf_values(&grid.cell_centers(), 65_536)?;
+        let inv_s = self.foreground.inv_s()?.to_vec1::<f32>()?[0];
+        let threshold = grid.cell_diagonal().max(4.0 / inv_s);
+        grid.update(&sdf, threshold);
+        Ok(())
+    }
+
     /// The SDF at normalised points, without gradients, in batches.
     pub fn sdf_values(&self, points: &[[f32; 3]], batch: usize) -> candle_core::Result<Vec<f32>> {
         let mut out = Vec::with_capacity(points.len());

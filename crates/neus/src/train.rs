@@ -282,12 +282,7 @@ impl Trainer {
 
     /// Re-marks the occupancy grid from the current SDF.
     pub fn update_occupancy(&mut self) -> candle_core::Result<()> {
-        let centers = self.occupancy.cell_centers();
-        let sdf = self.model.sdf_values(&centers, 65_536)?;
-        let inv_s = self.model.foreground.inv_s()?.to_vec1::<f32>()?[0];
-        let threshold = self.occupancy.cell_diagonal().max(4.0 / inv_s);
-        self.occupancy.update(&sdf, threshold);
-        Ok(())
+        self.model.mark_occupancy(&mut self.occupancy)
     }
 
     fn sample_rays(&mut self) -> (RayBatch, Vec<f32>) {
@@ -566,9 +561,6 @@ pub fn load_model(
     )?;
     model.varmap.load(path)?;
     let mut occupancy = OccupancyGrid::full(meta.config.occupancy_resolution, &domain);
-    let centers = occupancy.cell_centers();
-    let sdf = model.sdf_values(&centers, 65_536)?;
-    let inv_s = model.foreground.inv_s()?.to_vec1::<f32>()?[0];
-    occupancy.update(&sdf, occupancy.cell_diagonal().max(4.0 / inv_s));
+    model.mark_occupancy(&mut occupancy)?;
     Ok((model, occupancy, meta))
 }
