@@ -2,7 +2,7 @@
 # One command from a fresh clone to a finished job on the embedded default (SQLite and
 # local files in a temporary folder, API and worker in one process):
 #
-#   scripts/demo.sh              film-free: generates a sample capture with `autorecon synth`
+#   scripts/demo.sh              the sample capture in samples/capture/ (scored at the end)
 #   scripts/demo.sh clip.mp4     your own video (or a .zip of JPEG/PNG frames)
 #
 # It installs what is missing and builds the release binary (scripts/setup.sh), starts
@@ -89,11 +89,9 @@ trap 'exit 143' TERM
 
 # --- the clip ---------------------------------------------------------------------------
 if [ -z "$input" ]; then
-    # A generated capture (an object on textured ground, filmed all around) until a real
-    # sample capture ships in the repository.
-    say "generating a sample capture in $dir/sample"
-    "$bin" synth --out "$dir/sample" --seed 1 --frames 36 --size 480x360 >/dev/null
-    input="$dir/sample/video.mp4"
+    # The sample capture shipped with the repository (samples/README.md says how it was made).
+    input="$root/samples/capture/video.mp4"
+    [ -f "$input" ] || die "$input is missing from this checkout"
 fi
 case "$input" in
     *.zip | *.ZIP) part=images ;;
@@ -179,6 +177,8 @@ if [ "$state" != succeeded ]; then
     exit 1
 fi
 say "job $id succeeded; $count artifacts in $result:"
+scene=""
+[ -n "${1:-}" ] || scene="$root/samples/capture"
 for entry in "$result"/*; do
     if [ -d "$entry" ]; then
         printf '  %10s  %s/\n' "$(find "$entry" -type f | wc -l) files" "$entry"
@@ -186,3 +186,7 @@ for entry in "$result"/*; do
         printf '  %10s  %s\n' "$(wc -c <"$entry" | tr -d ' ') B" "$entry"
     fi
 done
+if [ -n "$scene" ]; then
+    say "scores against the sample's ground truth:"
+    "$bin" eval --scene "$scene" --result "$result"
+fi

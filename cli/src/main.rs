@@ -6,6 +6,8 @@ mod config;
 #[cfg(feature = "worker")]
 mod models;
 #[cfg(feature = "worker")]
+mod run;
+#[cfg(feature = "worker")]
 mod science;
 #[cfg(feature = "worker")]
 mod train;
@@ -177,16 +179,57 @@ enum Command {
         #[arg(long, default_value = "data/train-segmenter")]
         work: PathBuf,
     },
-    /// Score a result folder against a scene with ground truth.
+    /// The whole pipeline on a video, a zip of frames or a folder of frames, without a server:
+    /// writes the job's artifacts (mesh, masks, box, cameras, points, preview, report) to OUT.
+    #[cfg(feature = "worker")]
+    Run {
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[command(flatten)]
+        pipeline: PipelineArgs,
+        /// Keep the stage folders in OUT/.work.
+        #[arg(long)]
+        keep_work: bool,
+    },
+    /// Score a result folder against a scene with ground truth (`--scene`, `--result`), or run
+    /// every scene of a dataset and print the paper's tables beside a single-view baseline
+    /// (`--dataset`).
     #[cfg(feature = "worker")]
     Eval {
+        #[arg(long, conflicts_with = "dataset", requires = "result")]
+        scene: Option<PathBuf>,
+        #[arg(long, conflicts_with = "dataset", requires = "scene")]
+        result: Option<PathBuf>,
+        /// A folder of scene folders (data/FORMAT.md), each run through the pipeline.
+        #[arg(long, required_unless_present = "scene")]
+        dataset: Option<PathBuf>,
+        /// Where the dataset's results go, one folder per scene.
+        #[arg(long, default_value = "data/eval")]
+        out: PathBuf,
+        /// Score results already in OUT instead of running the pipeline again.
         #[arg(long)]
-        scene: PathBuf,
-        #[arg(long)]
-        result: PathBuf,
+        reuse: bool,
+        #[command(flatten)]
+        pipeline: PipelineArgs,
         /// Also write the scores as JSON.
         #[arg(long)]
         json: Option<PathBuf>,
+    },
+    /// Per-stage wall time and peak memory of the whole pipeline on a generated capture.
+    #[cfg(feature = "worker")]
+    Bench {
+        /// Scratch folder (the capture is kept and reused).
+        #[arg(long, default_value = "data/bench")]
+        work: PathBuf,
+        #[arg(long, default_value_t = 7)]
+        seed: u64,
+        #[arg(long, default_value_t = 36)]
+        frames: usize,
+        #[arg(long, default_value = "480x360")]
+        size: String,
+        #[command(flatten)]
+        pipeline: PipelineArgs,
     },
     /// Generate a test scene with exact ground truth.
     #[cfg(feature = "worker")]
@@ -206,6 +249,39 @@ enum Command {
         #[arg(long)]
         no_video: bool,
     },
+}
+
+/// Settings of a pipeline run, as a job's options.
+#[cfg(feature = "worker")]
+#[derive(Debug, Args)]
+struct PipelineArgs {
+    /// `preview`, `standard` or `high`.
+    #[arg(long, default_value = "standard")]
+    preset: String,
+    /// Reconstruction steps instead of the preset's.
+    #[arg(long)]
+    iterations: Option<u32>,
+    /// Point features: `auto`, `dinov2` or `color`.
+    #[arg(long, default_value = "auto")]
+    features: String,
+    /// Frames kept from the video (default 120).
+    #[arg(long)]
+    max_frames: Option<u32>,
+    /// Model weights folder.
+    #[arg(long, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
+    models_dir: PathBuf,
+}
+
+#[cfg(feature = "worker")]
+impl PipelineArgs {
+    fn options(&self) -> anyhow::Result<autorecon_api::JobOptions> {
+        run::job_options(
+            &self.preset,
+            self.iterations,
+            &self.features,
+            self.max_frames,
+        )
+    }
 }
 
 #[cfg(feature = "worker")]
@@ -350,13 +426,60 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             tokio::task::spawn_blocking(move || train::train_segmenter(&args)).await?
         }
         #[cfg(feature = "worker")]
+        Command::Run {
+            input,
+            out,
+            pipeline,
+            keep_work,
+        } => {
+            init_cli_logging();
+            let options = pipeline.options()?;
+            tokio::task::spawn_blocking(move || {
+                run::run_command(&input, &out, &options, &pipeline.models_dir, keep_work)
+            })
+            .await?
+        }
+        #[cfg(feature = "worker")]
         Command::Eval {
             scene,
             result,
+            dataset,
+            out,
+            reuse,
+            pipeline,
             json,
         } => {
-            tokio::task::spawn_blocking(move || science::eval(&scene, &result, json.as_deref()))
-                .await?
+            init_cli_logging();
+            tokio::task::spawn_blocking(move || match (dataset, scene, result) {
+                (Some(dataset), _, _) => run::eval_dataset(
+                    &dataset,
+                    &out,
+                    &pipeline.options()?,
+                    &pipeline.models_dir,
+                    reuse,
+                    json.as_deref(),
+                ),
+                (None, Some(scene), Some(result)) => {
+                    science::eval(&scene, &result, json.as_deref())
+                }
+                _ => bail!("eval needs --dataset, or --scene and --result"),
+            })
+            .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Bench {
+            work,
+            seed,
+            frames,
+            size,
+            pipeline,
+        } => {
+            init_cli_logging();
+            let options = pipeline.options()?;
+            tokio::task::spawn_blocking(move || {
+                run::bench(&work, seed, frames, &size, &options, &pipeline.models_dir)
+            })
+            .await?
         }
         #[cfg(feature = "worker")]
         Command::Synth {

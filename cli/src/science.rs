@@ -1,5 +1,5 @@
 //! Commands that run pipeline pieces on local folders, without a server: `sfm`,
-//! `decompose`, `reconstruct`, `eval`, `synth`.
+//! `decompose`, `reconstruct`, `eval --scene`, `synth`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -60,7 +60,7 @@ impl media::Progress for TerminalProgress {
     }
 }
 
-fn is_video(path: &Path) -> bool {
+pub(crate) fn is_video(path: &Path) -> bool {
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
@@ -71,7 +71,7 @@ fn is_video(path: &Path) -> bool {
 
 /// Zips the images of a folder (stored, sorted by name) so that they go through the same
 /// checks and frame selection as an uploaded zip.
-fn zip_folder(dir: &Path, zip_path: &Path) -> anyhow::Result<()> {
+pub(crate) fn zip_folder(dir: &Path, zip_path: &Path) -> anyhow::Result<()> {
     let mut names: Vec<PathBuf> = std::fs::read_dir(dir)
         .with_context(|| format!("cannot read {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))

@@ -112,6 +112,7 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
         serde_json::json!([
             "ingest",
             "sfm",
+            "features",
             "decompose",
             "reconstruct",
             "extract",
@@ -261,6 +262,258 @@ async fn a_killed_worker_is_taken_over_and_resumes_at_the_unfinished_stage() {
     assert!(
         stored.iter().all(|f| !f.contains('#')),
         "partial objects left: {stored:?}"
+    );
+    service.process.terminate();
+}
+
+/// Every artifact of a job, downloaded into `dir` under its name.
+async fn download_all(service: &Service, job: &Value, dir: &std::path::Path) {
+    for artifact in job["artifacts"].as_array().unwrap() {
+        let name = artifact["name"].as_str().unwrap();
+        let response = service.get(artifact["url"].as_str().unwrap()).await;
+        assert_eq!(response.status(), StatusCode::OK, "{name}");
+        let bytes = response.bytes().await.unwrap();
+        assert_eq!(
+            bytes.len() as u64,
+            artifact["size"].as_u64().unwrap(),
+            "{name}"
+        );
+        let path = dir.join(name);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, bytes).unwrap();
+    }
+}
+
+#[tokio::test]
+async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its_ground_truth() {
+    let receiver = Receiver::start(&[200]).await;
+    let service = Service::start("serve", &[("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1")]);
+    let scene = service.data().join("scene-7");
+    let spec = autorecon_synth::SceneSpec {
+        seed: 7,
+        frames: 24,
+        width: 320,
+        height: 240,
+        video: true,
+        ..Default::default()
+    };
+    autorecon_synth::generate(&spec, &scene).unwrap();
+    let options = format!(
+        r#"{{"webhook_url":"{}","preset":"preview","iterations":400}}"#,
+        receiver.url
+    );
+    let response = service
+        .upload("video", &scene.join("video.mp4"), Some(&options))
+        .await;
+    assert_eq!(response.status(), StatusCode::CREATED);
+    let id = response.json::<Value>().await.unwrap()["id"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    // Progress only moves forward and every stage says what it is doing.
+    let mut seen = Vec::<(String, f64, String)>::new();
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let job = loop {
+        let job = service.get_json(&format!("/v1/jobs/{id}")).await;
+        if job["state"] == "succeeded" || job["state"] == "failed" {
+            break job;
+        }
+        if let (Some(stage), Some(p), Some(m)) = (
+            job["stage"].as_str(),
+            job["progress"].as_f64(),
+            job["message"].as_str(),
+        ) {
+            seen.push((stage.to_string(), p, m.to_string()));
+        }
+        assert!(Instant::now() < deadline, "the job did not finish: {job}");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    };
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let backwards: Vec<_> = seen.windows(2).filter(|w| w[1].1 < w[0].1 - 1e-9).collect();
+    assert!(backwards.is_empty(), "progress went back: {backwards:?}");
+    let unnamed: Vec<_> = seen
+        .iter()
+        .filter(|(stage, _, m)| !m.starts_with(&format!("{stage}: ")))
+        .collect();
+    assert!(unnamed.is_empty(), "messages name their stage: {unnamed:?}");
+    let stages: HashSet<&str> = seen.iter().map(|(s, _, _)| s.as_str()).collect();
+    assert!(
+        stages.len() >= 5,
+        "the stages showed their progress: {stages:?}"
+    );
+    assert!(
+        seen.iter()
+            .any(|(_, _, m)| m.starts_with("reconstruct: step")),
+        "training shows its steps"
+    );
+
+    let names = artifact_names(&job);
+    for name in [
+        "mesh.ply",
+        "mesh.glb",
+        "mesh.obj",
+        "box.json",
+        "masks.zip",
+        "cameras.json",
+        "points.ply",
+        "report.json",
+        "preview.png",
+    ] {
+        assert!(
+            names.contains(&name.to_string()),
+            "{name} missing: {names:?}"
+        );
+    }
+    let result = service.data().join("result");
+    download_all(&service, &job, &result).await;
+    let cameras: Value =
+        serde_json::from_slice(&std::fs::read(result.join("cameras.json")).unwrap()).unwrap();
+    let frames = cameras["frames"].as_array().unwrap();
+    assert!(frames.len() >= 20, "{} frames registered", frames.len());
+    let mut masks: Vec<String> = frames
+        .iter()
+        .map(|f| {
+            f["mask"]
+                .as_str()
+                .expect("every frame has a mask")
+                .to_string()
+        })
+        .collect();
+    masks.sort();
+    for mask in &masks {
+        assert!(result.join(mask).is_file(), "{mask} was not published");
+    }
+    let zip = std::fs::File::open(result.join("masks.zip")).unwrap();
+    let mut zip = zip::ZipArchive::new(zip).unwrap();
+    let mut zipped: Vec<String> = zip.file_names().map(|n| n.unwrap().into_owned()).collect();
+    zipped.sort();
+    assert_eq!(
+        zipped, masks,
+        "masks.zip holds masks/NNN.png of every frame"
+    );
+    let mut entry = zip.by_name(&masks[0]).unwrap();
+    let mut bytes = Vec::new();
+    std::io::Read::read_to_end(&mut entry, &mut bytes).unwrap();
+    assert_eq!(bytes, std::fs::read(result.join(&masks[0])).unwrap());
+    let preview = std::fs::read(result.join("preview.png")).unwrap();
+    assert_eq!(&preview[1..4], b"PNG");
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(result.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["feature_backend"], "color");
+    let timed: Vec<&str> = report["timings"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t["stage"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        timed,
+        [
+            "ingest",
+            "sfm",
+            "features",
+            "decompose",
+            "reconstruct",
+            "extract"
+        ],
+        "every stage before package is timed"
+    );
+    assert!(report["preview_adapter"].is_string(), "{report}");
+    assert_eq!(report["warnings"], serde_json::json!([]), "{report}");
+
+    let scores = common::eval_scores(&scene, &result, &service.data().join("scores.json"));
+    let mask_iou = scores["mask_iou"].as_f64().unwrap();
+    let box_iou = scores["box_iou"].as_f64().unwrap();
+    println!("mask IoU {mask_iou:.3}, box IoU {box_iou:.3}");
+    assert!(mask_iou >= 0.8, "mask IoU {mask_iou}");
+    assert!(box_iou >= 0.5, "box IoU {box_iou}");
+
+    let hooks = receiver.wait_for(1, Duration::from_secs(20)).await;
+    let event: Value = serde_json::from_slice(&hooks[0].body).unwrap();
+    assert_eq!(event["type"], "job.succeeded");
+    let listed: Vec<&str> = event["data"]["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|a| a["name"].as_str().unwrap())
+        .collect();
+    for name in ["mesh.glb", "masks.zip", "preview.png", "box.json"] {
+        assert!(
+            listed.contains(&name),
+            "the webhook lists {name}: {listed:?}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_machine() {
+    let mut service = Service::start("server", &[]);
+    let clip = make_scene_video(service.data(), 5, 20);
+    let id = service
+        .submit(&clip, r#"{"preset":"preview","iterations":600}"#)
+        .await;
+    let mut first = service.spawn_worker("worker-1");
+    // A checkpoint is written every 250 steps.
+    service
+        .wait_for(&id, Duration::from_secs(300), |job| {
+            job["stage"] == "reconstruct"
+                && job["message"]
+                    .as_str()
+                    .and_then(|m| m.strip_prefix("reconstruct: step "))
+                    .and_then(|m| m.split('/').next())
+                    .and_then(|n| n.parse::<u32>().ok())
+                    .is_some_and(|n| n >= 300)
+        })
+        .await;
+    first.kill();
+    let stored = files_under(&service.data().join("artifacts/jobs").join(&id));
+    assert!(
+        stored
+            .iter()
+            .any(|f| f.contains("checkpoints/reconstruct/")),
+        "the checkpoint is in the store: {stored:?}"
+    );
+    // Another machine: its own scratch space, nothing of the first worker's on disk.
+    let data = service.data().display().to_string();
+    let scratch = service.data().join("other-machine");
+    let _second = common::Process::spawn(
+        "worker-2",
+        &[
+            "worker",
+            "--data-dir",
+            &data,
+            "--work-dir",
+            scratch.to_str().unwrap(),
+        ],
+        service.data(),
+        &service.env,
+    );
+    let job = service
+        .wait_state(&id, "succeeded", Duration::from_secs(300))
+        .await;
+    assert_eq!(job["attempts"], 2, "the second worker took the job over");
+    let report: Value = service
+        .get(&format!("/v1/jobs/{id}/artifacts/report.json"))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let resumed = report["reconstruct"]["resumed_from_step"].as_u64().unwrap();
+    assert!(
+        resumed >= 250,
+        "training resumed from the checkpoint, not from the start: {resumed}"
+    );
+    assert_eq!(report["reconstruct"]["iterations"], 600);
+    let runs = stage_runs(service.data(), &id).await;
+    assert_eq!(
+        runs.iter().filter(|(s, _)| s == "sfm").count(),
+        1,
+        "sfm ran once: {runs:?}"
+    );
+    let stored = files_under(&service.data().join("artifacts/jobs").join(&id));
+    assert!(
+        stored.iter().all(|f| !f.contains("checkpoints/")),
+        "checkpoints are removed once the stage completed: {stored:?}"
     );
     service.process.terminate();
 }

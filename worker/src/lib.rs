@@ -17,7 +17,7 @@ use tokio_util::sync::CancellationToken;
 
 use autorecon_api::{ErrorCode, Stage};
 use autorecon_artifacts::ArtifactStore;
-use autorecon_jobs::layout::{known_cameras_key, stage_prefix};
+use autorecon_jobs::layout::{checkpoint_prefix, known_cameras_key, stage_prefix};
 use autorecon_jobs::{ClaimedJob, Finish, HeartbeatOutcome, JobRecord, JobStore, NewArtifact};
 use autorecon_pipeline::{self as pipeline, StageError, StageProgress, StageTiming};
 
@@ -91,6 +91,10 @@ struct Progress {
     stage: Stage,
     flags: Arc<StopFlags>,
     tx: watch::Sender<(f64, String)>,
+    /// Where checkpoints are kept for a takeover, and the runtime that uploads them.
+    artifacts: ArtifactStore,
+    checkpoints: String,
+    runtime: tokio::runtime::Handle,
 }
 
 impl StageProgress for Progress {
@@ -101,6 +105,26 @@ impl StageProgress for Progress {
 
     fn should_stop(&self) -> bool {
         self.flags.any()
+    }
+
+    /// Uploads the checkpoint before training goes on, so that what the store holds is
+    /// always a complete checkpoint a takeover can resume from.
+    fn checkpoint(&mut self, files: &[&Path]) -> Result<(), StageError> {
+        for file in files {
+            let Some(name) = file.file_name().and_then(|n| n.to_str()) else {
+                continue;
+            };
+            let key = format!("{}/{name}", self.checkpoints);
+            self.runtime
+                .block_on(self.artifacts.put_file(&key, file))
+                .map_err(|e| StageError::Internal(format!("storing the checkpoint {key}: {e}")))?;
+        }
+        tracing::debug!(
+            stage = self.stage.as_str(),
+            files = files.len(),
+            "checkpoint stored"
+        );
+        Ok(())
     }
 }
 
@@ -323,11 +347,33 @@ impl Worker {
             stage,
             rx,
         ));
+        let checkpoints = checkpoint_prefix(&job.id, stage);
+        let local_checkpoints = pipeline::checkpoint_dir(work_dir);
+        let stored = self
+            .artifacts
+            .list(&checkpoints)
+            .await
+            .map_err(|e| Ended::internal("looking for checkpoints", e))?;
+        if !stored.is_empty()
+            && !tokio::fs::try_exists(&local_checkpoints)
+                .await
+                .unwrap_or(false)
+        {
+            let files = self
+                .artifacts
+                .download_prefix(&checkpoints, &local_checkpoints)
+                .await
+                .map_err(|e| Ended::internal("downloading checkpoints", e))?;
+            tracing::info!(job_id = %job.id, stage = stage.as_str(), files, "checkpoint taken over from the store");
+        }
         let started = Instant::now();
         let progress = Progress {
             stage,
             flags: flags.clone(),
             tx,
+            artifacts: self.artifacts.clone(),
+            checkpoints: checkpoints.clone(),
+            runtime: tokio::runtime::Handle::current(),
         };
         let job_id = job.id.clone();
         let input_kind = job.input_kind;
@@ -412,6 +458,15 @@ impl Worker {
             .complete_stage(&job.id, worker, attempt, stage, &artifacts)
             .await
             .map_err(|e| lease_or_internal(e, flags))?;
+        if !stored.is_empty()
+            || tokio::fs::try_exists(&local_checkpoints)
+                .await
+                .unwrap_or(false)
+        {
+            if let Err(err) = self.artifacts.delete_prefix(&checkpoints).await {
+                tracing::warn!(job_id = %job.id, error = %err, "cannot remove stored checkpoints");
+            }
+        }
         tracing::info!(
             job_id = %job.id,
             stage = stage.as_str(),

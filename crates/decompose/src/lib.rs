@@ -7,6 +7,7 @@
 mod filter;
 mod ncut;
 mod post;
+mod single_view;
 mod transformer;
 
 pub use filter::{FilterParams, filter_points, filter_points_with};
@@ -16,6 +17,7 @@ pub use post::{
     postprocess, postprocess_with,
 };
 
+pub use single_view::{SingleViewParams, segment_frame};
 pub use transformer::{camera_normalized_positions, training_targets};
 
 use autorecon_geometry::{Pose, Vector3};

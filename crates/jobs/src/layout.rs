@@ -17,6 +17,11 @@ pub fn known_cameras_key(job_id: &str) -> String {
     format!("jobs/{job_id}/input/cameras.json")
 }
 
+/// Checkpoints a stage resumes from after a takeover; removed once the stage completes.
+pub fn checkpoint_prefix(job_id: &str, stage: Stage) -> String {
+    format!("jobs/{job_id}/checkpoints/{}", stage.as_str())
+}
+
 /// A stage's folder.
 pub fn stage_prefix(job_id: &str, stage: Stage) -> String {
     format!("jobs/{job_id}/stages/{}", stage.as_str())

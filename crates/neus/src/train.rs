@@ -482,10 +482,12 @@ impl Trainer {
             domain_max: (domain.center + domain.half_extents).into(),
         };
         let meta_path = path.with_extension("json");
+        let meta_tmp = path.with_extension("json.tmp");
         std::fs::write(
-            &meta_path,
+            &meta_tmp,
             serde_json::to_vec_pretty(&meta).map_err(|e| NeusError::Io(e.to_string()))?,
         )
+        .and_then(|()| std::fs::rename(&meta_tmp, &meta_path))
         .map_err(|e| NeusError::Io(format!("{}: {e}", meta_path.display())))?;
         Ok(())
     }

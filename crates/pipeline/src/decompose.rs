@@ -106,7 +106,7 @@ fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
     StageError::Internal(format!("{what}: {err}"))
 }
 
-fn feature_error(err: FeatureError) -> StageError {
+pub(crate) fn feature_error(err: FeatureError) -> StageError {
     match err {
         FeatureError::Unavailable(message) => StageError::Input {
             code: ErrorCode::InvalidInput,
@@ -195,19 +195,36 @@ pub fn backend_name(backend: autorecon_api::FeatureBackend) -> &'static str {
     }
 }
 
-/// The service's `decompose` stage: reads the `sfm` folder, writes `dir`.
+/// The service's `decompose` stage: reads the `features` folder (the sfm folder with the
+/// point features), writes `dir`.
 pub(crate) fn run(
     ctx: &StageContext<'_>,
     dir: &Path,
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
-    let sfm_dir = ctx.stage_dir(Stage::Sfm);
-    let options = DecomposeOptions {
-        backend: backend_name(ctx.options.features).into(),
-        models_dir: ctx.models_dir.to_path_buf(),
-        ..DecomposeOptions::default()
+    let features_dir = ctx.stage_dir(Stage::Features);
+    let (features, backend) =
+        crate::features::read_features(&features_dir.join(crate::features::FEATURES_FILE))?;
+    let segmenter = choose_segmenter(MethodChoice::Auto, &backend, features.dim(), ctx.models_dir)?;
+    let method = match &segmenter {
+        Some(model) => Method::Transformer(model),
+        None => Method::Ncut,
     };
-    let report = run_decompose(&sfm_dir, dir, &options, progress)?;
+    let mut rescaled = crate::Rescaled {
+        inner: progress,
+        from: 0.6,
+        to: 1.0,
+    };
+    let mut report = decompose_with_features(
+        &features_dir,
+        dir,
+        &features,
+        method,
+        &DecomposeParams::default(),
+        &mut rescaled,
+    )?;
+    report.backend = backend;
+    write_report(dir, &report)?;
     tracing::info!(
         job_id = ctx.job_id,
         backend = %report.backend,
@@ -306,6 +323,32 @@ pub fn segmenter_for(
     }
 }
 
+/// The transformer `method` asks for (`None`: NCut); `Transformer` without a checkpoint for
+/// `backend` is an input error.
+pub fn choose_segmenter(
+    method: MethodChoice,
+    backend: &str,
+    input_dim: usize,
+    models_dir: &Path,
+) -> Result<Option<autorecon_decompose::Segmenter>, StageError> {
+    let segmenter = match method {
+        MethodChoice::Ncut => None,
+        MethodChoice::Auto | MethodChoice::Transformer => {
+            segmenter_for(backend, input_dim, models_dir)?
+        }
+    };
+    if method == MethodChoice::Transformer && segmenter.is_none() {
+        return Err(StageError::Input {
+            code: ErrorCode::InvalidInput,
+            message: format!(
+                "no segmentation transformer for {backend} features: put segmenter-{backend}.safetensors in {} (autorecon train-segmenter) or use the ncut method",
+                models_dir.display()
+            ),
+        });
+    }
+    Ok(segmenter)
+}
+
 /// Runs the decompose stage on an sfm folder, writing the decompose folder `out_dir`.
 pub fn run_decompose(
     sfm_dir: &Path,
@@ -319,23 +362,12 @@ pub fn run_decompose(
         .map_err(feature_error)?;
     let features = point_features(sfm_dir, backend.as_ref(), progress)?;
     let features_s = t.elapsed().as_secs_f64();
-    let segmenter = match options.method {
-        MethodChoice::Ncut => None,
-        MethodChoice::Auto | MethodChoice::Transformer => {
-            segmenter_for(backend.name(), features.dim(), &options.models_dir)?
-        }
-    };
-    if options.method == MethodChoice::Transformer && segmenter.is_none() {
-        return Err(StageError::Input {
-            code: ErrorCode::InvalidInput,
-            message: format!(
-                "no segmentation transformer for {} features: put segmenter-{}.safetensors in {} (autorecon train-segmenter) or use the ncut method",
-                backend.name(),
-                backend.name(),
-                options.models_dir.display()
-            ),
-        });
-    }
+    let segmenter = choose_segmenter(
+        options.method,
+        backend.name(),
+        features.dim(),
+        &options.models_dir,
+    )?;
     let method = match &segmenter {
         Some(model) => Method::Transformer(model),
         None => Method::Ncut,
@@ -534,7 +566,12 @@ pub fn decompose_with_features(
     if ingest.is_file() {
         std::fs::copy(&ingest, out_dir.join(INGEST_FILE))?;
     }
-    let sfm_report = sfm_dir.join(crate::REPORT_FILE);
+    let carried = sfm_dir.join(SFM_REPORT_FILE);
+    let sfm_report = if carried.is_file() {
+        carried
+    } else {
+        sfm_dir.join(crate::REPORT_FILE)
+    };
     if sfm_report.is_file() {
         std::fs::copy(&sfm_report, out_dir.join(SFM_REPORT_FILE))?;
     }

@@ -14,7 +14,8 @@ struct Adapter<'a>(&'a mut dyn StageProgress);
 
 impl media::Progress for Adapter<'_> {
     fn report(&mut self, fraction: f32, message: &str) {
-        self.0.report(f64::from(fraction), message);
+        self.0
+            .report(f64::from(fraction), &format!("ingest: {message}"));
     }
 
     fn canceled(&self) -> bool {

@@ -8,6 +8,7 @@
 //! complete on its own: a stage reads only the folder of the stage before it.
 
 pub mod decompose;
+pub mod features;
 pub mod ingest;
 pub mod models;
 mod package;
@@ -20,13 +21,13 @@ use std::time::Duration;
 use autorecon_api::{ErrorCode, InputKind, JobOptions, Stage};
 use serde::{Deserialize, Serialize};
 
-pub use package::{REPORT_FILE, StageTiming};
+pub use package::{MASKS_ZIP, PREVIEW_FILE, REPORT_FILE, StageTiming, render_preview, zip_masks};
 
-/// Stages this build can run, in order. Stages of the full graph that are not listed here
-/// are not implemented yet; a job runs these and its report says which ran.
+/// The stages of a job, in order.
 pub const STAGES: &[Stage] = &[
     Stage::Ingest,
     Stage::Sfm,
+    Stage::Features,
     Stage::Decompose,
     Stage::Reconstruct,
     Stage::Extract,
@@ -69,6 +70,35 @@ pub trait StageProgress {
     fn report(&mut self, fraction: f64, message: &str);
     /// True once the job was canceled or the worker must stop.
     fn should_stop(&self) -> bool;
+    /// The stage wrote `files` (complete, in `StageContext::checkpoint_dir`), from which a rerun
+    /// of the stage resumes; a worker keeps a copy where another worker taking the job over
+    /// finds it. Nothing to do when running locally.
+    fn checkpoint(&mut self, files: &[&Path]) -> Result<(), StageError> {
+        let _ = files;
+        Ok(())
+    }
+}
+
+/// Reports `[from, to]` of the inner progress as this stage's 0–1.
+pub(crate) struct Rescaled<'a> {
+    pub inner: &'a mut dyn StageProgress,
+    pub from: f64,
+    pub to: f64,
+}
+
+impl StageProgress for Rescaled<'_> {
+    fn report(&mut self, fraction: f64, message: &str) {
+        let f = (fraction - self.from) / (self.to - self.from).max(1e-9);
+        self.inner.report(f.clamp(0.0, 1.0), message);
+    }
+
+    fn should_stop(&self) -> bool {
+        self.inner.should_stop()
+    }
+
+    fn checkpoint(&mut self, files: &[&Path]) -> Result<(), StageError> {
+        self.inner.checkpoint(files)
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -119,6 +149,17 @@ impl StageContext<'_> {
     pub fn stage_dir(&self, stage: Stage) -> PathBuf {
         stage_dir(self.work_dir, stage)
     }
+
+    /// Where a stage keeps the checkpoints it resumes from: outside its folder, which a
+    /// rerun wipes.
+    pub fn checkpoint_dir(&self) -> PathBuf {
+        checkpoint_dir(self.work_dir)
+    }
+}
+
+/// See [`StageContext::checkpoint_dir`].
+pub fn checkpoint_dir(work_dir: &Path) -> PathBuf {
+    work_dir.join("checkpoints")
 }
 
 pub fn stage_dir(work_dir: &Path, stage: Stage) -> PathBuf {
@@ -179,14 +220,11 @@ pub fn run_stage(
     match stage {
         Stage::Ingest => ingest::run(ctx, &dir, progress),
         Stage::Sfm => sfm::run(ctx, &dir, progress),
+        Stage::Features => features::run(ctx, &dir, progress),
         Stage::Decompose => decompose::run(ctx, &dir, progress),
         Stage::Reconstruct => reconstruct::run_train_stage(ctx, &dir, progress),
         Stage::Extract => reconstruct::run_extract_stage(ctx, &dir, progress),
         Stage::Package => package::run(ctx, &dir, progress),
-        other => Err(StageError::Internal(format!(
-            "stage {} is not part of this build",
-            other.as_str()
-        ))),
     }
 }
 
@@ -223,7 +261,8 @@ mod tests {
         assert!((last - 1.0).abs() < 1e-12);
         assert_eq!(previous_stage(Stage::Ingest), None);
         assert_eq!(previous_stage(Stage::Sfm), Some(Stage::Ingest));
-        assert_eq!(previous_stage(Stage::Decompose), Some(Stage::Sfm));
+        assert_eq!(previous_stage(Stage::Features), Some(Stage::Sfm));
+        assert_eq!(previous_stage(Stage::Decompose), Some(Stage::Features));
         assert_eq!(previous_stage(Stage::Reconstruct), Some(Stage::Decompose));
         assert_eq!(previous_stage(Stage::Extract), Some(Stage::Reconstruct));
         assert_eq!(previous_stage(Stage::Package), Some(Stage::Extract));

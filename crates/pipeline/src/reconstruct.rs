@@ -333,6 +333,7 @@ pub fn run_train(
                 std::fs::create_dir_all(dir)?;
             }
             trainer.save_checkpoint(path).map_err(neus_error)?;
+            progress.checkpoint(&[path.as_path(), path.with_extension("json").as_path()])?;
         }
         last = Some(stats);
     }
@@ -489,7 +490,7 @@ pub(crate) fn run_train_stage(
     let options = ReconstructOptions {
         preset: preset_of(ctx.options.preset),
         iterations: ctx.options.iterations.map(|n| n as usize),
-        checkpoint_dir: Some(ctx.work_dir.join("checkpoints")),
+        checkpoint_dir: Some(ctx.checkpoint_dir()),
         ..ReconstructOptions::default()
     };
     let report = run_train(&ctx.stage_dir(Stage::Decompose), dir, &options, progress)?;
