@@ -458,14 +458,12 @@ impl Worker {
             .complete_stage(&job.id, worker, attempt, stage, &artifacts)
             .await
             .map_err(|e| lease_or_internal(e, flags))?;
-        if !stored.is_empty()
+        let had_checkpoints = !stored.is_empty()
             || tokio::fs::try_exists(&local_checkpoints)
                 .await
-                .unwrap_or(false)
-        {
-            if let Err(err) = self.artifacts.delete_prefix(&checkpoints).await {
-                tracing::warn!(job_id = %job.id, error = %err, "cannot remove stored checkpoints");
-            }
+                .unwrap_or(false);
+        if had_checkpoints && let Err(err) = self.artifacts.delete_prefix(&checkpoints).await {
+            tracing::warn!(job_id = %job.id, error = %err, "cannot remove stored checkpoints");
         }
         tracing::info!(
             job_id = %job.id,

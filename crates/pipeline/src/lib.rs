@@ -34,15 +34,17 @@ pub const STAGES: &[Stage] = &[
     Stage::Package,
 ];
 
-/// Expected share of a job's wall time per stage, for the job's overall progress.
+/// Expected share of a job's wall time per stage, for the job's overall progress (from
+/// `autorecon bench` and the dev scenes with the `preview` preset on a 2-core CPU: training
+/// is about seven tenths of a job).
 pub fn stage_weight(stage: Stage) -> f64 {
     match stage {
-        Stage::Ingest => 0.05,
+        Stage::Ingest => 0.02,
         Stage::Sfm => 0.15,
-        Stage::Features => 0.05,
-        Stage::Decompose => 0.05,
-        Stage::Reconstruct => 0.6,
-        Stage::Extract => 0.08,
+        Stage::Features => 0.02,
+        Stage::Decompose => 0.02,
+        Stage::Reconstruct => 0.70,
+        Stage::Extract => 0.07,
         Stage::Package => 0.02,
     }
 }
