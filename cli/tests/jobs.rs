@@ -450,7 +450,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
     let mut service = Service::start("server", &[]);
     let clip = make_scene_video(service.data(), 5, 20);
     let id = service
-        .submit(&clip, r#"{"preset":"preview","iterations":600}"#)
+        .submit(&clip, r#"{"preset":"preview","iterations":320}"#)
         .await;
     let mut first = service.spawn_worker("worker-1");
     // A checkpoint is written every 250 steps.
@@ -462,7 +462,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
                     .and_then(|m| m.strip_prefix("reconstruct: step "))
                     .and_then(|m| m.split('/').next())
                     .and_then(|n| n.parse::<u32>().ok())
-                    .is_some_and(|n| n >= 300)
+                    .is_some_and(|n| n >= 275)
         })
         .await;
     first.kill();
@@ -503,7 +503,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
         resumed >= 250,
         "training resumed from the checkpoint, not from the start: {resumed}"
     );
-    assert_eq!(report["reconstruct"]["iterations"], 600);
+    assert_eq!(report["reconstruct"]["iterations"], 320);
     let runs = stage_runs(service.data(), &id).await;
     assert_eq!(
         runs.iter().filter(|(s, _)| s == "sfm").count(),

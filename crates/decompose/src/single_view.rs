@@ -15,12 +15,10 @@ pub struct SingleViewParams {
 
 impl Default for SingleViewParams {
     fn default() -> Self {
+        // The 3D cut's settings: features alone. A spatial term as wide as the object cut
+        // the benchmark frames into left and right halves.
         Self {
-            ncut: NcutParams {
-                // Within one image, nearby cells belong together far more often than not.
-                spatial_sigma_factor: 1.0,
-                ..NcutParams::default()
-            },
+            ncut: NcutParams::default(),
         }
     }
 }
