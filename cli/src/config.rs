@@ -186,6 +186,7 @@ impl Config {
             .unwrap_or_else(|| self.data_dir.join("work"))
     }
 
+    #[cfg_attr(not(feature = "worker"), allow(dead_code))]
     pub fn models_dir(&self) -> PathBuf {
         self.models_dir
             .clone()
