@@ -3,7 +3,7 @@
 //! (`autorecon_pipeline::run_stage`), in a work folder, and publish the same artifacts.
 
 use std::collections::BTreeMap;
-use std::io::{IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -13,6 +13,8 @@ use serde::Serialize;
 use autorecon_api::{InputKind, JobOptions, Stage};
 use autorecon_eval::SceneScores;
 use autorecon_pipeline::{self as pipeline, StageError, StageProgress, StageTiming};
+
+use crate::science::TerminalProgress;
 
 /// One stage of a run.
 #[derive(Debug, Clone, Serialize)]
@@ -53,12 +55,10 @@ impl StageProgress for StageAdapter<'_> {
     }
 }
 
-/// A progress bar on a terminal, a line per few percent otherwise.
+/// A progress bar on a terminal, [`TerminalProgress`]'s lines otherwise.
 pub struct ProgressBar {
     bar: Option<indicatif::ProgressBar>,
-    last: f64,
-    last_stage: String,
-    started: Instant,
+    lines: TerminalProgress,
 }
 
 impl ProgressBar {
@@ -76,9 +76,7 @@ impl ProgressBar {
         });
         Self {
             bar,
-            last: -1.0,
-            last_stage: String::new(),
-            started: Instant::now(),
+            lines: TerminalProgress::new(),
         }
     }
 
@@ -91,21 +89,12 @@ impl ProgressBar {
 
 impl RunProgress for ProgressBar {
     fn report(&mut self, overall: f64, message: &str) {
-        if let Some(bar) = &self.bar {
-            bar.set_position((overall * 1000.0).round() as u64);
-            bar.set_message(message.to_string());
-            return;
-        }
-        let stage = message.split(':').next().unwrap_or(message).to_string();
-        if stage != self.last_stage || overall - self.last >= 0.02 || overall >= 1.0 {
-            eprintln!(
-                "[{:>7.1}s] {:>5.1}%  {message}",
-                self.started.elapsed().as_secs_f64(),
-                overall * 100.0
-            );
-            let _ = std::io::stderr().flush();
-            self.last = overall;
-            self.last_stage = stage;
+        match &self.bar {
+            Some(bar) => {
+                bar.set_position((overall * 1000.0).round() as u64);
+                bar.set_message(message.to_string());
+            }
+            None => StageProgress::report(&mut self.lines, overall, message),
         }
     }
 }
@@ -146,19 +135,6 @@ fn input_kind(input: &Path, work: &Path) -> anyhow::Result<(InputKind, PathBuf)>
             input.display()
         )
     }
-}
-
-fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
-    if let Some(parent) = to.parent() {
-        std::fs::create_dir_all(parent)?;
-    }
-    if to.exists() {
-        std::fs::remove_file(to)?;
-    }
-    if std::fs::hard_link(from, to).is_err() {
-        std::fs::copy(from, to)?;
-    }
-    Ok(())
 }
 
 fn stage_failure(stage: Stage, err: StageError) -> anyhow::Error {
@@ -262,7 +238,11 @@ fn run_stages(
         std::fs::remove_dir_all(&masks)?;
     }
     for (name, file) in &published {
-        link_or_copy(file, &out.join(name))
+        let to = out.join(name);
+        if let Some(parent) = to.parent() {
+            std::fs::create_dir_all(parent)?;
+        }
+        pipeline::link_or_copy(file, &to)
             .with_context(|| format!("cannot write {} into {}", name, out.display()))?;
     }
     progress.report(1.0, "done");
@@ -290,9 +270,6 @@ pub fn job_options(
         max_frames,
         webhook_url: None,
     };
-    options
-        .validate()
-        .map_err(|m| anyhow::anyhow!("invalid options: {m}"))?;
     Ok(options)
 }
 
@@ -387,11 +364,19 @@ fn single_view_masks(
     Ok(())
 }
 
+/// Whether every frame of the scene's `cameras.json` is on disk.
+fn has_frames(scene: &Path) -> anyhow::Result<bool> {
+    let cameras = autorecon_geometry::CamerasFile::read(&scene.join("cameras.json"))
+        .with_context(|| format!("{}/cameras.json", scene.display()))?;
+    Ok(cameras.frames.iter().all(|f| scene.join(&f.file).is_file()))
+}
+
 #[derive(Serialize)]
 struct DatasetScene {
     scene: String,
     scores: SceneScores,
-    single_view: SceneScores,
+    /// None for a scene without its frames (`images/`).
+    single_view: Option<SceneScores>,
     run: Option<RunSummary>,
 }
 
@@ -448,10 +433,16 @@ pub fn eval_dataset(
         };
         let scores = autorecon_eval::score_result(scene, &result)
             .with_context(|| format!("cannot score {name}"))?;
-        let baseline_dir = out.join(format!("{name}.single-view"));
-        single_view_masks(scene, &baseline_dir, backend.as_ref())?;
-        let mut single_view = autorecon_eval::score_result(scene, &baseline_dir)?;
-        single_view.scene = format!("{name} single-view");
+        let single_view = if has_frames(scene)? {
+            let baseline_dir = out.join(format!("{name}.single-view"));
+            single_view_masks(scene, &baseline_dir, backend.as_ref())?;
+            let mut scores = autorecon_eval::score_result(scene, &baseline_dir)?;
+            scores.scene = format!("{name} single-view");
+            Some(scores)
+        } else {
+            eprintln!("{name}: no images/ folder, so no single-view baseline");
+            None
+        };
         rows.push(DatasetScene {
             scene: name,
             scores,
@@ -466,9 +457,11 @@ pub fn eval_dataset(
     );
     let ours: Vec<SceneScores> = rows.iter().map(|r| r.scores.clone()).collect();
     print!("{}", autorecon_eval::format_table(&ours));
-    println!("\nsingle-view baseline (each frame segmented on its own, same features):");
-    let single: Vec<SceneScores> = rows.iter().map(|r| r.single_view.clone()).collect();
-    print!("{}", autorecon_eval::format_table(&single));
+    let single: Vec<SceneScores> = rows.iter().filter_map(|r| r.single_view.clone()).collect();
+    if !single.is_empty() {
+        println!("\nsingle-view baseline (each frame segmented on its own, same features):");
+        print!("{}", autorecon_eval::format_table(&single));
+    }
     let timed: Vec<&DatasetScene> = rows.iter().filter(|r| r.run.is_some()).collect();
     if !timed.is_empty() {
         println!("\nwall time per scene:");

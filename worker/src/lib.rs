@@ -95,6 +95,8 @@ struct Progress {
     artifacts: ArtifactStore,
     checkpoints: String,
     runtime: tokio::runtime::Handle,
+    /// Set once a checkpoint was stored, so that it is removed when the stage completes.
+    checkpointed: Arc<AtomicBool>,
 }
 
 impl StageProgress for Progress {
@@ -119,6 +121,7 @@ impl StageProgress for Progress {
                 .block_on(self.artifacts.put_file(&key, file))
                 .map_err(|e| StageError::Internal(format!("storing the checkpoint {key}: {e}")))?;
         }
+        self.checkpointed.store(true, Ordering::Relaxed);
         tracing::debug!(
             stage = self.stage.as_str(),
             files = files.len(),
@@ -366,6 +369,7 @@ impl Worker {
                 .map_err(|e| Ended::internal("downloading checkpoints", e))?;
             tracing::info!(job_id = %job.id, stage = stage.as_str(), files, "checkpoint taken over from the store");
         }
+        let checkpointed = Arc::new(AtomicBool::new(false));
         let started = Instant::now();
         let progress = Progress {
             stage,
@@ -374,6 +378,7 @@ impl Worker {
             artifacts: self.artifacts.clone(),
             checkpoints: checkpoints.clone(),
             runtime: tokio::runtime::Handle::current(),
+            checkpointed: checkpointed.clone(),
         };
         let job_id = job.id.clone();
         let input_kind = job.input_kind;
@@ -458,10 +463,7 @@ impl Worker {
             .complete_stage(&job.id, worker, attempt, stage, &artifacts)
             .await
             .map_err(|e| lease_or_internal(e, flags))?;
-        let had_checkpoints = !stored.is_empty()
-            || tokio::fs::try_exists(&local_checkpoints)
-                .await
-                .unwrap_or(false);
+        let had_checkpoints = !stored.is_empty() || checkpointed.load(Ordering::Relaxed);
         if had_checkpoints && let Err(err) = self.artifacts.delete_prefix(&checkpoints).await {
             tracing::warn!(job_id = %job.id, error = %err, "cannot remove stored checkpoints");
         }

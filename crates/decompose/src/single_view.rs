@@ -7,20 +7,11 @@ use autorecon_geometry::Vector3;
 
 use crate::ncut::{NcutParams, ncut};
 
-/// Settings of [`segment_frame`].
-#[derive(Debug, Clone, PartialEq)]
+/// Settings of [`segment_frame`]: by default the 3D cut's, features alone (a spatial term as
+/// wide as the object cut the benchmark frames into left and right halves).
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct SingleViewParams {
     pub ncut: NcutParams,
-}
-
-impl Default for SingleViewParams {
-    fn default() -> Self {
-        // The 3D cut's settings: features alone. A spatial term as wide as the object cut
-        // the benchmark frames into left and right halves.
-        Self {
-            ncut: NcutParams::default(),
-        }
-    }
 }
 
 /// Foreground of one frame of `width` × `height` pixels from its feature map, row-major.

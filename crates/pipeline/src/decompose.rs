@@ -176,7 +176,7 @@ fn canonical(b: &OrientedBox) -> OrientedBox {
 }
 
 /// Hard-links `from` to `to` (replacing it), copying where linking fails.
-pub(crate) fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
+pub fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
     if to.exists() {
         std::fs::remove_file(to)?;
     }

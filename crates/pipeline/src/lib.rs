@@ -21,7 +21,8 @@ use std::time::Duration;
 use autorecon_api::{ErrorCode, InputKind, JobOptions, Stage};
 use serde::{Deserialize, Serialize};
 
-pub use package::{MASKS_ZIP, PREVIEW_FILE, REPORT_FILE, StageTiming, render_preview, zip_masks};
+pub use decompose::link_or_copy;
+pub use package::{MASKS_ZIP, PREVIEW_FILE, REPORT_FILE, StageTiming};
 
 /// The stages of a job, in order.
 pub const STAGES: &[Stage] = &[

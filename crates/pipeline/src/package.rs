@@ -56,7 +56,7 @@ struct Report<'a> {
 
 /// Zips `masks/*.png` of `dir` (stored: PNGs do not compress further) into `zip_path`,
 /// entries named `masks/NNN.png`; returns how many.
-pub fn zip_masks(dir: &Path, zip_path: &Path) -> Result<usize, StageError> {
+fn zip_masks(dir: &Path, zip_path: &Path) -> Result<usize, StageError> {
     let masks = dir.join(MASKS_DIR);
     let mut names: Vec<String> = std::fs::read_dir(&masks)?
         .filter_map(|e| e.ok())
@@ -83,7 +83,7 @@ pub fn zip_masks(dir: &Path, zip_path: &Path) -> Result<usize, StageError> {
 }
 
 /// Renders `preview.png` of the mesh and box in `dir` into `out`; returns the adapter's name.
-pub fn render_preview(dir: &Path, out: &Path) -> Result<String, String> {
+fn render_preview(dir: &Path, out: &Path) -> Result<String, String> {
     let mesh = ply::read_mesh(&dir.join(MESH_PLY)).map_err(|e| format!("{MESH_PLY}: {e}"))?;
     let obox = BoxFile::read(&dir.join(BOX_FILE))
         .map(|b| b.to_box())
