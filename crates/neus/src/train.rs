@@ -126,9 +126,18 @@ impl TrainConfig {
                 },
                 ..base
             },
+            // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU.
             Preset::Standard => Self {
-                iterations: 8000,
+                iterations: 5000,
                 rays_per_batch: 1024,
+                field: FieldConfig {
+                    grid: HashGridConfig {
+                        log2_table_size: 18,
+                        finest_resolution: 1024,
+                        ..HashGridConfig::default()
+                    },
+                    ..FieldConfig::default()
+                },
                 mesh_resolution: 256,
                 ..base
             },
