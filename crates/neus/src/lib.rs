@@ -28,7 +28,7 @@ pub use hashgrid::{HashGrid, HashGridConfig};
 pub use model::{RayBatch, RenderConfig, SceneModel};
 pub use scene::{Domain, OccupancyGrid, View};
 pub use train::{
-    ModelMeta, PointPrior, Preset, Priors, StepSeconds, StepStats, TrainConfig, Trainer,
+    ModelMeta, PointPrior, Preset, Priors, Resume, StepSeconds, StepStats, TrainConfig, Trainer,
     TrainingImage, load_model,
 };
 

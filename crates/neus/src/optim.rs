@@ -2,11 +2,14 @@
 //! exactly zero this step (no sample touched it) keeps its value and moments, as Instant-NGP
 //! does, which also keeps a large table's step cheap.
 
+use std::collections::HashMap;
+
 use candle_core::backprop::GradStore;
-use candle_core::{Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use rayon::prelude::*;
 
 struct Slot {
+    name: String,
     var: Var,
     first: Vec<f32>,
     second: Vec<f32>,
@@ -32,10 +35,12 @@ impl Adam {
         }
     }
 
-    /// Adds a variable; `sparse` for hash tables, `lr_scale` multiplies the step's rate.
-    pub fn add(&mut self, var: Var, sparse: bool, lr_scale: f64) {
+    /// Adds a variable under a name unique to it; `sparse` for hash tables, `lr_scale`
+    /// multiplies the step's rate.
+    pub fn add(&mut self, name: &str, var: Var, sparse: bool, lr_scale: f64) {
         let n = var.elem_count();
         self.slots.push(Slot {
+            name: name.to_owned(),
             var,
             first: vec![0.0; n],
             second: vec![0.0; n],
@@ -82,6 +87,76 @@ impl Adam {
         }
         Ok(())
     }
+
+    /// Steps taken so far (the bias correction's exponent).
+    pub fn steps(&self) -> u32 {
+        self.steps as u32
+    }
+
+    /// The moments of every variable (`<name>.m`, `<name>.v`) and the step count (`steps`),
+    /// for a checkpoint.
+    pub fn state(&self) -> candle_core::Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for slot in &self.slots {
+            let n = slot.first.len();
+            out.insert(
+                format!("{}.m", slot.name),
+                Tensor::from_slice(&slot.first, n, &Device::Cpu)?,
+            );
+            out.insert(
+                format!("{}.v", slot.name),
+                Tensor::from_slice(&slot.second, n, &Device::Cpu)?,
+            );
+        }
+        out.insert(
+            "steps".into(),
+            Tensor::from_slice(&[self.steps as u32], 1, &Device::Cpu)?,
+        );
+        Ok(out)
+    }
+
+    /// Takes the moments and step count back from [`Adam::state`]; nothing changes unless
+    /// every variable's moments are there with its size.
+    pub fn restore(&mut self, state: &HashMap<String, Tensor>) -> Result<(), String> {
+        let read = |key: &str, n: usize| -> Result<Vec<f32>, String> {
+            let t = state
+                .get(key)
+                .ok_or_else(|| format!("no optimiser state for {key}"))?;
+            let v: Vec<f32> = t
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .map_err(|e| format!("{key}: {e}"))?;
+            if v.len() != n {
+                return Err(format!("{key}: {} values, expected {n}", v.len()));
+            }
+            Ok(v)
+        };
+        let mut moments = Vec::with_capacity(self.slots.len());
+        for slot in &self.slots {
+            let n = slot.first.len();
+            moments.push((
+                read(&format!("{}.m", slot.name), n)?,
+                read(&format!("{}.v", slot.name), n)?,
+            ));
+        }
+        let steps = state
+            .get("steps")
+            .and_then(|t| {
+                t.flatten_all()
+                    .ok()?
+                    .to_vec1::<u32>()
+                    .ok()?
+                    .first()
+                    .copied()
+            })
+            .ok_or_else(|| "no optimiser step count".to_string())?;
+        for (slot, (m, v)) in self.slots.iter_mut().zip(moments) {
+            slot.first = m;
+            slot.second = v;
+        }
+        self.steps = steps as i32;
+        Ok(())
+    }
 }
 
 impl Default for Adam {
@@ -100,8 +175,8 @@ mod tests {
         let dense = Var::new(&[3.0f32, -2.0], &Device::Cpu).unwrap();
         let table = Var::new(&[1.0f32, 5.0], &Device::Cpu).unwrap();
         let mut adam = Adam::new();
-        adam.add(dense.clone(), false, 1.0);
-        adam.add(table.clone(), true, 1.0);
+        adam.add("dense", dense.clone(), false, 1.0);
+        adam.add("table", table.clone(), true, 1.0);
         let mask = Tensor::new(&[1.0f32, 0.0], &Device::Cpu).unwrap();
         for _ in 0..500 {
             let loss = (dense.as_tensor().sqr().unwrap().sum_all().unwrap()
@@ -120,5 +195,35 @@ mod tests {
         let t: Vec<f32> = table.as_tensor().to_vec1().unwrap();
         assert!(d.iter().all(|x| x.abs() < 0.05), "{d:?}");
         assert!(t[0].abs() < 0.05 && t[1] == 5.0, "{t:?}");
+    }
+
+    #[test]
+    fn state_round_trips_and_a_mismatch_changes_nothing() {
+        let var = Var::new(&[3.0f32, -2.0], &Device::Cpu).unwrap();
+        let mut adam = Adam::new();
+        adam.add("w", var.clone(), false, 1.0);
+        for _ in 0..3 {
+            let loss = var.as_tensor().sqr().unwrap().sum_all().unwrap();
+            adam.step(&loss.backward().unwrap(), 0.1).unwrap();
+        }
+        let state = adam.state().unwrap();
+        let mut other = Adam::new();
+        other.add("w", var.clone(), false, 1.0);
+        other.restore(&state).unwrap();
+        assert_eq!(other.steps(), 3);
+        let m = |a: &Adam| a.state().unwrap()["w.m"].to_vec1::<f32>().unwrap();
+        assert_eq!(m(&other), m(&adam));
+        assert_ne!(m(&other), vec![0.0, 0.0]);
+
+        let mut wrong = Adam::new();
+        wrong.add(
+            "w",
+            Var::new(&[1.0f32; 3], &Device::Cpu).unwrap(),
+            false,
+            1.0,
+        );
+        assert!(wrong.restore(&state).is_err());
+        assert_eq!(wrong.steps(), 0);
+        assert_eq!(m(&wrong), vec![0.0; 3]);
     }
 }

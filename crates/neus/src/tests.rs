@@ -139,9 +139,61 @@ fn checkpoints_resume_the_step_and_refuse_other_settings() {
         &Device::Cpu,
     )
     .unwrap();
-    resumed.load_checkpoint(&path).unwrap();
+    let resume = resumed.load_checkpoint(&path).unwrap();
+    assert_eq!(
+        resume,
+        Resume {
+            step: 5,
+            moments_restored: true
+        }
+    );
     assert_eq!(resumed.step_index(), 5);
     assert_eq!(resumed.model.sdf_values(&probe, 16).unwrap(), before);
+    let moments = |t: &Trainer| {
+        let mut state: Vec<(String, Vec<f32>)> = t
+            .adam
+            .state()
+            .unwrap()
+            .into_iter()
+            .map(|(k, v)| {
+                (
+                    k,
+                    v.flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap_or_default(),
+                )
+            })
+            .collect();
+        state.sort_by(|a, b| a.0.cmp(&b.0));
+        state
+    };
+    assert_eq!(resumed.adam.steps(), 5);
+    assert_eq!(moments(&resumed), moments(&trainer));
+    assert!(
+        moments(&resumed)
+            .iter()
+            .any(|(_, v)| v.iter().any(|x| *x != 0.0))
+    );
+
+    let [optimizer, _, _] = Trainer::checkpoint_files(&path);
+    std::fs::remove_file(&optimizer).unwrap();
+    let mut fresh = Trainer::new(
+        images(4, size),
+        domain,
+        priors(&domain),
+        tiny_config(20),
+        &Device::Cpu,
+    )
+    .unwrap();
+    assert_eq!(
+        fresh.load_checkpoint(&path).unwrap(),
+        Resume {
+            step: 5,
+            moments_restored: false
+        }
+    );
+    assert_eq!(fresh.adam.steps(), 0);
 
     let mut other = Trainer::new(
         images(4, size),

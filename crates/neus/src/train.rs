@@ -1,7 +1,7 @@
 //! Training: ray batches from the views, the losses of the paper's eq. 7, the schedule, and
 //! checkpoints.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
@@ -188,7 +188,7 @@ pub struct Trainer {
     /// (image, pixel) of every pixel whose ray meets the domain.
     pool: Vec<(u32, u32)>,
     priors: Priors,
-    adam: Adam,
+    pub(crate) adam: Adam,
     step: usize,
     rng: StdRng,
 }
@@ -243,6 +243,7 @@ impl Trainer {
         for name in names {
             let table = name.ends_with("grid.table");
             adam.add(
+                name,
                 data[name].clone(),
                 table,
                 if table { config.grid_lr_scale } else { 1.0 },
@@ -477,8 +478,9 @@ impl Trainer {
         OccupancyGrid::full(32, &self.model.domain).cell_centers()
     }
 
-    /// Writes the weights (safetensors) and the step reached (JSON beside them).
-    pub fn save_checkpoint(&self, path: &Path) -> Result<(), NeusError> {
+    /// Writes the weights (safetensors) and the step reached (JSON beside them): what
+    /// [`load_model`] needs.
+    pub fn save_weights(&self, path: &Path) -> Result<(), NeusError> {
         let tmp = path.with_extension("safetensors.tmp");
         self.model.varmap.save(&tmp)?;
         std::fs::rename(&tmp, path)
@@ -501,20 +503,59 @@ impl Trainer {
         Ok(())
     }
 
-    /// Loads weights and the step from a checkpoint written with the same configuration; the
-    /// optimiser's moments start afresh.
-    pub fn load_checkpoint(&mut self, path: &Path) -> Result<(), NeusError> {
-        let meta_path = path.with_extension("json");
+    /// The files of a checkpoint at `path`, in the order [`Trainer::save_checkpoint`] completes
+    /// them: optimiser state, weights, then the step, whose file marks the checkpoint whole.
+    pub fn checkpoint_files(path: &Path) -> [PathBuf; 3] {
+        [
+            path.with_extension("optimizer.safetensors"),
+            path.to_path_buf(),
+            path.with_extension("json"),
+        ]
+    }
+
+    /// Writes the optimiser's moments, then [`Trainer::save_weights`], so that a resumed run
+    /// goes on as this one would.
+    pub fn save_checkpoint(&self, path: &Path) -> Result<(), NeusError> {
+        let [optimizer, _, _] = Self::checkpoint_files(path);
+        let tmp = optimizer.with_extension("tmp");
+        candle_core::safetensors::save(&self.adam.state()?, &tmp)?;
+        std::fs::rename(&tmp, &optimizer)
+            .map_err(|e| NeusError::Io(format!("{}: {e}", optimizer.display())))?;
+        self.save_weights(path)
+    }
+
+    /// Loads weights, the step and the optimiser's moments from a checkpoint written with the
+    /// same configuration. Moments missing or of another step start afresh.
+    pub fn load_checkpoint(&mut self, path: &Path) -> Result<Resume, NeusError> {
+        let [optimizer, _, meta_path] = Self::checkpoint_files(path);
         let meta = ModelMeta::read(&meta_path)?;
         if meta.config != self.config || !meta.domain().approx_eq(&self.model.domain) {
             return Err(NeusError::Checkpoint("written with other settings".into()));
         }
         self.model.varmap.load(path)?;
         self.step = meta.step;
+        // A stream of its own, so that the resumed run does not draw the first batches again.
+        self.rng = StdRng::seed_from_u64(
+            (self.config.seed ^ 0x9e37_79b9_7f4a_7c15)
+                .wrapping_add((meta.step as u64).wrapping_mul(0xd1b5_4a32_d192_ed03)),
+        );
+        let moments_restored = optimizer.is_file()
+            && candle_core::safetensors::load(&optimizer, &Device::Cpu)
+                .ok()
+                .filter(|state| {
+                    state
+                        .get("steps")
+                        .and_then(|t| t.to_vec1::<u32>().ok())
+                        .is_some_and(|v| v == [meta.step as u32])
+                })
+                .is_some_and(|state| self.adam.restore(&state).is_ok());
         if self.step >= self.config.occupancy_start {
             self.update_occupancy()?;
         }
-        Ok(())
+        Ok(Resume {
+            step: self.step,
+            moments_restored,
+        })
     }
 
     pub fn all_weights_finite(&self) -> Result<bool, NeusError> {
@@ -531,6 +572,14 @@ impl Trainer {
         }
         Ok(true)
     }
+}
+
+/// Where [`Trainer::load_checkpoint`] took training up.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resume {
+    pub step: usize,
+    /// The optimiser's moments came back too (else they start afresh).
+    pub moments_restored: bool,
 }
 
 /// What accompanies a checkpoint's weights (`<name>.json` beside `<name>.safetensors`).
@@ -555,7 +604,7 @@ impl ModelMeta {
     }
 }
 
-/// A trained model from weights written by [`Trainer::save_checkpoint`], with its occupancy
+/// A trained model from weights written by [`Trainer::save_weights`], with its occupancy
 /// grid rebuilt from the SDF.
 pub fn load_model(
     path: &Path,

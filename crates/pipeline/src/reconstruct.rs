@@ -299,10 +299,11 @@ pub fn run_train(
         && path.is_file()
     {
         match trainer.load_checkpoint(path) {
-            Ok(()) => {
-                resumed_from = trainer.step_index();
+            Ok(resume) => {
+                resumed_from = resume.step;
                 tracing::info!(
-                    step = resumed_from,
+                    step = resume.step,
+                    moments_restored = resume.moments_restored,
                     "reconstruct resumed from its checkpoint"
                 );
             }
@@ -333,13 +334,14 @@ pub fn run_train(
                 std::fs::create_dir_all(dir)?;
             }
             trainer.save_checkpoint(path).map_err(neus_error)?;
-            progress.checkpoint(&[path.as_path(), path.with_extension("json").as_path()])?;
+            let files = Trainer::checkpoint_files(path);
+            progress.checkpoint(&files.each_ref().map(PathBuf::as_path))?;
         }
         last = Some(stats);
     }
     trainer.check_surface().map_err(neus_error)?;
     trainer
-        .save_checkpoint(&out_dir.join(MODEL_FILE))
+        .save_weights(&out_dir.join(MODEL_FILE))
         .map_err(neus_error)?;
     let last = last.unwrap_or_default();
     let report = ReconstructReport {
@@ -360,8 +362,9 @@ pub fn run_train(
     };
     write_report(out_dir, &report)?;
     if let Some(path) = &checkpoint {
-        let _ = std::fs::remove_file(path);
-        let _ = std::fs::remove_file(path.with_extension("json"));
+        for file in Trainer::checkpoint_files(path) {
+            let _ = std::fs::remove_file(file);
+        }
     }
     Ok(report)
 }
