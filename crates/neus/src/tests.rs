@@ -113,14 +113,17 @@ fn a_few_hundred_steps_give_masks_of_unseen_views_and_a_mesh_of_the_ball() {
 fn checkpoints_resume_the_step_and_refuse_other_settings() {
     let size = (32, 24);
     let domain = domain();
-    let mut trainer = Trainer::new(
-        images(4, size),
-        domain,
-        priors(&domain),
-        tiny_config(20),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let new_trainer = |iterations| {
+        Trainer::new(
+            images(4, size),
+            domain,
+            priors(&domain),
+            tiny_config(iterations),
+            &Device::Cpu,
+        )
+        .unwrap()
+    };
+    let mut trainer = new_trainer(20);
     for _ in 0..5 {
         trainer.train_step().unwrap();
     }
@@ -131,14 +134,7 @@ fn checkpoints_resume_the_step_and_refuse_other_settings() {
     let probe = [[0.1f32, 0.2, 0.3], [0.0, 0.0, 0.0]];
     let before = trainer.model.sdf_values(&probe, 16).unwrap();
 
-    let mut resumed = Trainer::new(
-        images(4, size),
-        domain,
-        priors(&domain),
-        tiny_config(20),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let mut resumed = new_trainer(20);
     let resume = resumed.load_checkpoint(&path).unwrap();
     assert_eq!(
         resume,
@@ -178,14 +174,7 @@ fn checkpoints_resume_the_step_and_refuse_other_settings() {
 
     let [optimizer, _, _] = Trainer::checkpoint_files(&path);
     std::fs::remove_file(&optimizer).unwrap();
-    let mut fresh = Trainer::new(
-        images(4, size),
-        domain,
-        priors(&domain),
-        tiny_config(20),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let mut fresh = new_trainer(20);
     assert_eq!(
         fresh.load_checkpoint(&path).unwrap(),
         Resume {
@@ -195,14 +184,7 @@ fn checkpoints_resume_the_step_and_refuse_other_settings() {
     );
     assert_eq!(fresh.adam.steps(), 0);
 
-    let mut other = Trainer::new(
-        images(4, size),
-        domain,
-        priors(&domain),
-        tiny_config(30),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let mut other = new_trainer(30);
     assert!(matches!(
         other.load_checkpoint(&path),
         Err(NeusError::Checkpoint(_))

@@ -116,28 +116,14 @@ impl TrainConfig {
         };
         match preset {
             Preset::Preview => Self {
-                field: FieldConfig {
-                    grid: HashGridConfig {
-                        log2_table_size: 17,
-                        finest_resolution: 1024,
-                        ..HashGridConfig::default()
-                    },
-                    ..FieldConfig::default()
-                },
+                field: field_at_finest_1024(17),
                 ..base
             },
             // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU.
             Preset::Standard => Self {
                 iterations: 5000,
                 rays_per_batch: 1024,
-                field: FieldConfig {
-                    grid: HashGridConfig {
-                        log2_table_size: 18,
-                        finest_resolution: 1024,
-                        ..HashGridConfig::default()
-                    },
-                    ..FieldConfig::default()
-                },
+                field: field_at_finest_1024(18),
                 mesh_resolution: 256,
                 ..base
             },
@@ -152,6 +138,19 @@ impl TrainConfig {
                 ..base
             },
         }
+    }
+}
+
+/// The default field with a hash grid whose finest level is 1024 cells across, enough for
+/// frames of a few hundred pixels, and a table of `2^log2_table_size` entries per level.
+fn field_at_finest_1024(log2_table_size: u32) -> FieldConfig {
+    FieldConfig {
+        grid: HashGridConfig {
+            log2_table_size,
+            finest_resolution: 1024,
+            ..HashGridConfig::default()
+        },
+        ..FieldConfig::default()
     }
 }
 
