@@ -14,7 +14,7 @@ pub use filter::{FilterParams, filter_points, filter_points_with};
 pub use ncut::{NcutParams, NcutResult, grouped_cosine, ncut};
 pub use post::{
     Decomposition, PostParams, choose_foreground, look_at_point, mean_camera_up, object_frame,
-    postprocess, postprocess_with,
+    postprocess, postprocess_with, refit_box,
 };
 
 pub use single_view::{SingleViewParams, segment_frame};

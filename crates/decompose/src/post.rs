@@ -309,22 +309,7 @@ pub fn postprocess_with(
                 .collect();
         }
     }
-    let top = obj
-        .iter()
-        .map(|p| ground.distance(p))
-        .fold(f64::NEG_INFINITY, f64::max);
-    let base = params.box_base_fraction * top;
-    let clear: Vec<Vector3<f64>> = obj
-        .iter()
-        .filter(|p| ground.distance(p) > base)
-        .copied()
-        .collect();
-    let fit = if ground_fallback || clear.len() < min {
-        &obj
-    } else {
-        &clear
-    };
-    let tight_box = snap_to_plane(&tight_upright_box(fit, &ground), &ground);
+    let tight_box = fit_box(&obj, &ground, ground_fallback, params);
     Ok(Decomposition {
         foreground,
         ground,
@@ -336,6 +321,61 @@ pub fn postprocess_with(
         method: "given",
         ground_margin,
     })
+}
+
+/// The tight upright box of `obj` with its bottom snapped onto `ground`, fit to the points
+/// higher than [`PostParams::box_base_fraction`] of the object's height (all of them for the
+/// fallback plane or when too few are that high).
+fn fit_box(
+    obj: &[Vector3<f64>],
+    ground: &Plane,
+    ground_fallback: bool,
+    params: &PostParams,
+) -> OrientedBox {
+    let top = obj
+        .iter()
+        .map(|p| ground.distance(p))
+        .fold(f64::NEG_INFINITY, f64::max);
+    let base = params.box_base_fraction * top;
+    let clear: Vec<Vector3<f64>> = obj
+        .iter()
+        .filter(|p| ground.distance(p) > base)
+        .copied()
+        .collect();
+    let fit = if ground_fallback || clear.len() < params.min_object_points.max(4) {
+        obj
+    } else {
+        &clear
+    };
+    snap_to_plane(&tight_upright_box(fit, ground), ground)
+}
+
+/// `d` with its tight box (and the region around it) fit again to `object`, the final object
+/// points of [`crate::object_points`]: the segmentation's foreground plus the points around it
+/// that the features claim, among them points the filter left out. The foreground alone can
+/// miss whole parts (legs near the ground, a limb seen by few frames), and on a nearly square
+/// footprint a missing part turns the minimum-area box. Too few points keep `d` as it is.
+pub fn refit_box(
+    xyz: &[Vector3<f64>],
+    object: &[bool],
+    d: &Decomposition,
+    params: &PostParams,
+) -> Decomposition {
+    let obj: Vec<Vector3<f64>> = xyz
+        .iter()
+        .zip(object)
+        .filter(|(p, o)| **o && d.ground.distance(p) > 0.0)
+        .map(|(p, _)| *p)
+        .collect();
+    if obj.len() < params.min_object_points.max(4) {
+        return d.clone();
+    }
+    let tight_box = fit_box(&obj, &d.ground, d.ground_fallback, params);
+    Decomposition {
+        region: tight_box.scaled(params.region_scale),
+        tight_box,
+        ..d.clone()
+    }
 }
 
 /// Breadth-first growth of `foreground` through points within `radius` of it that are more
@@ -462,6 +502,43 @@ mod tests {
         };
         let along = frame.rotation * b.rotation.column(long_axis);
         assert!(along.x.abs() > 1.0 - 1e-9 && long.norm() > 0.0);
+    }
+
+    #[test]
+    fn refit_box_follows_the_object_points() {
+        let s = Scene::new(3000, 24);
+        let d = postprocess(&s.xyz, &s.is_object, &s.cameras).unwrap();
+        let inv = s.truth.rotation.transpose();
+        let local = |p: &Vector3<f64>| inv * (p - s.truth.center);
+        // Half of the object along its long side, and one stray point under the ground.
+        let mut half: Vec<bool> = (0..s.xyz.len())
+            .map(|i| s.is_object[i] && local(&s.xyz[i]).x < 0.0)
+            .collect();
+        let mut xyz = s.xyz.clone();
+        xyz.push(Vector3::new(0.0, 0.0, -0.5));
+        half.push(true);
+        let mut object = s.is_object.clone();
+        object.push(false);
+
+        let cut = refit_box(&xyz, &half, &d, &PostParams::default());
+        let score = box_iou(&cut.tight_box, &s.truth);
+        assert!((0.4..0.6).contains(&score), "half the object: box iou {score}");
+        let bottom = cut.tight_box.center.z - cut.tight_box.half_extents.z;
+        assert!(bottom.abs() < 0.05, "the point under the ground is left out: {bottom}");
+        assert_eq!(cut.foreground, d.foreground);
+        assert_eq!(cut.ground, d.ground);
+        let ratio = cut
+            .region
+            .half_extents
+            .component_div(&cut.tight_box.half_extents);
+        assert!(ratio.iter().all(|r| (r - 1.125).abs() < 1e-12));
+
+        let whole = refit_box(&xyz, &object, &cut, &PostParams::default());
+        let score = box_iou(&whole.tight_box, &s.truth);
+        assert!(score > 0.85, "the whole object: box iou {score}");
+
+        let none = vec![false; xyz.len()];
+        assert_eq!(refit_box(&xyz, &none, &cut, &PostParams::default()), cut);
     }
 
     #[test]

@@ -9,10 +9,11 @@
 //!   `cameras.json` (same frames, intrinsics and `source_index`, poses mapped);
 //! - `points.ply`: every sfm point in the sfm file's order, colours kept, scalars
 //!   `point_id`, `track_length`, `reprojection_error`, `label` (1 on the object, 0 not, so
-//!   that `label > 0` is the object: the foreground, plus points inside the tight box whose
-//!   features side with the foreground, see `autorecon_decompose::object_points`) and `state` (0 filtered, 1 background, 2 foreground; the PLY
-//!   writer stores it as a float);
-//! - `box.json`: the tight box (what is scored), ground plane `[0, 0, 1, 0]`;
+//!   that `label > 0` is the object: the foreground, plus points inside the segmentation's
+//!   region whose features side with the foreground, see `autorecon_decompose::object_points`)
+//!   and `state` (0 filtered, 1 background, 2 foreground; the PLY writer stores it as a float);
+//! - `box.json`: the tight box of the `label > 0` points (what is scored), ground plane
+//!   `[0, 0, 1, 0]`;
 //! - `region.json`: the enlarged box NeuS models as foreground, same format;
 //! - `ingest.json` and `sfm-report.json` (the sfm folder's report), when the sfm folder has
 //!   them, and `report.json`.
@@ -23,7 +24,7 @@ use std::time::Instant;
 use autorecon_api::ErrorCode;
 use autorecon_decompose::{
     DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, Method, decompose_points,
-    object_frame, object_points,
+    object_frame, object_points, refit_box,
 };
 use autorecon_features::{FeatureError, PointFeatures, aggregate};
 use autorecon_geometry::{BoxFile, CamerasFile, FrameEntry, OrientedBox, PointCloud, Sim3, ply};
@@ -100,7 +101,7 @@ impl From<&Sim3> for ObjectFrame {
     }
 }
 
-const LABELS_DOC: &str = "label: 1 object (foreground, or inside the tight box with features closer to the foreground's than to the background's), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
+const LABELS_DOC: &str = "label: 1 object (foreground, or inside the region with features closer to the foreground's than to the background's), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
 
 fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
     StageError::Internal(format!("{what}: {err}"))
@@ -498,6 +499,15 @@ pub fn decompose_with_features(
         params,
     )
     .map_err(decompose_error)?;
+    let object = object_points(
+        &cloud.positions,
+        &feats,
+        features.heads,
+        features.head_dim,
+        &labels,
+        &d,
+    );
+    let d = refit_box(&cloud.positions, &object, &d, &params.post);
     step("decompose", t);
     if progress.should_stop() {
         return Err(StageError::Stopped);
@@ -531,14 +541,6 @@ pub fn decompose_with_features(
     let positions: Vec<_> = cloud.positions.iter().map(|p| frame.apply(p)).collect();
     let tight = canonical(&map_box(&frame, &d.tight_box));
     let region = canonical(&map_box(&frame, &d.region));
-    let object = object_points(
-        &cloud.positions,
-        &feats,
-        features.heads,
-        features.head_dim,
-        &labels,
-        &d,
-    );
     let mut out_cloud = PointCloud::new(positions);
     if let Some(c) = &cloud.colors {
         out_cloud = out_cloud.with_colors(c.clone());

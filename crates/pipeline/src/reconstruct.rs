@@ -222,6 +222,12 @@ fn neighbour_thresholds(points: &[Vector3<f64>], k: usize, lambda: f64) -> Vec<f
 
 /// The paper's point priors: object points inside the domain (eq. 6) and ground points under
 /// and around it (eq. 5), with thresholds from their 8 nearest neighbours (λ = 1).
+///
+/// A ground point's `|sdf| ≥ θ` must not contradict the object points: the SDF there is at
+/// most its distance `d` to the nearest object point, so θ is capped at `d / 2`, and a ground
+/// point within that object point's own threshold τ (indistinguishable from the object's
+/// surface, as at its base) is left out. Sparse ground has θ of a tenth of the object's height,
+/// which would otherwise carve the bottom off the object.
 fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
     let path = dir.join("points.ply");
     let cloud: PointCloud = ply::read_points(&path).map_err(|e| internal("points.ply", e))?;
@@ -244,20 +250,47 @@ fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
             ground.push(*p);
         }
     }
-    let to_priors = |points: &[Vector3<f64>]| -> Vec<PointPrior> {
-        neighbour_thresholds(points, 8, 1.0)
-            .into_iter()
-            .zip(points)
-            .map(|(t, p)| PointPrior {
-                position: domain.to_normalized(p),
-                threshold: (t / domain.scale) as f32,
+    let fg_thresholds = neighbour_thresholds(&fg, 8, 1.0);
+    let ground_thresholds = ground_clearances(&ground, &fg, &fg_thresholds);
+    let to_priors = |points: &[Vector3<f64>], thresholds: &[Option<f64>]| -> Vec<PointPrior> {
+        points
+            .iter()
+            .zip(thresholds)
+            .filter_map(|(p, t)| {
+                t.map(|t| PointPrior {
+                    position: domain.to_normalized(p),
+                    threshold: (t / domain.scale) as f32,
+                })
             })
             .collect()
     };
+    let fg_thresholds: Vec<Option<f64>> = fg_thresholds.into_iter().map(Some).collect();
     Ok(Priors {
-        foreground: to_priors(&fg),
-        ground: to_priors(&ground),
+        foreground: to_priors(&fg, &fg_thresholds),
+        ground: to_priors(&ground, &ground_thresholds),
     })
+}
+
+/// Each ground point's threshold θ (8 neighbours, λ = 1) capped at half its distance to the
+/// nearest object point, or `None` where it lies within that object point's threshold.
+fn ground_clearances(
+    ground: &[Vector3<f64>],
+    objects: &[Vector3<f64>],
+    object_thresholds: &[f64],
+) -> Vec<Option<f64>> {
+    let thresholds = neighbour_thresholds(ground, 8, 1.0);
+    if objects.is_empty() {
+        return thresholds.into_iter().map(Some).collect();
+    }
+    let index = PointIndex::new(objects);
+    ground
+        .iter()
+        .zip(thresholds)
+        .map(|(p, theta)| {
+            let (j, d) = index.nearest(p);
+            (d > object_thresholds[j]).then_some(theta.min(d / 2.0))
+        })
+        .collect()
 }
 
 /// Trains the model on the decompose folder `input`, writing the reconstruct folder `out_dir`
@@ -556,4 +589,28 @@ fn write_mesh_box(out_dir: &Path, mesh: &autorecon_geometry::TriMesh) -> Result<
     BoxFile::from_box(&fitted, Some(ground.coefficients()))
         .write(&box_path)
         .map_err(|e| internal(BOX_FILE, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ground_next_to_the_object_asks_for_no_more_clearance_than_it_has() {
+        // A 10 × 10 ground grid of spacing 0.1 on z = 0 and one object point above (0, 0).
+        let ground: Vec<Vector3<f64>> = (0..100)
+            .map(|i| Vector3::new((i % 10) as f64 * 0.1, (i / 10) as f64 * 0.1, 0.0))
+            .collect();
+        let object = [Vector3::new(0.0, 0.0, 0.05)];
+        let free = neighbour_thresholds(&ground, 8, 1.0);
+        let capped = ground_clearances(&ground, &object, &[0.02]);
+        assert!(capped[0].is_none(), "the point under the object is dropped");
+        for (i, (c, f)) in capped.iter().zip(&free).enumerate().skip(1) {
+            let d = (ground[i] - object[0]).norm();
+            let c = c.expect("points beyond the object's threshold are kept");
+            assert!(c <= d / 2.0 + 1e-12 && c <= *f + 1e-12, "point {i}: {c} vs {d}, {f}");
+        }
+        let far = capped[99].unwrap();
+        assert!((far - free[99]).abs() < 1e-12, "far points keep their threshold");
+    }
 }
