@@ -73,8 +73,8 @@ pub struct DecomposeParams {
     pub post: PostParams,
     /// Seed of NCut's subsample and Lanczos start.
     pub seed: u64,
-    /// Whether (when > 0) the chosen side is cut once more when no ground plane is left in
-    /// the background (1).
+    /// Whether (when > 0) the chosen side is cut once more when the background leaves no
+    /// supported ground plane ([`Decomposition::ground_supported`]) (1).
     pub max_recuts: usize,
 }
 
@@ -150,7 +150,7 @@ pub fn decompose_points(
         // A segmentation that leaves no ground plane in the background (or too little
         // object) is not trusted: NCut decides instead, and the result says so.
         match postprocess_with(&pts, &fg, cameras, &params.post) {
-            Ok(mut d) if !d.ground_fallback => {
+            Ok(mut d) if d.ground_supported() => {
                 d.method = "transformer";
                 return Ok(expand_labels(n, &kept, d));
             }
@@ -162,11 +162,11 @@ pub fn decompose_points(
     let fg: Vec<bool> = cut.labels.iter().map(|&l| l == object_side).collect();
     let mut d = postprocess_with(&pts, &fg, cameras, &params.post)?;
     let mut eigenvalue = cut.eigenvalue;
-    // No ground plane among the background usually means the cut split clutter from
-    // "object and ground": cut the chosen side again, keeping the result only if it then
-    // leaves a ground plane in the background.
+    // No supported ground plane among the background usually means the cut split clutter
+    // from "object and ground": cut the chosen side again, keeping the result only if it
+    // then leaves a plane with more inliers in the background.
     'recut: {
-        if params.max_recuts == 0 || !d.ground_fallback {
+        if params.max_recuts == 0 || d.ground_supported() {
             break 'recut;
         }
         let sub: Vec<usize> = (0..pts.len()).filter(|&j| fg[j]).collect();
@@ -186,7 +186,7 @@ pub fn decompose_points(
             fg2[j] = recut.labels[k] == side;
         }
         match postprocess_with(&pts, &fg2, cameras, &params.post) {
-            Ok(d2) if !d2.ground_fallback => {
+            Ok(d2) if !d2.ground_fallback && d2.ground_inliers > d.ground_inliers => {
                 d = d2;
                 eigenvalue = recut.eigenvalue;
                 break 'recut;
@@ -196,7 +196,7 @@ pub fn decompose_points(
     }
     d.ncut_eigenvalue = Some(eigenvalue);
     d.method = if fallback {
-        "ncut (the transformer's segmentation left no ground plane)"
+        "ncut (the transformer's segmentation left no supported ground plane)"
     } else {
         "ncut"
     };

@@ -38,8 +38,8 @@ pub struct PostParams {
     /// ground stays out; 0 disables it.
     pub grow_radius_factor: f64,
     pub grow_margin_factor: f64,
-    /// The box is fit to the foreground points higher above the ground than this fraction of
-    /// the object's height (0.05), then its bottom is snapped onto the ground: at the contact
+    /// The box is fit to the object points higher above the ground than this fraction of
+    /// the object's height (0.1), then its bottom is snapped onto the ground: at the contact
     /// band object and ground cannot be told apart, and ground points there would widen the
     /// footprint and turn it.
     pub box_base_fraction: f64,
@@ -61,7 +61,7 @@ impl Default for PostParams {
             max_planes: 3,
             grow_radius_factor: 3.0,
             grow_margin_factor: 1.0,
-            box_base_fraction: 0.05,
+            box_base_fraction: 0.1,
             region_scale: 1.125,
             seed: 0,
         }
@@ -92,6 +92,18 @@ pub struct Decomposition {
     /// Height above the ground below which a point counts as ground (the plane's inlier
     /// threshold; 0 for the fallback plane).
     pub ground_margin: f64,
+}
+
+impl Decomposition {
+    /// Whether the ground plane is one the scene supports: found among the background (not
+    /// the fallback) with at least a quarter as many inliers as the object has points. An
+    /// object standing on the ground in a capture around it shows plenty of ground; a plane
+    /// through a handful of clutter points means the segmentation took the ground for part
+    /// of the object.
+    pub fn ground_supported(&self) -> bool {
+        let object = self.foreground.iter().filter(|f| **f).count();
+        !self.ground_fallback && 4 * self.ground_inliers >= object
+    }
 }
 
 /// The point closest (least squares) to all camera optical axes `c + t f`; None for fewer
@@ -539,6 +551,24 @@ mod tests {
 
         let none = vec![false; xyz.len()];
         assert_eq!(refit_box(&xyz, &none, &cut, &PostParams::default()), cut);
+    }
+
+    #[test]
+    fn a_plane_is_supported_only_with_enough_ground() {
+        let s = Scene::new(3000, 25);
+        let d = postprocess(&s.xyz, &s.is_object, &s.cameras).unwrap();
+        assert!(d.ground_supported(), "{} inliers", d.ground_inliers);
+        // The same decomposition with a plane through a handful of points.
+        let weak = Decomposition {
+            ground_inliers: 10,
+            ..d.clone()
+        };
+        assert!(!weak.ground_supported());
+        let fallback = Decomposition {
+            ground_fallback: true,
+            ..d
+        };
+        assert!(!fallback.ground_supported());
     }
 
     #[test]
