@@ -147,7 +147,7 @@ pub fn decompose_points(
         let positions = camera_normalized_positions(&pts, cameras);
         let probability = model.predict(&feats, &positions, prototype)?;
         let fg = autorecon_segmenter::foreground_labels(&probability);
-        // A segmentation that leaves no ground plane in the background (or too little
+        // A segmentation that leaves no supported ground plane in the background (or too little
         // object) is not trusted: NCut decides instead, and the result says so.
         match postprocess_with(&pts, &fg, cameras, &params.post) {
             Ok(mut d) if d.ground_supported() => {

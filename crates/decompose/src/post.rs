@@ -534,9 +534,15 @@ mod tests {
 
         let cut = refit_box(&xyz, &half, &d, &PostParams::default());
         let score = box_iou(&cut.tight_box, &s.truth);
-        assert!((0.4..0.6).contains(&score), "half the object: box iou {score}");
+        assert!(
+            (0.4..0.6).contains(&score),
+            "half the object: box iou {score}"
+        );
         let bottom = cut.tight_box.center.z - cut.tight_box.half_extents.z;
-        assert!(bottom.abs() < 0.05, "the point under the ground is left out: {bottom}");
+        assert!(
+            bottom.abs() < 0.05,
+            "the point under the ground is left out: {bottom}"
+        );
         assert_eq!(cut.foreground, d.foreground);
         assert_eq!(cut.ground, d.ground);
         let ratio = cut

@@ -608,9 +608,15 @@ mod tests {
         for (i, (c, f)) in capped.iter().zip(&free).enumerate().skip(1) {
             let d = (ground[i] - object[0]).norm();
             let c = c.expect("points beyond the object's threshold are kept");
-            assert!(c <= d / 2.0 + 1e-12 && c <= *f + 1e-12, "point {i}: {c} vs {d}, {f}");
+            assert!(
+                c <= d / 2.0 + 1e-12 && c <= *f + 1e-12,
+                "point {i}: {c} vs {d}, {f}"
+            );
         }
         let far = capped[99].unwrap();
-        assert!((far - free[99]).abs() < 1e-12, "far points keep their threshold");
+        assert!(
+            (far - free[99]).abs() < 1e-12,
+            "far points keep their threshold"
+        );
     }
 }
