@@ -603,7 +603,7 @@ mod tests {
             .collect();
         let object = [Vector3::new(0.0, 0.0, 0.05)];
         let free = neighbour_thresholds(&ground, 8, 1.0);
-        let capped = ground_clearances(&ground, &object, &[0.02]);
+        let capped = ground_clearances(&ground, &object, &[0.06]);
         assert!(capped[0].is_none(), "the point under the object is dropped");
         for (i, (c, f)) in capped.iter().zip(&free).enumerate().skip(1) {
             let d = (ground[i] - object[0]).norm();
