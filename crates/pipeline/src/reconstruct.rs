@@ -252,22 +252,21 @@ fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
     }
     let fg_thresholds = neighbour_thresholds(&fg, 8, 1.0);
     let ground_thresholds = ground_clearances(&ground, &fg, &fg_thresholds);
-    let to_priors = |points: &[Vector3<f64>], thresholds: &[Option<f64>]| -> Vec<PointPrior> {
-        points
-            .iter()
-            .zip(thresholds)
-            .filter_map(|(p, t)| {
-                t.map(|t| PointPrior {
-                    position: domain.to_normalized(p),
-                    threshold: (t / domain.scale) as f32,
-                })
-            })
-            .collect()
+    let to_prior = |p: &Vector3<f64>, t: f64| PointPrior {
+        position: domain.to_normalized(p),
+        threshold: (t / domain.scale) as f32,
     };
-    let fg_thresholds: Vec<Option<f64>> = fg_thresholds.into_iter().map(Some).collect();
     Ok(Priors {
-        foreground: to_priors(&fg, &fg_thresholds),
-        ground: to_priors(&ground, &ground_thresholds),
+        foreground: fg
+            .iter()
+            .zip(fg_thresholds)
+            .map(|(p, t)| to_prior(p, t))
+            .collect(),
+        ground: ground
+            .iter()
+            .zip(ground_thresholds)
+            .filter_map(|(p, t)| t.map(|t| to_prior(p, t)))
+            .collect(),
     })
 }
 
