@@ -9,7 +9,7 @@ use autorecon_decompose::{
     DecomposeParams, LABEL_FILTERED, Method, camera_normalized_positions, training_targets,
 };
 use autorecon_features::PointFeatures;
-use autorecon_geometry::{BoxFile, CamerasFile, ply};
+use autorecon_geometry::{BoxFile, CamerasFile, Plane, Vector3, ply};
 use autorecon_pipeline::decompose::{decompose_with_features, point_features};
 use autorecon_segmenter::{TrainConfig, TrainingSample};
 
@@ -27,6 +27,8 @@ pub struct TrainArgs {
     pub epochs: usize,
     /// Where generated scenes and their sfm/decompose folders go (kept for inspection).
     pub work: PathBuf,
+    /// Standardise features per scene before the network (the model's default).
+    pub standardise_features: bool,
 }
 
 pub fn train_segmenter(args: &TrainArgs) -> anyhow::Result<()> {
@@ -60,8 +62,11 @@ pub fn train_segmenter(args: &TrainArgs) -> anyhow::Result<()> {
     let mut config = TrainConfig::new(dim);
     config.epochs = args.epochs;
     config.seed = args.seed;
+    config.model.standardise_features = args.standardise_features;
     config.augmentation.rotate = false;
     config.augmentation.rotate_about_z = true;
+    // Objects fill more or less of the view from capture to capture.
+    config.augmentation.scale = (0.6, 1.6);
     eprintln!(
         "training on {} scenes ({} features) for {} epochs",
         samples.len(),
@@ -109,6 +114,8 @@ fn scene_sample(args: &TrainArgs, seed: u64) -> anyhow::Result<TrainingSample> {
             width: args.width,
             height: args.height,
             video: false,
+            // Floors of any hue, so that no colour reads as "ground" by itself.
+            ground_hues: (0.0, 1.0),
             ..Default::default()
         };
         autorecon_synth::generate(&spec, &scene)?;
@@ -144,9 +151,24 @@ fn sample_from(features: &PointFeatures, dec_dir: &Path) -> anyhow::Result<Train
         bail!("{} lacks point_id or state", points_path.display());
     };
     let region = BoxFile::read(&dec_dir.join(autorecon_pipeline::decompose::REGION_FILE))?.to_box();
+    let tight_file = BoxFile::read(&dec_dir.join("box.json"))?;
+    let ground = tight_file.ground_plane.and_then(|[a, b, c, d]| {
+        let normal = Vector3::new(a, b, c);
+        let norm = normal.norm();
+        (norm > 0.0).then(|| Plane {
+            normal: normal / norm,
+            d: d / norm,
+        })
+    });
     let cameras = CamerasFile::read(&dec_dir.join("cameras.json"))?.poses();
     let labels: Vec<u8> = state.iter().map(|&s| s as u8).collect();
-    let targets_all = training_targets(&labels, &cloud.positions, &region);
+    let targets_all = training_targets(
+        &labels,
+        &cloud.positions,
+        &tight_file.to_box(),
+        &region,
+        ground.as_ref(),
+    );
     let positions_all = camera_normalized_positions(&cloud.positions, &cameras);
     let dim = features.dim();
     let mut sample = TrainingSample {

@@ -136,7 +136,7 @@ pub fn decompose_points(
         .iter()
         .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
         .collect();
-    let mut fallback = false;
+    let mut transformer_foreground = None;
     if let Method::Transformer(model) = method {
         if prototype.len() != dim {
             return Err(DecomposeError::InvalidInput(format!(
@@ -147,14 +147,16 @@ pub fn decompose_points(
         let positions = camera_normalized_positions(&pts, cameras);
         let probability = model.predict(&feats, &positions, prototype)?;
         let fg = autorecon_segmenter::foreground_labels(&probability);
+        transformer_foreground = Some(fg.iter().filter(|&&f| f).count());
         // A segmentation that leaves no supported ground plane in the background (or too little
         // object) is not trusted: NCut decides instead, and the result says so.
         match postprocess_with(&pts, &fg, cameras, &params.post) {
             Ok(mut d) if d.ground_supported() => {
                 d.method = "transformer";
+                d.transformer_foreground = transformer_foreground;
                 return Ok(expand_labels(n, &kept, d));
             }
-            _ => fallback = true,
+            _ => {}
         }
     }
     let cut = ncut(&pts, &feats, heads, head_dim, &params.ncut, params.seed);
@@ -195,7 +197,8 @@ pub fn decompose_points(
         }
     }
     d.ncut_eigenvalue = Some(eigenvalue);
-    d.method = if fallback {
+    d.transformer_foreground = transformer_foreground;
+    d.method = if transformer_foreground.is_some() {
         "ncut (the transformer's segmentation left no supported ground plane)"
     } else {
         "ncut"

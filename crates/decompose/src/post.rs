@@ -87,6 +87,9 @@ pub struct Decomposition {
     /// NCut's generalised eigenvalue when the decomposition came from
     /// [`crate::decompose_points`].
     pub ncut_eigenvalue: Option<f64>,
+    /// Points (of those kept by filtering) the segmentation transformer called foreground,
+    /// when it ran; set also when its result was rejected for NCut's.
+    pub transformer_foreground: Option<usize>,
     /// The segmentation that produced the foreground (set by [`crate::decompose_points`]).
     pub method: &'static str,
     /// Height above the ground below which a point counts as ground (the plane's inlier
@@ -330,6 +333,7 @@ pub fn postprocess_with(
         region: tight_box.scaled(params.region_scale),
         tight_box,
         ncut_eigenvalue: None,
+        transformer_foreground: None,
         method: "given",
         ground_margin,
     })

@@ -2,7 +2,7 @@
 //! cameras, and the NCut pseudo-labels of paper §4.1 (positives: the object; negatives:
 //! background outside the enlarged box; the rest ignored).
 
-use autorecon_geometry::{OrientedBox, Pose, Vector3};
+use autorecon_geometry::{OrientedBox, Plane, Pose, Vector3};
 
 use crate::post::{look_at_point, mean_camera_up};
 use crate::{LABEL_BACKGROUND, LABEL_FOREGROUND};
@@ -42,16 +42,44 @@ pub fn camera_normalized_positions(xyz: &[Vector3<f64>], cameras: &[Pose]) -> Ve
         .collect()
 }
 
-/// Training targets from a decomposition's labels: 1 for the object, 0 for background
-/// outside `region`, -1 (ignored) for everything else (filtered points, background inside
-/// the region where the pseudo-labels are least sure).
-pub fn training_targets(labels: &[u8], xyz: &[Vector3<f64>], region: &OrientedBox) -> Vec<i8> {
+/// Ground points nearer the plane than this fraction of the tight box's height are sure
+/// background.
+const GROUND_BAND: f64 = 0.05;
+
+/// Training targets from a decomposition's labels: 1 for the object, 0 for background outside
+/// `region` and for background on the `ground` plane outside the `tight` box, -1 (ignored)
+/// for everything else (filtered points, background inside the region off the ground, where
+/// the pseudo-labels are least sure). The paper takes negatives outside the box only; the
+/// ground around the object's base is sure background too, and without it no negative lies
+/// near the object, so a network could learn "near the middle" instead of what the object
+/// looks like.
+pub fn training_targets(
+    labels: &[u8],
+    xyz: &[Vector3<f64>],
+    tight: &OrientedBox,
+    region: &OrientedBox,
+    ground: Option<&Plane>,
+) -> Vec<i8> {
+    let band = ground.map(|g| {
+        let height: f64 = (0..3)
+            .map(|k| 2.0 * tight.half_extents[k] * tight.rotation.column(k).dot(&g.normal).abs())
+            .sum();
+        GROUND_BAND * height
+    });
     labels
         .iter()
         .zip(xyz)
         .map(|(&l, p)| match l {
             LABEL_FOREGROUND => 1,
             LABEL_BACKGROUND if !region.contains(p) => 0,
+            LABEL_BACKGROUND
+                if !tight.contains(p)
+                    && ground
+                        .zip(band)
+                        .is_some_and(|(g, band)| g.distance(p).abs() <= band) =>
+            {
+                0
+            }
             _ => -1,
         })
         .collect()
@@ -101,15 +129,29 @@ mod tests {
     }
 
     #[test]
-    fn targets_follow_the_paper() {
-        let region = OrientedBox::axis_aligned(Vector3::repeat(-1.0), Vector3::repeat(1.0));
+    fn targets_follow_the_paper_and_the_ground() {
+        let tight = OrientedBox::axis_aligned(Vector3::new(-0.5, -0.5, 0.0), Vector3::repeat(0.5));
+        let region = OrientedBox::axis_aligned(Vector3::new(-1.0, -1.0, 0.0), Vector3::repeat(1.0));
+        let ground = Plane::from_point_normal(&Vector3::zeros(), &Vector3::z()).unwrap();
         let xyz = vec![
-            Vector3::zeros(),
-            Vector3::new(0.5, 0.0, 0.0),
+            Vector3::new(0.0, 0.0, 0.2),
+            Vector3::new(0.8, 0.0, 0.5),
             Vector3::new(3.0, 0.0, 0.0),
             Vector3::new(3.0, 0.0, 0.0),
+            // On the ground beside the object, and on it under the object.
+            Vector3::new(0.8, 0.0, 0.02),
+            Vector3::new(0.2, 0.0, 0.02),
         ];
-        let labels = [LABEL_FOREGROUND, LABEL_BACKGROUND, LABEL_BACKGROUND, 0];
-        assert_eq!(training_targets(&labels, &xyz, &region), vec![1, -1, 0, -1]);
+        let fg = LABEL_FOREGROUND;
+        let bg = LABEL_BACKGROUND;
+        let labels = [fg, bg, bg, 0, bg, bg];
+        assert_eq!(
+            training_targets(&labels, &xyz, &tight, &region, Some(&ground)),
+            vec![1, -1, 0, -1, 0, -1]
+        );
+        assert_eq!(
+            training_targets(&labels, &xyz, &tight, &region, None),
+            vec![1, -1, 0, -1, -1, -1]
+        );
     }
 }

@@ -64,6 +64,10 @@ pub struct DecomposeReport {
     pub points_labelled_object: usize,
     /// Generalised eigenvalue of the NCut bipartition.
     pub ncut_eigenvalue: Option<f64>,
+    /// Points the segmentation transformer called foreground, when it ran (also when NCut
+    /// replaced its result: `method` then says so).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub transformer_foreground: Option<usize>,
     /// True when no ground plane was found and the cameras' mean up was used instead.
     pub ground_fallback: bool,
     pub ground_inliers: usize,
@@ -589,6 +593,7 @@ pub fn decompose_with_features(
         points_foreground: count(LABEL_FOREGROUND),
         points_labelled_object: object.iter().filter(|&&o| o).count(),
         ncut_eigenvalue: d.ncut_eigenvalue,
+        transformer_foreground: d.transformer_foreground,
         ground_fallback: d.ground_fallback,
         ground_inliers: d.ground_inliers,
         box_half_extents: tight.half_extents.into(),

@@ -26,6 +26,12 @@ pub struct SegmenterConfig {
     pub layer_norm_eps: f64,
     /// Added to the linear attention's normaliser.
     pub attention_eps: f64,
+    /// Standardise each feature dimension over the scene's points (zero mean, unit deviation)
+    /// before the network, the prototype with the same statistics, so that the network sees
+    /// how a point differs from the rest of its scene rather than absolute colours. Absent in
+    /// checkpoints written before it existed, which read as `false`.
+    #[serde(default)]
+    pub standardise_features: bool,
 }
 
 impl SegmenterConfig {
@@ -40,6 +46,7 @@ impl SegmenterConfig {
             pe_frequencies: 6,
             layer_norm_eps: 1e-5,
             attention_eps: 1e-6,
+            standardise_features: true,
         }
     }
 

@@ -11,7 +11,8 @@
 //!
 //! Positions are normalised inside the crate ([`normalise_positions`]): centred at the
 //! per-axis median and divided by the 90th percentile distance to that centre, so callers pass
-//! raw SfM coordinates in any frame and scale.
+//! raw SfM coordinates in any frame and scale. Where the configuration asks for it, features
+//! and prototype are standardised with the scene's own statistics ([`standardise_features`]).
 //!
 //! Checkpoints are one safetensors file whose metadata holds the configuration as JSON
 //! (see [`Segmenter::save`]).
@@ -21,6 +22,7 @@ mod config;
 mod error;
 mod model;
 mod positions;
+mod standardise;
 mod train;
 
 #[cfg(test)]
@@ -31,4 +33,5 @@ pub use config::SegmenterConfig;
 pub use error::SegmenterError;
 pub use model::{FOREGROUND_THRESHOLD, Segmenter, foreground_labels};
 pub use positions::normalise_positions;
+pub use standardise::standardise_features;
 pub use train::{Augmentation, TrainConfig, TrainProgress, TrainingSample, train};

@@ -5,7 +5,7 @@ use candle_nn::{Init, VarBuilder, VarMap};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use crate::{SegmenterConfig, SegmenterError, normalise_positions};
+use crate::{SegmenterConfig, SegmenterError, normalise_positions, standardise_features};
 
 /// Points whose probability is above this are foreground.
 pub const FOREGROUND_THRESHOLD: f32 = 0.5;
@@ -311,6 +311,13 @@ impl Segmenter {
             return Ok(Vec::new());
         }
         let positions = normalise_positions(positions)?;
+        let standardised;
+        let (features, prototype) = if self.config.standardise_features {
+            standardised = standardise_features(features, prototype, self.config.input_dim);
+            (standardised.0.as_slice(), standardised.1.as_slice())
+        } else {
+            (features, prototype)
+        };
         let (f, p, c) = self.tensors(features, &positions, prototype)?;
         let logits = self.network.forward(&f, &p, &c)?;
         Ok(logits.squeeze(0)?.to_dtype(DType::F32)?.to_vec1()?)

@@ -8,7 +8,7 @@ use crate::model::linear_attention;
 use crate::train::segmentation_loss;
 use crate::{
     Augmentation, Segmenter, SegmenterConfig, SegmenterError, TrainConfig, TrainingSample,
-    foreground_labels, normalise_positions, train,
+    foreground_labels, normalise_positions, standardise_features, train,
 };
 
 fn random_inputs(rng: &mut StdRng, n: usize, d: usize) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
@@ -162,6 +162,69 @@ fn predictions_ignore_frame_offset_and_scale() {
     for (x, y) in a.iter().zip(&b) {
         assert!((x - y).abs() < 1e-4, "{x} vs {y}");
     }
+}
+
+#[test]
+fn standardised_features_have_zero_mean_and_unit_deviation() {
+    let mut rng = StdRng::seed_from_u64(21);
+    let (n, d) = (400, 5);
+    let features: Vec<f32> = (0..n * d)
+        .map(|i| 3.0 * (i % d) as f32 + (1.0 + (i % d) as f32) * gaussian(&mut rng))
+        .collect();
+    // The prototype is the first point: it must land where that point lands.
+    let prototype = features[..d].to_vec();
+    let (z, c) = standardise_features(&features, &prototype, d);
+    assert_eq!(c, z[..d].to_vec());
+    for k in 0..d {
+        let column: Vec<f64> = z.chunks_exact(d).map(|r| f64::from(r[k])).collect();
+        let mean = column.iter().sum::<f64>() / n as f64;
+        let var = column.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n as f64;
+        assert!(mean.abs() < 1e-5, "dimension {k}: mean {mean}");
+        assert!((var - 1.0).abs() < 1e-4, "dimension {k}: variance {var}");
+    }
+    // A constant dimension stays finite.
+    let flat = vec![0.5f32; 10];
+    let (z, c) = standardise_features(&flat, &[0.5, 0.5], 2);
+    assert!(z.iter().chain(&c).all(|v| *v == 0.0));
+}
+
+#[test]
+fn standardised_predictions_ignore_shifts_and_scales_of_each_feature() {
+    let mut rng = StdRng::seed_from_u64(22);
+    let config = SegmenterConfig::new(4);
+    assert!(config.standardise_features);
+    let model = Segmenter::new(config, &Device::Cpu, 3).unwrap();
+    let (f, p, c) = random_inputs(&mut rng, 200, 4);
+    let gain = [2.0f32, 0.5, 3.0, 1.5];
+    let shift = [0.3f32, -1.0, 2.0, 0.0];
+    let change = |v: &[f32]| -> Vec<f32> {
+        v.iter()
+            .enumerate()
+            .map(|(i, x)| x * gain[i % 4] + shift[i % 4])
+            .collect()
+    };
+    let a = model.predict(&f, &p, &c).unwrap();
+    let b = model.predict(&change(&f), &p, &change(&c)).unwrap();
+    for (x, y) in a.iter().zip(&b) {
+        assert!((x - y).abs() < 1e-4, "{x} vs {y}");
+    }
+    // Without standardisation the same change moves the predictions.
+    let raw = SegmenterConfig {
+        standardise_features: false,
+        ..SegmenterConfig::new(4)
+    };
+    let model = Segmenter::new(raw, &Device::Cpu, 3).unwrap();
+    let a = model.predict(&f, &p, &c).unwrap();
+    let b = model.predict(&change(&f), &p, &change(&c)).unwrap();
+    assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-3));
+}
+
+#[test]
+fn configurations_from_before_standardisation_read_as_unstandardised() {
+    let mut json = serde_json::to_value(SegmenterConfig::new(48)).unwrap();
+    json.as_object_mut().unwrap().remove("standardise_features");
+    let config: SegmenterConfig = serde_json::from_value(json).unwrap();
+    assert!(!config.standardise_features);
 }
 
 #[test]

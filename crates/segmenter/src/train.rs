@@ -11,7 +11,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
 use crate::model::check_inputs;
-use crate::{Segmenter, SegmenterConfig, SegmenterError, normalise_positions};
+use crate::{
+    Segmenter, SegmenterConfig, SegmenterError, normalise_positions, standardise_features,
+};
 
 /// One labelled scene.
 #[derive(Debug, Clone, Default)]
@@ -158,10 +160,15 @@ pub fn train(
         if s.targets.iter().all(|&t| t < 0) {
             continue;
         }
+        let (features, prototype) = if config.model.standardise_features {
+            standardise_features(&s.features, &s.prototype, d)
+        } else {
+            (s.features.clone(), s.prototype.clone())
+        };
         scenes.push(Scene {
-            features: s.features.clone(),
+            features,
             positions: normalise_positions(&s.positions)?,
-            prototype: s.prototype.clone(),
+            prototype,
             targets: s.targets.clone(),
         });
     }

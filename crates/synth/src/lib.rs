@@ -63,6 +63,9 @@ pub struct SceneSpec {
     pub video: bool,
     /// Colour samples per pixel along each axis (1–4); masks always use one sample per pixel.
     pub supersample: u32,
+    /// Range of the floor's hue in turns (`lo < hi`, within 0–1); the default keeps to warm
+    /// beiges and browns, `(0.0, 1.0)` allows any.
+    pub ground_hues: (f64, f64),
 }
 
 impl Default for SceneSpec {
@@ -77,6 +80,7 @@ impl Default for SceneSpec {
             hfov_deg: 55.0,
             video: true,
             supersample: 2,
+            ground_hues: (0.05, 0.15),
         }
     }
 }
@@ -315,6 +319,10 @@ fn validate(spec: &SceneSpec) -> Result<(), SynthError> {
     if !(1..=4).contains(&spec.supersample) {
         return bad("supersample must be 1 to 4");
     }
+    let (lo, hi) = spec.ground_hues;
+    if !(0.0 <= lo && lo < hi && hi <= 1.0) {
+        return bad("ground_hues must be a range within 0 to 1");
+    }
     Ok(())
 }
 
@@ -368,7 +376,7 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
     for (m, info) in &clutter {
         world.add(m, info.material.clone(), true);
     }
-    let room = render::add_room(&mut rng, &mut world);
+    let room = render::add_room(&mut rng, &mut world, spec.ground_hues);
     let light = render::Light::random(&mut rng);
 
     // Frames.

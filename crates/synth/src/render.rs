@@ -105,13 +105,13 @@ pub(crate) struct RoomInfo {
     pub walls: Vec<serde_json::Value>,
 }
 
-/// A tiled floor and four textured walls around the origin.
-pub(crate) fn add_room(rng: &mut impl Rng, world: &mut World) -> RoomInfo {
+/// A tiled floor (hue drawn from `ground_hues`) and four textured walls around the origin.
+pub(crate) fn add_room(rng: &mut impl Rng, world: &mut World, ground_hues: (f64, f64)) -> RoomInfo {
     let half = rng.random_range(3.6..4.3);
     let yaw = rng.random_range(0.0..std::f64::consts::FRAC_PI_2);
     let height = rng.random_range(2.6..3.2);
     let g = half * 1.5;
-    let ground_mat = Material::ground(rng);
+    let ground_mat = Material::ground(rng, ground_hues);
     world.add(
         &grid_quad(
             Vector3::new(-g, -g, 0.0),

@@ -230,6 +230,10 @@ fn bad_specs_are_rejected() {
             hfov_deg: 179.0,
             ..small(1, 1)
         },
+        SceneSpec {
+            ground_hues: (0.5, 0.5),
+            ..small(1, 1)
+        },
     ] {
         assert!(matches!(
             generate(&spec, tmp.path()),
@@ -278,4 +282,52 @@ fn video_has_every_frame() {
         text.contains("width=160") && text.contains("height=120"),
         "{text}"
     );
+}
+
+/// Hue in turns of an RGB colour (0 for greys).
+fn hue_of(c: &[f64]) -> f64 {
+    let (r, g, b) = (c[0], c[1], c[2]);
+    let max = r.max(g).max(b);
+    let d = max - r.min(g).min(b);
+    if d <= 0.0 {
+        return 0.0;
+    }
+    let h = if max == r {
+        ((g - b) / d).rem_euclid(6.0)
+    } else if max == g {
+        (b - r) / d + 2.0
+    } else {
+        (r - g) / d + 4.0
+    };
+    h / 6.0
+}
+
+#[test]
+fn the_floor_takes_its_hue_from_the_spec() {
+    let tmp = tempfile::tempdir().unwrap();
+    for (k, hues) in [(0.55, 0.6), (0.8, 0.85)].into_iter().enumerate() {
+        let spec = SceneSpec {
+            ground_hues: hues,
+            ..small(3 + k as u64, 1)
+        };
+        let dir = tmp.path().join(format!("s{k}"));
+        generate(&spec, &dir).unwrap();
+        let scene: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.join("scene.json")).unwrap()).unwrap();
+        let palette = scene["ground"]["material"]["palette"].as_array().unwrap();
+        for colour in palette {
+            let c: Vec<f64> = colour
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            // The palette jitters the hue by up to 0.05 and rounds channels to 1e-3.
+            let h = hue_of(&c);
+            assert!(
+                (hues.0 - 0.07..=hues.1 + 0.07).contains(&h),
+                "hue {h} outside {hues:?} ({c:?})"
+            );
+        }
+    }
 }

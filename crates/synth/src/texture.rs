@@ -275,8 +275,9 @@ impl Material {
         }
     }
 
-    pub(crate) fn ground(rng: &mut impl Rng) -> Material {
-        let hue = rng.random_range(0.05..0.15);
+    /// A tiled floor whose hue (in turns) is drawn from `hues`.
+    pub(crate) fn ground(rng: &mut impl Rng, hues: (f64, f64)) -> Material {
+        let hue = rng.random_range(hues.0..hues.1);
         Material::Tiles {
             seed: rng.random(),
             tile_m: round3(rng.random_range(0.2..0.34)),
@@ -595,7 +596,10 @@ mod tests {
     #[test]
     fn every_material_gives_valid_colours() {
         let mut rng = StdRng::seed_from_u64(3);
-        let mut mats = vec![Material::rich(&mut rng, 0.4), Material::ground(&mut rng)];
+        let mut mats = vec![
+            Material::rich(&mut rng, 0.4),
+            Material::ground(&mut rng, (0.05, 0.15)),
+        ];
         for _ in 0..6 {
             mats.push(Material::wall(&mut rng, [1.0, 0.0, 0.0]));
             mats.push(Material::clutter(&mut rng, 0.2));
