@@ -178,9 +178,9 @@ enum Command {
         /// Scratch folder for the scenes and their sfm and decompose folders (kept, reused).
         #[arg(long, default_value = "data/train-segmenter")]
         work: PathBuf,
-        /// Feed the features as they are instead of standardised with each scene's statistics.
+        /// Standardise the features with each scene's statistics before the network.
         #[arg(long)]
-        raw_features: bool,
+        standardise_features: bool,
     },
     /// The whole pipeline on a video, a zip of frames or a folder of frames, without a server:
     /// writes the job's artifacts (mesh, masks, box, cameras, points, preview, report) to OUT.
@@ -413,7 +413,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             size,
             epochs,
             work,
-            raw_features,
+            standardise_features,
         } => {
             init_cli_logging();
             let (width, height) = science::parse_size(&size)?;
@@ -426,7 +426,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 height,
                 epochs,
                 work,
-                standardise_features: !raw_features,
+                standardise_features,
             };
             tokio::task::spawn_blocking(move || train::train_segmenter(&args)).await?
         }

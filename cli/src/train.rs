@@ -27,7 +27,7 @@ pub struct TrainArgs {
     pub epochs: usize,
     /// Where generated scenes and their sfm/decompose folders go (kept for inspection).
     pub work: PathBuf,
-    /// Standardise features per scene before the network (the model's default).
+    /// Standardise features per scene before the network.
     pub standardise_features: bool,
 }
 

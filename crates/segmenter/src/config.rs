@@ -28,8 +28,9 @@ pub struct SegmenterConfig {
     pub attention_eps: f64,
     /// Standardise each feature dimension over the scene's points (zero mean, unit deviation)
     /// before the network, the prototype with the same statistics, so that the network sees
-    /// how a point differs from the rest of its scene rather than absolute colours. Absent in
-    /// checkpoints written before it existed, which read as `false`.
+    /// how a point differs from the rest of its scene rather than absolute colours. Off by
+    /// default: on the colour backend it generalised worse from generated scenes (see
+    /// `models/README.md`). Absent in checkpoints written before it existed, which read as off.
     #[serde(default)]
     pub standardise_features: bool,
 }
@@ -46,7 +47,7 @@ impl SegmenterConfig {
             pe_frequencies: 6,
             layer_norm_eps: 1e-5,
             attention_eps: 1e-6,
-            standardise_features: true,
+            standardise_features: false,
         }
     }
 

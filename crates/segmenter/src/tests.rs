@@ -191,8 +191,10 @@ fn standardised_features_have_zero_mean_and_unit_deviation() {
 #[test]
 fn standardised_predictions_ignore_shifts_and_scales_of_each_feature() {
     let mut rng = StdRng::seed_from_u64(22);
-    let config = SegmenterConfig::new(4);
-    assert!(config.standardise_features);
+    let config = SegmenterConfig {
+        standardise_features: true,
+        ..SegmenterConfig::new(4)
+    };
     let model = Segmenter::new(config, &Device::Cpu, 3).unwrap();
     let (f, p, c) = random_inputs(&mut rng, 200, 4);
     let gain = [2.0f32, 0.5, 3.0, 1.5];
@@ -209,11 +211,7 @@ fn standardised_predictions_ignore_shifts_and_scales_of_each_feature() {
         assert!((x - y).abs() < 1e-4, "{x} vs {y}");
     }
     // Without standardisation the same change moves the predictions.
-    let raw = SegmenterConfig {
-        standardise_features: false,
-        ..SegmenterConfig::new(4)
-    };
-    let model = Segmenter::new(raw, &Device::Cpu, 3).unwrap();
+    let model = Segmenter::new(SegmenterConfig::new(4), &Device::Cpu, 3).unwrap();
     let a = model.predict(&f, &p, &c).unwrap();
     let b = model.predict(&change(&f), &p, &change(&c)).unwrap();
     assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-3));
