@@ -76,48 +76,13 @@ pub async fn create_job(
     let mut multipart = Multipart::from_request(request, &state)
         .await
         .map_err(multipart_rejection)?;
-    let mut options: Option<JobOptions> = None;
-    let mut cameras: Option<Vec<u8>> = None;
-    let mut spooled: Option<Spooled> = None;
-    while let Some(field) = multipart
-        .next_field()
-        .await
-        .map_err(|e| multipart_error(e, limit))?
-    {
-        let name = field.name().unwrap_or("").to_string();
-        match name.as_str() {
-            "options" => {
-                if options.is_some() {
-                    return Err(ApiError::bad_request("the options part appears twice"));
-                }
-                options = Some(parse_options(field, limit).await?);
-            }
-            "cameras" => {
-                if cameras.is_some() {
-                    return Err(ApiError::bad_request("the cameras part appears twice"));
-                }
-                cameras = Some(parse_cameras(field, limit).await?);
-            }
-            "video" | "images" => {
-                if spooled.is_some() {
-                    return Err(ApiError::bad_request(
-                        "send exactly one file part, video or images",
-                    ));
-                }
-                let kind = if name == "video" {
-                    InputKind::Video
-                } else {
-                    InputKind::Images
-                };
-                spooled = Some(spool(&state, field, kind).await?);
-            }
-            other => {
-                return Err(ApiError::bad_request(format!(
-                    "unknown part {other:?}: expected video, images, options or cameras"
-                )));
-            }
+    let (options, cameras, spooled) = match read_parts(&state, &mut multipart, limit).await {
+        Ok(parts) => parts,
+        Err(err) => {
+            drain(&mut multipart).await;
+            return Err(err);
         }
-    }
+    };
     let spooled = spooled.ok_or_else(|| {
         ApiError::bad_request(
             "missing file part: send the clip as a part named video, or a zip of frames as images",
@@ -262,6 +227,68 @@ fn multipart_error(err: MultipartError, limit: u64) -> ApiError {
         "the multipart body could not be read: {}",
         err.body_text().to_lowercase()
     ))
+}
+
+/// The parts of an upload: options, cameras, the spooled file.
+type Parts = (Option<JobOptions>, Option<Vec<u8>>, Option<Spooled>);
+
+async fn read_parts(
+    state: &AppState,
+    multipart: &mut Multipart,
+    limit: u64,
+) -> Result<Parts, ApiError> {
+    let mut options: Option<JobOptions> = None;
+    let mut cameras: Option<Vec<u8>> = None;
+    let mut spooled: Option<Spooled> = None;
+    while let Some(field) = multipart
+        .next_field()
+        .await
+        .map_err(|e| multipart_error(e, limit))?
+    {
+        let name = field.name().unwrap_or("").to_string();
+        match name.as_str() {
+            "options" => {
+                if options.is_some() {
+                    return Err(ApiError::bad_request("the options part appears twice"));
+                }
+                options = Some(parse_options(field, limit).await?);
+            }
+            "cameras" => {
+                if cameras.is_some() {
+                    return Err(ApiError::bad_request("the cameras part appears twice"));
+                }
+                cameras = Some(parse_cameras(field, limit).await?);
+            }
+            "video" | "images" => {
+                if spooled.is_some() {
+                    return Err(ApiError::bad_request(
+                        "send exactly one file part, video or images",
+                    ));
+                }
+                let kind = if name == "video" {
+                    InputKind::Video
+                } else {
+                    InputKind::Images
+                };
+                spooled = Some(spool(state, field, kind).await?);
+            }
+            other => {
+                return Err(ApiError::bad_request(format!(
+                    "unknown part {other:?}: expected video, images, options or cameras"
+                )));
+            }
+        }
+    }
+    Ok((options, cameras, spooled))
+}
+
+/// Reads what is left of a refused upload's body, so that the client, still sending, gets the
+/// error response instead of a reset connection. Stops at the first error (the body limit
+/// included), so it never reads more than an accepted upload could be.
+async fn drain(multipart: &mut Multipart) {
+    while let Ok(Some(mut field)) = multipart.next_field().await {
+        while let Ok(Some(_)) = field.chunk().await {}
+    }
 }
 
 async fn parse_options(mut field: Field<'_>, limit: u64) -> Result<JobOptions, ApiError> {

@@ -1,6 +1,7 @@
 //! What the segmentation transformer sees and learns from: positions in a frame fixed by the
 //! cameras, and the NCut pseudo-labels of paper §4.1 (positives: the object; negatives:
-//! background outside the enlarged box; the rest ignored).
+//! background outside the enlarged box and on the ground around the object; the rest
+//! ignored).
 
 use autorecon_geometry::{OrientedBox, Plane, Pose, Vector3};
 
