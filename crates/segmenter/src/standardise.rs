@@ -10,7 +10,7 @@ pub fn standardise_features(
     prototype: &[f32],
     dim: usize,
 ) -> (Vec<f32>, Vec<f32>) {
-    let n = if dim == 0 { 0 } else { features.len() / dim };
+    let n = features.len().checked_div(dim).unwrap_or(0);
     if n == 0 {
         return (features.to_vec(), prototype.to_vec());
     }
