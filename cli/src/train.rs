@@ -9,7 +9,7 @@ use autorecon_decompose::{
     DecomposeParams, LABEL_FILTERED, Method, camera_normalized_positions, training_targets,
 };
 use autorecon_features::PointFeatures;
-use autorecon_geometry::{BoxFile, CamerasFile, Plane, Vector3, ply};
+use autorecon_geometry::{BoxFile, CamerasFile, Plane, ply};
 use autorecon_pipeline::decompose::{decompose_with_features, point_features};
 use autorecon_segmenter::{TrainConfig, TrainingSample};
 
@@ -152,14 +152,7 @@ fn sample_from(features: &PointFeatures, dec_dir: &Path) -> anyhow::Result<Train
     };
     let region = BoxFile::read(&dec_dir.join(autorecon_pipeline::decompose::REGION_FILE))?.to_box();
     let tight_file = BoxFile::read(&dec_dir.join("box.json"))?;
-    let ground = tight_file.ground_plane.and_then(|[a, b, c, d]| {
-        let normal = Vector3::new(a, b, c);
-        let norm = normal.norm();
-        (norm > 0.0).then(|| Plane {
-            normal: normal / norm,
-            d: d / norm,
-        })
-    });
+    let ground = tight_file.ground_plane.and_then(Plane::from_coefficients);
     let cameras = CamerasFile::read(&dec_dir.join("cameras.json"))?.poses();
     let labels: Vec<u8> = state.iter().map(|&s| s as u8).collect();
     let targets_all = training_targets(

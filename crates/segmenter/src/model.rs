@@ -42,14 +42,6 @@ impl Linear {
     }
 }
 
-/// Whether a forward pass is for training (every op differentiable) or inference (fused
-/// kernels without a backward pass where candle has them).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Pass {
-    Train,
-    Infer,
-}
-
 pub(crate) struct LayerNorm {
     gamma: Tensor,
     beta: Tensor,
@@ -64,15 +56,7 @@ impl LayerNorm {
         Ok(Self { gamma, beta, eps })
     }
 
-    fn forward(&self, x: &Tensor, pass: Pass) -> candle_core::Result<Tensor> {
-        if pass == Pass::Infer {
-            return candle_nn::ops::layer_norm(
-                &x.contiguous()?,
-                &self.gamma,
-                &self.beta,
-                self.eps as f32,
-            );
-        }
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let centred = x.broadcast_sub(&x.mean_keepdim(D::Minus1)?)?;
         let variance = centred.sqr()?.mean_keepdim(D::Minus1)?;
         centred
@@ -157,12 +141,9 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, pass: Pass) -> candle_core::Result<Tensor> {
-        let x = (x + self.attention.forward(&self.norm1.forward(x, pass)?)?)?;
-        let hidden = self
-            .fc1
-            .forward(&self.norm2.forward(&x, pass)?)?
-            .gelu_erf()?;
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let x = (x + self.attention.forward(&self.norm1.forward(x)?)?)?;
+        let hidden = self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?;
         x + self.fc2.forward(&hidden)?
     }
 }
@@ -217,7 +198,6 @@ impl Network {
         features: &Tensor,
         positions: &Tensor,
         prototype: &Tensor,
-        pass: Pass,
     ) -> candle_core::Result<Tensor> {
         let n = features.dim(1)?;
         let points = (self.input.forward(features)?
@@ -225,9 +205,9 @@ impl Network {
         let cls = self.input.forward(prototype)?;
         let mut x = Tensor::cat(&[&cls, &points], 1)?;
         for block in &self.blocks {
-            x = block.forward(&x, pass)?;
+            x = block.forward(&x)?;
         }
-        let x = self.norm.forward(&x, pass)?;
+        let x = self.norm.forward(&x)?;
         let cls = x.narrow(1, 0, 1)?;
         let points = x.narrow(1, 1, n)?;
         points.matmul(&cls.transpose(1, 2)?)?.squeeze(2)? / (self.model_dim as f64).sqrt()
@@ -339,7 +319,7 @@ impl Segmenter {
             (features, prototype)
         };
         let (f, p, c) = self.tensors(features, &positions, prototype)?;
-        let logits = self.network.forward(&f, &p, &c, Pass::Infer)?;
+        let logits = self.network.forward(&f, &p, &c)?;
         Ok(logits.squeeze(0)?.to_dtype(DType::F32)?.to_vec1()?)
     }
 

@@ -4,7 +4,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
-use crate::model::{Pass, linear_attention};
+use crate::model::linear_attention;
 use crate::train::segmentation_loss;
 use crate::{
     Augmentation, Segmenter, SegmenterConfig, SegmenterError, TrainConfig, TrainingSample,
@@ -226,23 +226,6 @@ fn configurations_from_before_standardisation_read_as_unstandardised() {
 }
 
 #[test]
-fn inference_pass_matches_the_training_pass() {
-    let mut rng = StdRng::seed_from_u64(23);
-    let model = Segmenter::new(SegmenterConfig::new(8), &Device::Cpu, 5).unwrap();
-    let (f, p, c) = random_inputs(&mut rng, 300, 8);
-    let positions = normalise_positions(&p).unwrap();
-    let (f, p, c) = model.tensors(&f, &positions, &c).unwrap();
-    let logits = |pass| -> Vec<f32> {
-        let t = model.network.forward(&f, &p, &c, pass).unwrap();
-        t.squeeze(0).unwrap().to_vec1().unwrap()
-    };
-    let (train, infer) = (logits(Pass::Train), logits(Pass::Infer));
-    for (a, b) in train.iter().zip(&infer) {
-        assert!((a - b).abs() < 1e-4 * (1.0 + a.abs()), "{a} vs {b}");
-    }
-}
-
-#[test]
 fn linear_attention_matches_naive_reference() {
     let mut rng = StdRng::seed_from_u64(5);
     let (t, heads, d) = (5, 2, 3);
@@ -289,7 +272,7 @@ fn loss_of(model: &Segmenter, sample: &TrainingSample) -> Tensor {
         .unwrap();
     let logits = model
         .network
-        .forward(&f, &p, &c, Pass::Train)
+        .forward(&f, &p, &c)
         .unwrap()
         .squeeze(0)
         .unwrap();

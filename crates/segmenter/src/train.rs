@@ -10,7 +10,7 @@ use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 
-use crate::model::{Pass, check_inputs};
+use crate::model::check_inputs;
 use crate::{
     Segmenter, SegmenterConfig, SegmenterError, normalise_positions, standardise_features,
 };
@@ -199,7 +199,7 @@ pub fn train(
             step += 1;
             let batch = draw(&scenes[s], config, &mut rng);
             let (f, p, c) = model.tensors(&batch.features, &batch.positions, &batch.prototype)?;
-            let logits = model.network.forward(&f, &p, &c, Pass::Train)?.squeeze(0)?;
+            let logits = model.network.forward(&f, &p, &c)?.squeeze(0)?;
             let Some(loss) = segmentation_loss(&logits, &batch.targets, config.class_balanced)?
             else {
                 continue;
