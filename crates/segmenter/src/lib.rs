@@ -20,6 +20,7 @@
 mod checkpoint;
 mod config;
 mod error;
+mod fused;
 mod model;
 mod positions;
 mod standardise;

@@ -5,6 +5,7 @@ use candle_nn::{Init, VarBuilder, VarMap};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 
+use crate::fused;
 use crate::{SegmenterConfig, SegmenterError, normalise_positions, standardise_features};
 
 /// Points whose probability is above this are foreground.
@@ -40,6 +41,26 @@ impl Linear {
             .broadcast_add(&self.bias)?
             .reshape((b, t, out))
     }
+
+    /// Like [`Linear::forward`] (then the erf GELU when `gelu` is set), with the bias added in
+    /// place by one parallel pass on the CPU.
+    fn infer(&self, x: &Tensor, gelu: bool) -> candle_core::Result<Tensor> {
+        if !fused::applies(x) {
+            let y = self.forward(x)?;
+            return if gelu { y.gelu_erf() } else { Ok(y) };
+        }
+        let (b, t, i) = x.dims3()?;
+        let out = self.weight.dim(0)?;
+        let y = x.reshape((b * t, i))?.matmul(&self.weight.t()?)?;
+        fused::add_bias(y, &self.bias, gelu)?.reshape((b, t, out))
+    }
+
+    fn detached(&self) -> Self {
+        Self {
+            weight: self.weight.detach(),
+            bias: self.bias.detach(),
+        }
+    }
 }
 
 pub(crate) struct LayerNorm {
@@ -63,6 +84,22 @@ impl LayerNorm {
             .broadcast_div(&(variance + self.eps)?.sqrt()?)?
             .broadcast_mul(&self.gamma)?
             .broadcast_add(&self.beta)
+    }
+
+    fn infer(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        if fused::applies(x) {
+            fused::layer_norm(x, &self.gamma, &self.beta, self.eps)
+        } else {
+            self.forward(x)
+        }
+    }
+
+    fn detached(&self) -> Self {
+        Self {
+            gamma: self.gamma.detach(),
+            beta: self.beta.detach(),
+            eps: self.eps,
+        }
     }
 }
 
@@ -113,6 +150,28 @@ impl Attention {
         )?;
         self.proj.forward(&out)
     }
+
+    fn infer(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let c = x.dim(2)?;
+        let qkv = self.qkv.infer(x, false)?;
+        let out = linear_attention(
+            &qkv.narrow(2, 0, c)?,
+            &qkv.narrow(2, c, c)?,
+            &qkv.narrow(2, 2 * c, c)?,
+            self.heads,
+            self.eps,
+        )?;
+        self.proj.infer(&out, false)
+    }
+
+    fn detached(&self) -> Self {
+        Self {
+            qkv: self.qkv.detached(),
+            proj: self.proj.detached(),
+            heads: self.heads,
+            eps: self.eps,
+        }
+    }
 }
 
 struct Block {
@@ -145,6 +204,32 @@ impl Block {
         let x = (x + self.attention.forward(&self.norm1.forward(x)?)?)?;
         let hidden = self.fc1.forward(&self.norm2.forward(&x)?)?.gelu_erf()?;
         x + self.fc2.forward(&hidden)?
+    }
+
+    /// [`Block::forward`] for inference: takes the residual stream and adds to it in place.
+    fn infer(&self, x: Tensor) -> candle_core::Result<Tensor> {
+        let residual = |x: Tensor, y: &Tensor| {
+            if fused::applies(&x) {
+                fused::add_assign(x, y)
+            } else {
+                x + y
+            }
+        };
+        let attended = self.attention.infer(&self.norm1.infer(&x)?)?;
+        let x = residual(x, &attended)?;
+        let hidden = self.fc1.infer(&self.norm2.infer(&x)?, true)?;
+        let mlp = self.fc2.infer(&hidden, false)?;
+        residual(x, &mlp)
+    }
+
+    fn detached(&self) -> Self {
+        Self {
+            norm1: self.norm1.detached(),
+            attention: self.attention.detached(),
+            norm2: self.norm2.detached(),
+            fc1: self.fc1.detached(),
+            fc2: self.fc2.detached(),
+        }
     }
 }
 
@@ -211,6 +296,49 @@ impl Network {
         let cls = x.narrow(1, 0, 1)?;
         let points = x.narrow(1, 1, n)?;
         points.matmul(&cls.transpose(1, 2)?)?.squeeze(2)? / (self.model_dim as f64).sqrt()
+    }
+
+    /// The same logits as [`Network::forward`], computed without recording a graph (the
+    /// weights are detached, so every intermediate is freed as soon as it is used) and, on the
+    /// CPU, with the element-wise passes fused and spread over threads.
+    pub(crate) fn infer(
+        &self,
+        features: &Tensor,
+        positions: &Tensor,
+        prototype: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        let n = features.dim(1)?;
+        let net = self.detached();
+        let tokens = net.input.infer(features, false)?;
+        let position = net
+            .position
+            .infer(&net.encode_positions(positions)?, false)?;
+        let points = if fused::applies(&tokens) {
+            fused::add_assign(tokens, &position)?
+        } else {
+            (tokens + position)?
+        };
+        let cls = net.input.infer(prototype, false)?;
+        let mut x = Tensor::cat(&[&cls, &points], 1)?;
+        drop(points);
+        for block in &net.blocks {
+            x = block.infer(x)?;
+        }
+        let x = net.norm.infer(&x)?;
+        let cls = x.narrow(1, 0, 1)?;
+        let points = x.narrow(1, 1, n)?;
+        points.matmul(&cls.transpose(1, 2)?)?.squeeze(2)? / (self.model_dim as f64).sqrt()
+    }
+
+    fn detached(&self) -> Self {
+        Self {
+            input: self.input.detached(),
+            position: self.position.detached(),
+            blocks: self.blocks.iter().map(Block::detached).collect(),
+            norm: self.norm.detached(),
+            frequencies: self.frequencies.clone(),
+            model_dim: self.model_dim,
+        }
     }
 }
 
@@ -319,7 +447,7 @@ impl Segmenter {
             (features, prototype)
         };
         let (f, p, c) = self.tensors(features, &positions, prototype)?;
-        let logits = self.network.forward(&f, &p, &c)?;
+        let logits = self.network.infer(&f, &p, &c)?;
         Ok(logits.squeeze(0)?.to_dtype(DType::F32)?.to_vec1()?)
     }
 

@@ -226,6 +226,47 @@ fn configurations_from_before_standardisation_read_as_unstandardised() {
 }
 
 #[test]
+fn fused_inference_matches_the_differentiable_forward() {
+    let mut rng = StdRng::seed_from_u64(11);
+    // 1500 tokens span several of the kernels' row tasks.
+    let model = Segmenter::new(SegmenterConfig::new(12), &Device::Cpu, 3).unwrap();
+    // Biases, gains and offsets start constant; give them values so that every term counts.
+    for var in model.varmap().all_vars() {
+        if let &[n] = var.dims() {
+            let values: Vec<f32> = (0..n).map(|_| rng.random_range(0.5..1.5)).collect();
+            var.set(&Tensor::from_vec(values, n, &Device::Cpu).unwrap())
+                .unwrap();
+        }
+    }
+    let (f, p, c) = random_inputs(&mut rng, 1500, 12);
+    let positions = normalise_positions(&p).unwrap();
+    let (f, p, c) = model.tensors(&f, &positions, &c).unwrap();
+    let reference: Vec<f32> = model
+        .network
+        .forward(&f, &p, &c)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    for _ in 0..2 {
+        // Twice: the in-place kernels must leave weights and inputs as they were.
+        let fused: Vec<f32> = model
+            .network
+            .infer(&f, &p, &c)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(fused.len(), reference.len());
+        for (a, b) in fused.iter().zip(&reference) {
+            assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+        }
+    }
+}
+
+#[test]
 fn linear_attention_matches_naive_reference() {
     let mut rng = StdRng::seed_from_u64(5);
     let (t, heads, d) = (5, 2, 3);
