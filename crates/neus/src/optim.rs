@@ -2,10 +2,11 @@
 //! exactly zero this step (no sample touched it) keeps its value and moments, as Instant-NGP
 //! does, which also keeps a large table's step cheap.
 
+use std::cell::RefCell;
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{Device, Tensor, Var};
+use candle_core::{CpuStorage, Device, InplaceOp2, Layout, Tensor, Var, bail};
 use rayon::prelude::*;
 
 struct Slot {
@@ -59,31 +60,29 @@ impl Adam {
             let Some(grad) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
-            let g: Vec<f32> = grad.flatten_all()?.to_vec1()?;
-            let mut theta: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
-            let rate = (lr * slot.lr_scale) as f32;
-            let (sparse, eps) = (slot.sparse, slot.eps);
-            theta
-                .par_chunks_mut(4096)
-                .zip(slot.first.par_chunks_mut(4096))
-                .zip(slot.second.par_chunks_mut(4096))
-                .zip(g.par_chunks(4096))
-                .for_each(|(((p, m), v), g)| {
-                    for i in 0..p.len() {
-                        let gi = g[i];
-                        if sparse && gi == 0.0 {
-                            continue;
-                        }
-                        m[i] = b1 * m[i] + (1.0 - b1) * gi;
-                        v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
-                        let m_hat = m[i] / c1;
-                        let v_hat = v[i] / c2;
-                        p[i] -= rate * m_hat / (v_hat.sqrt() + eps);
-                    }
-                });
-            let shape = slot.var.shape().clone();
-            slot.var
-                .set(&Tensor::from_vec(theta, shape, slot.var.device())?)?;
+            let update = AdamUpdate {
+                moments: RefCell::new((&mut slot.first, &mut slot.second)),
+                rate: (lr * slot.lr_scale) as f32,
+                b1,
+                b2,
+                c1,
+                c2,
+                eps: slot.eps,
+                sparse: slot.sparse,
+            };
+            if slot.var.device().is_cpu() {
+                slot.var
+                    .as_tensor()
+                    .inplace_op2(&grad.contiguous()?, &update)?;
+            } else {
+                // Host round trip for other devices, which have no kernel for the update.
+                let g: Vec<f32> = grad.flatten_all()?.to_vec1()?;
+                let mut theta: Vec<f32> = slot.var.as_tensor().flatten_all()?.to_vec1()?;
+                update.apply(&mut theta, &g)?;
+                let shape = slot.var.shape().clone();
+                slot.var
+                    .set(&Tensor::from_vec(theta, shape, slot.var.device())?)?;
+            }
         }
         Ok(())
     }
@@ -155,6 +154,86 @@ impl Adam {
             slot.second = v;
         }
         self.steps = steps as i32;
+        Ok(())
+    }
+}
+
+/// One Adam step of a variable, written into its storage: no copy of the parameters, the
+/// gradient or the result.
+struct AdamUpdate<'a> {
+    moments: RefCell<(&'a mut Vec<f32>, &'a mut Vec<f32>)>,
+    rate: f32,
+    b1: f32,
+    b2: f32,
+    c1: f32,
+    c2: f32,
+    eps: f32,
+    sparse: bool,
+}
+
+impl InplaceOp2 for AdamUpdate<'_> {
+    fn name(&self) -> &'static str {
+        "adam"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> candle_core::Result<()> {
+        let (CpuStorage::F32(theta), CpuStorage::F32(g)) = (s1, s2) else {
+            bail!("adam: f32 parameters and gradient expected")
+        };
+        let (Some((p0, p1)), Some((g0, g1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            bail!("adam: contiguous parameters and gradient expected")
+        };
+        self.apply(&mut theta[p0..p1], &g[g0..g1])
+    }
+}
+
+impl AdamUpdate<'_> {
+    fn apply(&self, theta: &mut [f32], g: &[f32]) -> candle_core::Result<()> {
+        let mut moments = self.moments.borrow_mut();
+        let (first, second) = &mut *moments;
+        if theta.len() != g.len() || first.len() != theta.len() {
+            bail!(
+                "adam: {} parameters, {} gradients, {} moments",
+                theta.len(),
+                g.len(),
+                first.len()
+            )
+        }
+        let Self {
+            rate,
+            b1,
+            b2,
+            c1,
+            c2,
+            eps,
+            sparse,
+            ..
+        } = *self;
+        theta
+            .par_chunks_mut(4096)
+            .zip(first.par_chunks_mut(4096))
+            .zip(second.par_chunks_mut(4096))
+            .zip(g.par_chunks(4096))
+            .for_each(|(((p, m), v), g)| {
+                for i in 0..p.len() {
+                    let gi = g[i];
+                    if sparse && gi == 0.0 {
+                        continue;
+                    }
+                    m[i] = b1 * m[i] + (1.0 - b1) * gi;
+                    v[i] = b2 * v[i] + (1.0 - b2) * gi * gi;
+                    let m_hat = m[i] / c1;
+                    let v_hat = v[i] / c2;
+                    p[i] -= rate * m_hat / (v_hat.sqrt() + eps);
+                }
+            });
         Ok(())
     }
 }
