@@ -139,21 +139,21 @@ struct Attention {
 
 impl Attention {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let c = x.dim(2)?;
-        let qkv = self.qkv.forward(x)?;
-        let out = linear_attention(
-            &qkv.narrow(2, 0, c)?,
-            &qkv.narrow(2, c, c)?,
-            &qkv.narrow(2, 2 * c, c)?,
-            self.heads,
-            self.eps,
-        )?;
-        self.proj.forward(&out)
+        self.attend(x, |linear, x| linear.forward(x))
     }
 
     fn infer(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.attend(x, |linear, x| linear.infer(x, false))
+    }
+
+    /// Projections through `linear`, the training or the inference form of [`Linear`].
+    fn attend(
+        &self,
+        x: &Tensor,
+        linear: impl Fn(&Linear, &Tensor) -> candle_core::Result<Tensor>,
+    ) -> candle_core::Result<Tensor> {
         let c = x.dim(2)?;
-        let qkv = self.qkv.infer(x, false)?;
+        let qkv = linear(&self.qkv, x)?;
         let out = linear_attention(
             &qkv.narrow(2, 0, c)?,
             &qkv.narrow(2, c, c)?,
@@ -161,7 +161,7 @@ impl Attention {
             self.heads,
             self.eps,
         )?;
-        self.proj.infer(&out, false)
+        linear(&self.proj, &out)
     }
 
     fn detached(&self) -> Self {

@@ -241,24 +241,11 @@ fn fused_inference_matches_the_differentiable_forward() {
     let (f, p, c) = random_inputs(&mut rng, 1500, 12);
     let positions = normalise_positions(&p).unwrap();
     let (f, p, c) = model.tensors(&f, &positions, &c).unwrap();
-    let reference: Vec<f32> = model
-        .network
-        .forward(&f, &p, &c)
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .to_vec1()
-        .unwrap();
+    let flat = |t: Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+    let reference = flat(model.network.forward(&f, &p, &c).unwrap());
     for _ in 0..2 {
         // Twice: the in-place kernels must leave weights and inputs as they were.
-        let fused: Vec<f32> = model
-            .network
-            .infer(&f, &p, &c)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1()
-            .unwrap();
+        let fused = flat(model.network.infer(&f, &p, &c).unwrap());
         assert_eq!(fused.len(), reference.len());
         for (a, b) in fused.iter().zip(&reference) {
             assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
