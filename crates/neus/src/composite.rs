@@ -1,9 +1,12 @@
 //! Front-to-back alpha compositing of fixed-length sample rows as a candle custom op.
 //!
 //! Input: `alpha` of shape `(rays, samples)` and `rgb` of shape `(rays, samples, 3)`, samples
-//! ordered along each ray, the first `foreground` of them from the foreground field. Output
-//! `(rays, 5)`: colour, total opacity, foreground opacity. The backward pass is the usual
+//! ordered along each ray, with which of them are the foreground field's (the first few of
+//! each row, or any marked set where other fields' samples lie between). Output `(rays, 5)`:
+//! colour, total opacity, foreground opacity. The backward pass is the usual
 //! suffix recursion, without dividing by `1 − α`.
+
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Shape, Tensor};
 use rayon::prelude::*;
@@ -29,8 +32,37 @@ fn check_shapes(alpha: &Layout, rgb: &Layout) -> candle_core::Result<(usize, usi
     Ok((rays, samples))
 }
 
+/// Which samples of each row are the foreground's.
+#[derive(Debug, Clone)]
+pub enum ForegroundSamples {
+    /// The first `n` of every row.
+    Leading(usize),
+    /// One mark per sample, row-major `(rays, samples)`.
+    Marked(Arc<Vec<bool>>),
+}
+
+impl ForegroundSamples {
+    fn check(&self, rays: usize, samples: usize) -> candle_core::Result<()> {
+        match self {
+            Self::Marked(marks) if marks.len() != rays * samples => candle_core::bail!(
+                "composite: {} foreground marks for ({rays}, {samples}) samples",
+                marks.len()
+            ),
+            _ => Ok(()),
+        }
+    }
+
+    #[inline]
+    fn contains(&self, ray: usize, sample: usize, samples: usize) -> bool {
+        match self {
+            Self::Leading(n) => sample < *n,
+            Self::Marked(marks) => marks[ray * samples + sample],
+        }
+    }
+}
+
 struct Composite {
-    foreground: usize,
+    foreground: ForegroundSamples,
 }
 
 impl CustomOp2 for Composite {
@@ -46,6 +78,7 @@ impl CustomOp2 for Composite {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (rays, samples) = check_shapes(l1, l2)?;
+        self.foreground.check(rays, samples)?;
         let alpha = contiguous_f32(s1, l1, "composite: alpha")?;
         let rgb = contiguous_f32(s2, l2, "composite: rgb")?;
         let mut out = vec![0f32; rays * 5];
@@ -64,7 +97,7 @@ impl CustomOp2 for Composite {
                         acc[1] += w * c[3 * i + 1];
                         acc[2] += w * c[3 * i + 2];
                         acc[3] += w;
-                        if i < self.foreground {
+                        if self.foreground.contains(r, i, samples) {
                             acc[4] += w;
                         }
                         transmittance *= 1.0 - ai;
@@ -86,7 +119,7 @@ impl CustomOp2 for Composite {
             rgb,
             &grad_res.contiguous()?,
             &CompositeBackward {
-                foreground: self.foreground,
+                foreground: self.foreground.clone(),
             },
         )?;
         let samples = alpha.dim(1)?;
@@ -99,7 +132,7 @@ impl CustomOp2 for Composite {
 
 /// Gradients of alpha and rgb packed as `(rays, samples, 4)`.
 struct CompositeBackward {
-    foreground: usize,
+    foreground: ForegroundSamples,
 }
 
 impl CustomOp3 for CompositeBackward {
@@ -117,6 +150,7 @@ impl CustomOp3 for CompositeBackward {
         l3: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (rays, samples) = check_shapes(l1, l2)?;
+        self.foreground.check(rays, samples)?;
         if l3.shape().dims() != [rays, 5] {
             candle_core::bail!("composite: output gradient must be ({rays}, 5)")
         }
@@ -146,7 +180,7 @@ impl CustomOp3 for CompositeBackward {
                                 + g[1] * c[3 * i + 1]
                                 + g[2] * c[3 * i + 2]
                                 + g[OPACITY]
-                                + if i < self.foreground {
+                                + if self.foreground.contains(r, i, samples) {
                                     g[FOREGROUND_OPACITY]
                                 } else {
                                     0.0
@@ -170,6 +204,15 @@ impl CustomOp3 for CompositeBackward {
 /// Composites `alpha` `(rays, samples)` and `rgb` `(rays, samples, 3)` into `(rays, 5)`:
 /// colour, opacity, and the opacity of the first `foreground` samples of each ray.
 pub fn composite(alpha: &Tensor, rgb: &Tensor, foreground: usize) -> candle_core::Result<Tensor> {
+    composite_with(alpha, rgb, ForegroundSamples::Leading(foreground))
+}
+
+/// [`composite`] with the foreground's samples named by `foreground`.
+pub fn composite_with(
+    alpha: &Tensor,
+    rgb: &Tensor,
+    foreground: ForegroundSamples,
+) -> candle_core::Result<Tensor> {
     alpha
         .contiguous()?
         .apply_op2(&rgb.contiguous()?, Composite { foreground })
@@ -183,11 +226,16 @@ mod tests {
     use rand::{Rng, SeedableRng};
 
     /// The same composite written with candle's own ops: weights from an explicit product.
-    fn reference(alpha: &[Vec<f32>], rgb: &[Vec<[f32; 3]>], foreground: usize) -> Vec<[f64; 5]> {
+    fn reference(
+        alpha: &[Vec<f32>],
+        rgb: &[Vec<[f32; 3]>],
+        is_foreground: impl Fn(usize, usize) -> bool,
+    ) -> Vec<[f64; 5]> {
         alpha
             .iter()
             .zip(rgb)
-            .map(|(a, c)| {
+            .enumerate()
+            .map(|(r, (a, c))| {
                 let mut out = [0f64; 5];
                 let mut t = 1.0f64;
                 for i in 0..a.len() {
@@ -196,7 +244,7 @@ mod tests {
                         out[k] += w * c[i][k] as f64;
                     }
                     out[3] += w;
-                    if i < foreground {
+                    if is_foreground(r, i) {
                         out[4] += w;
                     }
                     t *= 1.0 - a[i] as f64;
@@ -208,8 +256,20 @@ mod tests {
 
     #[test]
     fn forward_matches_the_definition_and_gradients_match_finite_differences() {
-        let mut rng = StdRng::seed_from_u64(1);
-        let (rays, samples, fg) = (7, 9, 5);
+        check_against_reference(ForegroundSamples::Leading(5), 1);
+    }
+
+    #[test]
+    fn marked_foreground_samples_match_the_definition_and_finite_differences() {
+        let (rays, samples) = (7, 9);
+        let marks = (0..rays * samples).map(|i| (i * 7 + i / samples) % 3 != 0);
+        check_against_reference(ForegroundSamples::Marked(Arc::new(marks.collect())), 2);
+    }
+
+    fn check_against_reference(fg: ForegroundSamples, seed: u64) {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let (rays, samples) = (7, 9);
+        let is_fg = |r: usize, i: usize| fg.contains(r, i, samples);
         let a: Vec<f32> = (0..rays * samples)
             .map(|i| {
                 if i % 4 == 0 {
@@ -227,7 +287,10 @@ mod tests {
         let weights: Vec<f32> = (0..rays * 5).map(|_| rng.random_range(-1.0..1.0)).collect();
         let w = Tensor::from_vec(weights.clone(), (rays, 5), &Device::Cpu).unwrap();
 
-        let out: Vec<Vec<f32>> = composite(&alpha, &rgb, fg).unwrap().to_vec2().unwrap();
+        let out: Vec<Vec<f32>> = composite_with(&alpha, &rgb, fg.clone())
+            .unwrap()
+            .to_vec2()
+            .unwrap();
         let to_rows = |a: &[f32], c: &[f32]| {
             let al: Vec<Vec<f32>> = a.chunks(samples).map(<[f32]>::to_vec).collect();
             let co: Vec<Vec<[f32; 3]>> = c
@@ -237,14 +300,14 @@ mod tests {
             (al, co)
         };
         let (al, co) = to_rows(&a, &c);
-        let expected = reference(&al, &co, fg);
+        let expected = reference(&al, &co, is_fg);
         for (o, e) in out.iter().zip(&expected) {
             for k in 0..5 {
                 assert!((o[k] as f64 - e[k]).abs() < 1e-5, "{o:?} vs {e:?}");
             }
         }
 
-        let loss = composite(&alpha, &rgb, fg)
+        let loss = composite_with(&alpha, &rgb, fg.clone())
             .unwrap()
             .mul(&w)
             .unwrap()
@@ -267,7 +330,7 @@ mod tests {
             .unwrap();
         let value = |a: &[f32], c: &[f32]| -> f64 {
             let (al, co) = to_rows(a, c);
-            reference(&al, &co, fg)
+            reference(&al, &co, is_fg)
                 .iter()
                 .zip(weights.chunks(5))
                 .map(|(o, w)| (0..5).map(|k| o[k] * w[k] as f64).sum::<f64>())
@@ -303,5 +366,8 @@ mod tests {
         let alpha = Tensor::zeros((3, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
         let rgb = Tensor::zeros((3, 5, 3), candle_core::DType::F32, &Device::Cpu).unwrap();
         assert!(composite(&alpha, &rgb, 2).is_err());
+        let alpha = Tensor::zeros((3, 5), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let marks = ForegroundSamples::Marked(Arc::new(vec![true; 14]));
+        assert!(composite_with(&alpha, &rgb, marks).is_err());
     }
 }

@@ -1,4 +1,5 @@
-//! The networks: the foreground SDF with its colour, and the background NeRF.
+//! The networks: the foreground SDF with its colour, the background NeRF, and the small ground
+//! NeRF over the bottom of the foreground domain.
 //!
 //! Coordinates are normalised: the foreground domain (the region, floor at the ground) is
 //! centred at the origin and scaled by its largest half extent, so it lies in `[-1, 1]³`.
@@ -137,6 +138,36 @@ pub struct FieldConfig {
     pub background_hidden: usize,
     /// Radius of the sphere the SDF starts as (normalised units).
     pub init_radius: f32,
+    /// The ground field; none in models written before it existed.
+    #[serde(default)]
+    pub ground: Option<GroundConfig>,
+}
+
+/// A small NeRF over the bottom `height_fraction` of the foreground domain. It overlaps the
+/// foreground and, converging faster than the SDF, takes the ground's surface and shading
+/// near the object, so that the object's surface need not.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GroundConfig {
+    pub grid: HashGridConfig,
+    pub hidden: usize,
+    pub height_fraction: f32,
+}
+
+impl Default for GroundConfig {
+    fn default() -> Self {
+        Self {
+            grid: HashGridConfig {
+                levels: 8,
+                features_per_level: 2,
+                log2_table_size: 15,
+                base_resolution: 16,
+                finest_resolution: 512,
+                smoothstep: false,
+            },
+            hidden: 32,
+            height_fraction: 0.3,
+        }
+    }
 }
 
 impl Default for FieldConfig {
@@ -157,6 +188,7 @@ impl Default for FieldConfig {
             },
             background_hidden: 64,
             init_radius: 0.5,
+            ground: Some(GroundConfig::default()),
         }
     }
 }
@@ -370,6 +402,75 @@ impl BackgroundField {
             .clamp(-15.0, 15.0)?
             .exp()?;
         let feature = h.narrow(1, 1, self.features)?;
+        let x = Tensor::cat(&[&feature, directions], 1)?;
+        let color = candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)?;
+        Ok((density, color))
+    }
+}
+
+/// The ground NeRF: density and colour at positions of its slab mapped to `[0, 1]³`.
+#[derive(Debug, Clone)]
+pub struct GroundField {
+    grid: HashGrid,
+    density_layers: Vec<Dense>,
+    color_layers: Vec<Dense>,
+    features: usize,
+}
+
+impl GroundField {
+    pub fn new(
+        config: &GroundConfig,
+        varmap: &VarMap,
+        device: &Device,
+        rng: &mut StdRng,
+    ) -> candle_core::Result<Self> {
+        let grid = seeded_grid(&config.grid, varmap, "ground.grid.table", device, rng)?;
+        let h = config.hidden;
+        let features = 7;
+        let density_layers = vec![
+            Dense::glorot(
+                varmap,
+                "ground.density.0",
+                grid.output_dim(),
+                h,
+                rng,
+                device,
+            )?,
+            Dense::glorot(varmap, "ground.density.1", h, 1 + features, rng, device)?,
+        ];
+        let color_layers = vec![
+            Dense::glorot(varmap, "ground.color.0", features + SH_DIM, h, rng, device)?,
+            Dense::glorot(varmap, "ground.color.1", h, 3, rng, device)?,
+        ];
+        Ok(Self {
+            grid,
+            density_layers,
+            color_layers,
+            features,
+        })
+    }
+
+    /// Density `(n,)` alone, for regularisers.
+    pub fn density(&self, unit: &Tensor) -> candle_core::Result<Tensor> {
+        Ok(self.density_and_feature(unit)?.0)
+    }
+
+    fn density_and_feature(&self, unit: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let h = mlp(&self.density_layers, &self.grid.forward(unit)?)?;
+        let density = (h.narrow(1, 0, 1)?.squeeze(1)? - 1.0)?
+            .clamp(-15.0, 15.0)?
+            .exp()?;
+        Ok((density, h.narrow(1, 1, self.features)?))
+    }
+
+    /// Density `(n,)` and colour `(n, 3)` at slab positions `(n, 3)` in `[0, 1]³`, with
+    /// direction encodings `(n, 16)`.
+    pub fn forward(
+        &self,
+        unit: &Tensor,
+        directions: &Tensor,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (density, feature) = self.density_and_feature(unit)?;
         let x = Tensor::cat(&[&feature, directions], 1)?;
         let color = candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)?;
         Ok((density, color))

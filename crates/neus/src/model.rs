@@ -3,19 +3,24 @@
 //! A ray's foreground samples are `N + 1` points evenly spaced over its occupied span inside
 //! the domain; the `N` intervals between them get NeuS's discrete opacity
 //! `α = max((Φ(sᵢ) − Φ(sᵢ₊₁)) / Φ(sᵢ), 0)` with `Φ` the logistic of inverse scale `inv_s`
-//! (no normals needed). Background samples start where the ray leaves the domain, evenly
-//! spaced in inverse distance, in contracted coordinates.
+//! (no normals needed). Ground samples, when the model has a ground field, are evenly spaced
+//! over the ray's span in the ground slab and merged with the foreground's by depth.
+//! Background samples start where the ray leaves the domain, evenly spaced in inverse
+//! distance, in contracted coordinates.
+
+use std::sync::Arc;
 
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::composite::composite;
+use crate::composite::{ForegroundSamples, composite_with};
 use crate::field::{
-    BackgroundField, FieldConfig, ForegroundField, SH_DIM, init_rng, spherical_harmonics,
+    BackgroundField, FieldConfig, ForegroundField, GroundField, SH_DIM, init_rng,
+    spherical_harmonics,
 };
-use crate::scene::{Domain, OccupancyGrid};
+use crate::scene::{Domain, GroundSlab, OccupancyGrid};
 
 /// Transmittance below which the rest of a ray is not evaluated.
 const MIN_TRANSMITTANCE: f32 = 1e-3;
@@ -28,6 +33,13 @@ pub struct RenderConfig {
     pub background_samples: usize,
     /// Background samples reach `1 / near_fraction` times the exit distance.
     pub background_near_fraction: f32,
+    /// Ground samples per ray that crosses the ground slab.
+    #[serde(default = "default_ground_samples")]
+    pub ground_samples: usize,
+}
+
+fn default_ground_samples() -> usize {
+    16
 }
 
 impl Default for RenderConfig {
@@ -36,6 +48,7 @@ impl Default for RenderConfig {
             foreground_samples: 64,
             background_samples: 24,
             background_near_fraction: 1e-3,
+            ground_samples: default_ground_samples(),
         }
     }
 }
@@ -85,6 +98,35 @@ impl RayBatch {
     }
 }
 
+/// Where a batch's ground samples sit: each ray's foreground shift, and its row of `offsets`
+/// (`stride` per ray) whose ground offsets start at `first_offset`.
+struct GroundSampling<'a> {
+    shifts: &'a [f32],
+    offsets: &'a [f32],
+    stride: usize,
+    first_offset: usize,
+}
+
+/// `foreground` for rows of `front` samples followed by `extra` that are not the foreground's.
+fn widen(
+    foreground: ForegroundSamples,
+    rays: usize,
+    front: usize,
+    extra: usize,
+) -> ForegroundSamples {
+    match foreground {
+        ForegroundSamples::Marked(marks) if extra > 0 => {
+            let mut wide = Vec::with_capacity(rays * (front + extra));
+            for row in marks.chunks(front) {
+                wide.extend_from_slice(row);
+                wide.extend(std::iter::repeat_n(false, extra));
+            }
+            ForegroundSamples::Marked(Arc::new(wide))
+        }
+        other => other,
+    }
+}
+
 /// What rendering a batch gives: `(rays, 5)` as the composite op's output.
 pub struct Rendered {
     pub composite: Tensor,
@@ -94,6 +136,8 @@ pub struct SceneModel {
     pub varmap: VarMap,
     pub foreground: ForegroundField,
     pub background: BackgroundField,
+    /// The ground field and the slab it covers.
+    pub ground: Option<(GroundField, GroundSlab)>,
     pub domain: Domain,
     pub render: RenderConfig,
     pub device: Device,
@@ -111,10 +155,18 @@ impl SceneModel {
         let mut rng = init_rng(seed);
         let foreground = ForegroundField::new(field, &varmap, device, &mut rng)?;
         let background = BackgroundField::new(field, &varmap, device, &mut rng)?;
+        let ground = match &field.ground {
+            Some(config) if render.ground_samples > 0 => Some((
+                GroundField::new(config, &varmap, device, &mut rng)?,
+                domain.ground_slab(config.height_fraction),
+            )),
+            _ => None,
+        };
         Ok(Self {
             varmap,
             foreground,
             background,
+            ground,
             domain,
             render,
             device: device.clone(),
@@ -159,13 +211,20 @@ impl SceneModel {
         let r = rays.len();
         let nf = self.render.foreground_samples;
         let nb = self.render.background_samples;
-        let mut offsets = vec![0.5f32; r * (1 + nb)];
+        let ng = if self.ground.is_some() {
+            self.render.ground_samples
+        } else {
+            0
+        };
+        // Per ray: the foreground's shift, then the background's and the ground's offsets.
+        let stride = 1 + nb + ng;
+        let mut offsets = vec![0.5f32; r * stride];
         if let Some(rng) = jitter {
             for o in &mut offsets {
                 *o = rng.random_range(0.0..1.0);
             }
         }
-        let shifts: Vec<f32> = (0..r).map(|i| offsets[i * (1 + nb)] - 0.5).collect();
+        let shifts: Vec<f32> = (0..r).map(|i| offsets[i * stride] - 0.5).collect();
         let device = &self.device;
         let fg_points = Tensor::from_vec(
             self.foreground_points(rays, &shifts),
@@ -217,26 +276,42 @@ impl SceneModel {
         }
         .reshape((r, nf, 3))?;
 
+        let ground = GroundSampling {
+            shifts: &shifts,
+            offsets: &offsets,
+            stride,
+            first_offset: 1 + nb,
+        };
+        let (front_alpha, front_rgb, foreground) =
+            match self.merge_ground(rays, &ground, &sh, &fg_alpha, &fg_rgb)? {
+                Some(merged) => merged,
+                None => (fg_alpha, fg_rgb, ForegroundSamples::Leading(nf)),
+            };
+        let front = front_alpha.dim(1)?;
+
         if nb == 0 || open_rays.is_empty() {
             let (alpha, rgb) = if nb == 0 {
-                (fg_alpha, fg_rgb)
+                (front_alpha, front_rgb)
             } else {
                 (
                     Tensor::cat(
                         &[
-                            &fg_alpha,
-                            &Tensor::zeros((r, nb), fg_alpha.dtype(), device)?,
+                            &front_alpha,
+                            &Tensor::zeros((r, nb), front_alpha.dtype(), device)?,
                         ],
                         1,
                     )?,
                     Tensor::cat(
-                        &[&fg_rgb, &Tensor::zeros((r, nb, 3), fg_rgb.dtype(), device)?],
+                        &[
+                            &front_rgb,
+                            &Tensor::zeros((r, nb, 3), front_rgb.dtype(), device)?,
+                        ],
                         1,
                     )?,
                 )
             };
             return Ok(Rendered {
-                composite: composite(&alpha, &rgb, nf)?,
+                composite: composite_with(&alpha, &rgb, widen(foreground, r, front, nb))?,
             });
         }
 
@@ -252,7 +327,7 @@ impl SceneModel {
             let exit = rays.exit[i].max(1e-3);
             let ts: Vec<f32> = (0..nb)
                 .map(|k| {
-                    let u = (k as f32 + offsets[i * (1 + nb) + 1 + k]) / nb as f32 * span;
+                    let u = (k as f32 + offsets[i * stride + 1 + k]) / nb as f32 * span;
                     exit / (1.0 - u)
                 })
                 .collect();
@@ -280,12 +355,152 @@ impl SceneModel {
             )
         };
         Ok(Rendered {
-            composite: composite(
-                &Tensor::cat(&[&fg_alpha, &bg_alpha], 1)?,
-                &Tensor::cat(&[&fg_rgb, &bg_rgb], 1)?,
-                nf,
+            composite: composite_with(
+                &Tensor::cat(&[&front_alpha, &bg_alpha], 1)?,
+                &Tensor::cat(&[&front_rgb, &bg_rgb], 1)?,
+                widen(foreground, r, front, nb),
             )?,
         })
+    }
+
+    /// The ground field's samples of the rays that cross its slab, merged by depth with the
+    /// foreground's: alpha `(r, nf + ng)`, colour `(r, nf + ng, 3)` and which samples are the
+    /// foreground's. A ray that misses the slab keeps its foreground samples first, then
+    /// empty ones. None without a ground field or when no ray crosses its slab.
+    fn merge_ground(
+        &self,
+        rays: &RayBatch,
+        sampling: &GroundSampling<'_>,
+        sh: &Tensor,
+        fg_alpha: &Tensor,
+        fg_rgb: &Tensor,
+    ) -> candle_core::Result<Option<(Tensor, Tensor, ForegroundSamples)>> {
+        let Some((field, slab)) = &self.ground else {
+            return Ok(None);
+        };
+        let (r, nf, ng) = (
+            rays.len(),
+            self.render.foreground_samples,
+            self.render.ground_samples,
+        );
+        let mut ground_rays: Vec<u32> = Vec::new();
+        let mut depths = Vec::new();
+        let mut unit_points = Vec::new();
+        let mut deltas = Vec::new();
+        for i in 0..r {
+            let (o, d) = (rays.origins[i], rays.directions[i]);
+            let Some((enter, leave)) = slab.intersect(o, d) else {
+                continue;
+            };
+            let leave = leave.min(rays.exit[i]);
+            if leave <= enter {
+                continue;
+            }
+            let step = (leave - enter) / ng as f32;
+            ground_rays.push(i as u32);
+            for j in 0..ng {
+                let u = sampling.offsets[i * sampling.stride + sampling.first_offset + j];
+                let t = enter + step * (j as f32 + u);
+                depths.push(t);
+                unit_points.extend_from_slice(&slab.to_unit([
+                    o[0] + t * d[0],
+                    o[1] + t * d[1],
+                    o[2] + t * d[2],
+                ]));
+                deltas.push(step);
+            }
+        }
+        if ground_rays.is_empty() {
+            return Ok(None);
+        }
+        let device = &self.device;
+        let gr = ground_rays.len();
+        let idx = Tensor::from_vec(ground_rays.clone(), gr, device)?;
+        let points = Tensor::from_vec(unit_points, (gr * ng, 3), device)?;
+        let g_sh = sh
+            .index_select(&idx, 0)?
+            .broadcast_as((gr, ng, SH_DIM))?
+            .reshape((gr * ng, SH_DIM))?;
+        let (density, rgb) = field.forward(&points, &g_sh)?;
+        let deltas = Tensor::from_vec(deltas, gr * ng, device)?;
+        let alpha = (1.0 - (density * deltas)?.neg()?.exp()?)?.reshape((gr, ng))?;
+        let rgb = rgb.reshape((gr, ng, 3))?;
+        let (alpha, rgb) = if gr == r {
+            (alpha, rgb)
+        } else {
+            (
+                Tensor::zeros((r, ng), alpha.dtype(), device)?.index_add(&idx, &alpha, 0)?,
+                Tensor::zeros((r, ng, 3), rgb.dtype(), device)?.index_add(&idx, &rgb, 0)?,
+            )
+        };
+
+        // Gather order into [foreground (r·nf) | ground (r·ng)], row by row.
+        let mut order: Vec<u32> = Vec::with_capacity(r * (nf + ng));
+        let mut marks: Vec<bool> = Vec::with_capacity(r * (nf + ng));
+        let mut next_ground = 0usize;
+        for i in 0..r {
+            let fg_index = |k: usize| (i * nf + k) as u32;
+            let ground_index = |j: usize| (r * nf + i * ng + j) as u32;
+            let crosses = ground_rays.get(next_ground) == Some(&(i as u32));
+            if !crosses {
+                order.extend((0..nf).map(fg_index));
+                order.extend((0..ng).map(ground_index));
+                marks.extend((0..nf + ng).map(|p| p < nf));
+                continue;
+            }
+            let ground_depths = &depths[next_ground * ng..(next_ground + 1) * ng];
+            next_ground += 1;
+            let step = (rays.far[i] - rays.near[i]) / nf as f32;
+            let fg_depth = |k: usize| rays.near[i] + step * (k as f32 + 0.5 + sampling.shifts[i]);
+            let (mut k, mut j) = (0, 0);
+            while k < nf || j < ng {
+                if j == ng || (k < nf && fg_depth(k) <= ground_depths[j]) {
+                    order.push(fg_index(k));
+                    marks.push(true);
+                    k += 1;
+                } else {
+                    order.push(ground_index(j));
+                    marks.push(false);
+                    j += 1;
+                }
+            }
+        }
+        let order = Tensor::from_vec(order, r * (nf + ng), device)?;
+        let alpha = Tensor::cat(&[fg_alpha.reshape(r * nf)?, alpha.reshape(r * ng)?], 0)?
+            .index_select(&order, 0)?
+            .reshape((r, nf + ng))?;
+        let rgb = Tensor::cat(
+            &[fg_rgb.reshape((r * nf, 3))?, rgb.reshape((r * ng, 3))?],
+            0,
+        )?
+        .index_select(&order, 0)?
+        .reshape((r, nf + ng, 3))?;
+        Ok(Some((
+            alpha,
+            rgb,
+            ForegroundSamples::Marked(Arc::new(marks)),
+        )))
+    }
+
+    /// The ground field's opacity over one of its sample steps at normalised `points`, those
+    /// outside its slab left out; None without a ground field or when none is inside.
+    pub fn ground_opacity(&self, points: &[[f32; 3]]) -> candle_core::Result<Option<Tensor>> {
+        let Some((field, slab)) = &self.ground else {
+            return Ok(None);
+        };
+        let unit: Vec<f32> = points
+            .iter()
+            .map(|p| slab.to_unit(*p))
+            .filter(|u| u.iter().all(|v| (0.0..=1.0).contains(v)))
+            .flatten()
+            .collect();
+        if unit.is_empty() {
+            return Ok(None);
+        }
+        let n = unit.len() / 3;
+        let density = field.density(&Tensor::from_vec(unit, (n, 3), &self.device)?)?;
+        let step = (slab.height() / self.render.ground_samples.max(1) as f32) as f64;
+        Ok(Some((1.0 - (density * step)?.neg()?.exp()?)?))
     }
 
     /// Foreground opacity of each ray, without gradients: the SDF network alone.
@@ -349,5 +564,149 @@ impl SceneModel {
             out.extend(c.into_iter().map(|v| [v[0], v[1], v[2]]));
         }
         Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::composite::{FOREGROUND_OPACITY, OPACITY};
+    use crate::hashgrid::HashGridConfig;
+
+    fn small_field() -> FieldConfig {
+        let grid = HashGridConfig {
+            levels: 4,
+            log2_table_size: 12,
+            base_resolution: 8,
+            finest_resolution: 64,
+            ..HashGridConfig::default()
+        };
+        FieldConfig {
+            grid: grid.clone(),
+            background_grid: grid,
+            ..FieldConfig::default()
+        }
+    }
+
+    /// Rays from above the domain: half go straight through the middle (crossing the ground
+    /// slab), half are aimed over the domain's top and miss the slab.
+    fn rays(domain: &Domain, occupancy: &OccupancyGrid) -> RayBatch {
+        let mut batch = RayBatch::default();
+        for k in 0..8 {
+            let x = -0.6 + 0.15 * k as f32;
+            let down = [0.1 * x, 0.05, -1.0f32];
+            let n = (down[0] * down[0] + down[1] * down[1] + down[2] * down[2]).sqrt();
+            assert!(batch.push(domain, occupancy, [x, 0.0, 3.0], down.map(|v| v / n)));
+            let across = [1.0f32, 0.0, 0.0];
+            assert!(batch.push(domain, occupancy, [-3.0, 0.1 * x, 0.9], across));
+        }
+        batch
+    }
+
+    #[test]
+    fn the_ground_field_darkens_only_the_rays_through_its_slab() {
+        let domain =
+            Domain::from_bounds(Vector3::new(-1.0, -1.0, 0.0), Vector3::new(1.0, 1.0, 2.0));
+        let render = RenderConfig {
+            foreground_samples: 24,
+            background_samples: 8,
+            ..RenderConfig::default()
+        };
+        let with =
+            SceneModel::new(&small_field(), render.clone(), domain, &Device::Cpu, 3).unwrap();
+        let without_field = FieldConfig {
+            ground: None,
+            ..small_field()
+        };
+        let without = SceneModel::new(&without_field, render, domain, &Device::Cpu, 3).unwrap();
+        assert!(with.ground.is_some() && without.ground.is_none());
+        // The ground field starts nearly transparent; make it dense so that it shows.
+        for (name, var) in with.varmap.data().lock().unwrap().iter() {
+            if name == "ground.density.1.bias" {
+                let mut bias = vec![0f32; var.dims1().unwrap()];
+                bias[0] = 6.0;
+                var.set(&Tensor::new(bias, &Device::Cpu).unwrap()).unwrap();
+            }
+        }
+        let occupancy = OccupancyGrid::full(16, &domain);
+        let batch = rays(&domain, &occupancy);
+        let a: Vec<Vec<f32>> = with
+            .render(&batch, None)
+            .unwrap()
+            .composite
+            .to_vec2()
+            .unwrap();
+        let b: Vec<Vec<f32>> = without
+            .render(&batch, None)
+            .unwrap()
+            .composite
+            .to_vec2()
+            .unwrap();
+        for (i, (a, b)) in a.iter().zip(&b).enumerate() {
+            if i % 2 == 1 {
+                for k in 0..5 {
+                    assert!(
+                        (a[k] - b[k]).abs() < 1e-6,
+                        "ray {i} misses the slab: {a:?} vs {b:?}"
+                    );
+                }
+            } else {
+                assert!(
+                    a[FOREGROUND_OPACITY] <= b[FOREGROUND_OPACITY] + 1e-6,
+                    "{a:?} vs {b:?}"
+                );
+                assert!(a[OPACITY] >= b[OPACITY] - 1e-6, "{a:?} vs {b:?}");
+                assert!(a[OPACITY] > 0.99, "a dense ground stops the ray: {a:?}");
+            }
+        }
+        assert!(
+            a.iter()
+                .zip(&b)
+                .step_by(2)
+                .any(|(a, b)| (a[0] - b[0]).abs() > 1e-3),
+            "the ground's colour shows"
+        );
+
+        let loss = with
+            .render(&batch, None)
+            .unwrap()
+            .composite
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = with.varmap.data().lock().unwrap();
+        let table = grads.get(data["ground.grid.table"].as_tensor()).unwrap();
+        let magnitude: f32 = table.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert!(magnitude > 0.0, "the ground's table learns");
+    }
+
+    #[test]
+    fn ground_opacity_is_only_evaluated_inside_the_slab() {
+        let domain =
+            Domain::from_bounds(Vector3::new(-1.0, -1.0, 0.0), Vector3::new(1.0, 1.0, 2.0));
+        let model = SceneModel::new(
+            &small_field(),
+            RenderConfig::default(),
+            domain,
+            &Device::Cpu,
+            1,
+        )
+        .unwrap();
+        let above = [[0.0f32, 0.0, 0.5], [0.2, 0.1, 0.9]];
+        assert!(model.ground_opacity(&above).unwrap().is_none());
+        let mixed = [[0.0f32, 0.0, -0.9], [0.2, 0.1, 0.9], [0.5, -0.5, -0.8]];
+        let opacity: Vec<f32> = model
+            .ground_opacity(&mixed)
+            .unwrap()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert_eq!(opacity.len(), 2);
+        assert!(
+            opacity.iter().all(|o| (0.0..1.0).contains(o)),
+            "{opacity:?}"
+        );
     }
 }

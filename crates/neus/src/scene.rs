@@ -50,22 +50,18 @@ impl Domain {
     /// Entry and exit distances of a normalised ray through the domain, entry clamped at 0.
     pub fn intersect(&self, origin: [f32; 3], direction: [f32; 3]) -> Option<(f32, f32)> {
         let half = self.normalized_half();
-        let mut near = 0f32;
-        let mut far = f32::INFINITY;
-        for a in 0..3 {
-            if direction[a].abs() < 1e-12 {
-                if origin[a].abs() > half[a] {
-                    return None;
-                }
-                continue;
-            }
-            let inv = 1.0 / direction[a];
-            let t0 = (-half[a] - origin[a]) * inv;
-            let t1 = (half[a] - origin[a]) * inv;
-            near = near.max(t0.min(t1));
-            far = far.min(t0.max(t1));
+        intersect_box(half.map(|h| -h), half, origin, direction)
+    }
+
+    /// The bottom `fraction` of the domain (its floor is the ground) over its footprint.
+    pub fn ground_slab(&self, fraction: f32) -> GroundSlab {
+        let half = self.normalized_half();
+        let mut max = half;
+        max[2] = -half[2] + 2.0 * half[2] * fraction.clamp(0.0, 1.0);
+        GroundSlab {
+            min: half.map(|h| -h),
+            max,
         }
-        (far > near).then_some((near, far))
     }
 
     /// The foreground-aware L∞ contraction: identity inside the domain (scaled to `[-1, 1]³`
@@ -80,6 +76,54 @@ impl Domain {
         let s = (2.0 - 1.0 / m) / m;
         [q[0] * s, q[1] * s, q[2] * s]
     }
+}
+
+/// The ground slab: the bottom `fraction` of the domain's height over its whole footprint, in
+/// normalised coordinates, where the ground field lives beside the foreground.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GroundSlab {
+    pub min: [f32; 3],
+    pub max: [f32; 3],
+}
+
+impl GroundSlab {
+    /// Entry and exit distances of a normalised ray through the slab, entry clamped at 0.
+    pub fn intersect(&self, origin: [f32; 3], direction: [f32; 3]) -> Option<(f32, f32)> {
+        intersect_box(self.min, self.max, origin, direction)
+    }
+
+    /// Where `p` lies in the slab, `[0, 1]³` inside.
+    pub fn to_unit(&self, p: [f32; 3]) -> [f32; 3] {
+        std::array::from_fn(|a| (p[a] - self.min[a]) / (self.max[a] - self.min[a]))
+    }
+
+    pub fn height(&self) -> f32 {
+        self.max[2] - self.min[2]
+    }
+}
+
+fn intersect_box(
+    min: [f32; 3],
+    max: [f32; 3],
+    origin: [f32; 3],
+    direction: [f32; 3],
+) -> Option<(f32, f32)> {
+    let mut near = 0f32;
+    let mut far = f32::INFINITY;
+    for a in 0..3 {
+        if direction[a].abs() < 1e-12 {
+            if origin[a] < min[a] || origin[a] > max[a] {
+                return None;
+            }
+            continue;
+        }
+        let inv = 1.0 / direction[a];
+        let t0 = (min[a] - origin[a]) * inv;
+        let t1 = (max[a] - origin[a]) * inv;
+        near = near.max(t0.min(t1));
+        far = far.min(t0.max(t1));
+    }
+    (far > near).then_some((near, far))
 }
 
 /// One training or rendering view, in the object frame.
@@ -252,6 +296,23 @@ mod tests {
         assert!((near - 2.0).abs() < 1e-6 && (far - 4.0).abs() < 1e-6);
         assert!(d.intersect([-3.0, 0.9, 0.0], [1.0, 0.0, 0.0]).is_none());
         assert!(d.intersect([-3.0, 0.0, 0.0], [-1.0, 0.0, 0.0]).is_none());
+    }
+
+    #[test]
+    fn the_ground_slab_is_the_bottom_of_the_domain() {
+        let d = domain();
+        let slab = d.ground_slab(0.3);
+        assert_eq!(slab.min, [-1.0, -0.5, -0.5]);
+        assert!((slab.max[2] + 0.2).abs() < 1e-6 && slab.max[0] == 1.0);
+        assert!((slab.height() - 0.3).abs() < 1e-6);
+        // Straight down through the middle: enters at the slab's top, leaves at the floor.
+        let (near, far) = slab.intersect([0.0, 0.0, 2.0], [0.0, 0.0, -1.0]).unwrap();
+        assert!(
+            (near - 2.2).abs() < 1e-5 && (far - 2.5).abs() < 1e-5,
+            "{near} {far}"
+        );
+        assert!(slab.intersect([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0]).is_none());
+        assert_eq!(slab.to_unit(slab.min), [0.0; 3]);
     }
 
     #[test]

@@ -85,6 +85,10 @@ pub struct TrainConfig {
     pub prior_points: usize,
     /// Weight of the beta prior on foreground opacity.
     pub opacity_weight: f64,
+    /// Weight of the ground field's opacity at foreground points, which keeps the ground
+    /// field off the object's lower part (not annealed).
+    #[serde(default)]
+    pub ground_keep_out_weight: f64,
     pub occupancy_resolution: usize,
     pub occupancy_every: usize,
     pub occupancy_start: usize,
@@ -108,6 +112,7 @@ impl TrainConfig {
             prior_anneal: 0.25,
             prior_points: 1024,
             opacity_weight: 0.01,
+            ground_keep_out_weight: 0.1,
             occupancy_resolution: 64,
             occupancy_every: 16,
             occupancy_start: 200,
@@ -164,6 +169,8 @@ pub struct StepStats {
     pub eikonal: f32,
     pub foreground_prior: f32,
     pub ground_prior: f32,
+    /// The ground field's mean opacity at foreground points.
+    pub ground_keep_out: f32,
     pub inv_s: f32,
     /// Wall time of the step's parts: occupancy update, sampling and rendering (forward),
     /// regularisers (forward), backward, optimiser.
@@ -334,6 +341,16 @@ impl Trainer {
         out
     }
 
+    fn foreground_prior_positions(&mut self, n: usize) -> Vec<[f32; 3]> {
+        let fg = &self.priors.foreground;
+        if fg.is_empty() {
+            return Vec::new();
+        }
+        (0..n.min(fg.len()))
+            .map(|_| fg[self.rng.random_range(0..fg.len())].position)
+            .collect()
+    }
+
     fn prior_batch(&mut self, ground: bool) -> Option<(Tensor, Tensor)> {
         let list = if ground {
             &self.priors.ground
@@ -411,6 +428,15 @@ impl Trainer {
                 loss = (loss + (term * prior_w)?)?;
             }
         }
+        let mut ground_keep_out = 0f32;
+        if c.ground_keep_out_weight > 0.0 && self.model.ground.is_some() {
+            let points = self.foreground_prior_positions(c.prior_points);
+            if let Some(opacity) = self.model.ground_opacity(&points)? {
+                let term = opacity.mean_all()?;
+                ground_keep_out = term.to_scalar()?;
+                loss = (loss + (term * c.ground_keep_out_weight)?)?;
+            }
+        }
         if c.opacity_weight > 0.0 {
             let o = rendered
                 .composite
@@ -442,6 +468,7 @@ impl Trainer {
             eikonal: eikonal.to_scalar()?,
             foreground_prior: fg_prior,
             ground_prior,
+            ground_keep_out,
             inv_s: self.model.foreground.inv_s()?.to_vec1::<f32>()?[0],
             seconds,
         })
