@@ -4,7 +4,8 @@
 //! compositing op), as shares of a step, and the process's peak memory. Medians of `RUNS`.
 //!
 //! `NEUS_BENCH_STEPS` sets how many steps are timed (default 30), after `NEUS_BENCH_WARMUP`
-//! untimed ones (default 150).
+//! untimed ones (default 150). `NEUS_BENCH_WITHOUT=ground` times the preset without its
+//! ground field, for comparison.
 
 use std::time::{Duration, Instant};
 
@@ -52,7 +53,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(30);
-    let config = TrainConfig::preset(Preset::Preview);
+    let mut config = TrainConfig::preset(Preset::Preview);
+    let without = std::env::var("NEUS_BENCH_WITHOUT").unwrap_or_default();
+    for part in without.split(',').filter(|p| !p.is_empty()) {
+        match part {
+            "ground" => config.field.ground = None,
+            other => return Err(format!("NEUS_BENCH_WITHOUT: unknown part {other:?}").into()),
+        }
+    }
     let domain = ball::domain();
     let images = ball::images(48, (480, 360));
     let mut trainer = Trainer::new(
@@ -105,8 +113,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let nb = config.render.background_samples;
     let samples = rays * (nf + 1 + nb);
     println!(
-        "device cpu, {} rayon threads, preview preset",
-        rayon::current_num_threads()
+        "device cpu, {} rayon threads, preview preset{}",
+        rayon::current_num_threads(),
+        if without.is_empty() {
+            String::new()
+        } else {
+            format!(" without {without}")
+        }
     );
     println!(
         "step median {:.1} ms over {steps} steps: {:.0} rays/s, {:.0} samples/s ({rays} rays, {} foreground + {nb} background samples each)",
