@@ -1,8 +1,7 @@
 //! Decomposed neural surface reconstruction (paper §4.2): a NeuS SDF radiance field inside
 //! the object's region, a background NeRF over the contracted space outside it and a small
-//! ground NeRF over the region's bottom, trained with
-//! the coarse decomposition's point priors; then a foreground mask per view and the object's
-//! mesh.
+//! ground NeRF over the region's bottom, trained with the coarse decomposition's point
+//! priors; then a foreground mask per view and the object's mesh.
 //!
 //! The hash-grid encoding and the volume compositing are candle custom ops with their own
 //! CPU forward and backward; everything else is ordinary candle tensors. Positions are
