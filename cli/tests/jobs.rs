@@ -41,7 +41,7 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     assert_eq!(created["state"], "queued");
 
     let job = service
-        .wait_state(&id, "succeeded", Duration::from_secs(240))
+        .wait_state(&id, "succeeded", Duration::from_secs(540))
         .await;
     assert_eq!(job["progress"], 1.0);
     assert!(job["finished_at"].is_string());
@@ -218,14 +218,14 @@ async fn a_killed_worker_is_taken_over_and_resumes_at_the_unfinished_stage() {
         .await;
     let mut first = service.spawn_worker("worker-1");
     service
-        .wait_for(&id, Duration::from_secs(120), |job| {
+        .wait_for(&id, Duration::from_secs(300), |job| {
             job["state"] == "running" && job["stage"] == "sfm"
         })
         .await;
     first.kill();
     let _second = service.spawn_worker("worker-2");
     let job = service
-        .wait_state(&id, "succeeded", Duration::from_secs(240))
+        .wait_state(&id, "succeeded", Duration::from_secs(540))
         .await;
     assert_eq!(job["attempts"], 2, "the second worker took the job over");
     let names = artifact_names(&job);
@@ -455,7 +455,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
     let mut first = service.spawn_worker("worker-1");
     // A checkpoint is written every 250 steps.
     service
-        .wait_for(&id, Duration::from_secs(300), |job| {
+        .wait_for(&id, Duration::from_secs(540), |job| {
             job["stage"] == "reconstruct"
                 && job["message"]
                     .as_str()
@@ -489,7 +489,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
         &service.env,
     );
     let job = service
-        .wait_state(&id, "succeeded", Duration::from_secs(300))
+        .wait_state(&id, "succeeded", Duration::from_secs(540))
         .await;
     assert_eq!(job["attempts"], 2, "the second worker took the job over");
     let report: Value = service

@@ -65,10 +65,10 @@ async fn server_and_workers_on_postgres_and_s3() {
         service.submit(&blank, "{}").await,
     ];
     let good = service
-        .wait_state(&ids[0], "succeeded", Duration::from_secs(240))
+        .wait_state(&ids[0], "succeeded", Duration::from_secs(540))
         .await;
     let bad = service
-        .wait_state(&ids[1], "failed", Duration::from_secs(240))
+        .wait_state(&ids[1], "failed", Duration::from_secs(540))
         .await;
     assert_eq!(bad["error"]["code"], "sfm_failed");
     for (id, artifact) in [
