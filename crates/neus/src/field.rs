@@ -347,14 +347,86 @@ impl ForegroundField {
     }
 }
 
-/// The background NeRF over the contracted space outside the foreground domain.
+/// A NeRF on a hash grid over `[0, 1]³`: a density network whose output also carries a
+/// feature, and a colour network on that feature and the view direction. Its variables are
+/// named `<prefix>.grid.table`, `<prefix>.density.*` and `<prefix>.color.*`.
 #[derive(Debug, Clone)]
-pub struct BackgroundField {
+struct Nerf {
     grid: HashGrid,
     density_layers: Vec<Dense>,
     color_layers: Vec<Dense>,
     features: usize,
 }
+
+impl Nerf {
+    fn new(
+        prefix: &str,
+        grid: &HashGridConfig,
+        hidden: usize,
+        features: usize,
+        varmap: &VarMap,
+        device: &Device,
+        rng: &mut StdRng,
+    ) -> candle_core::Result<Self> {
+        let grid = seeded_grid(grid, varmap, &format!("{prefix}.grid.table"), device, rng)?;
+        let name = |part: &str| format!("{prefix}.{part}");
+        let density_layers = vec![
+            Dense::glorot(
+                varmap,
+                &name("density.0"),
+                grid.output_dim(),
+                hidden,
+                rng,
+                device,
+            )?,
+            Dense::glorot(
+                varmap,
+                &name("density.1"),
+                hidden,
+                1 + features,
+                rng,
+                device,
+            )?,
+        ];
+        let color_layers = vec![
+            Dense::glorot(
+                varmap,
+                &name("color.0"),
+                features + SH_DIM,
+                hidden,
+                rng,
+                device,
+            )?,
+            Dense::glorot(varmap, &name("color.1"), hidden, 3, rng, device)?,
+        ];
+        Ok(Self {
+            grid,
+            density_layers,
+            color_layers,
+            features,
+        })
+    }
+
+    fn density_and_feature(&self, unit: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let h = mlp(&self.density_layers, &self.grid.forward(unit)?)?;
+        // Truncated exponential, shifted so that density starts small.
+        let density = (h.narrow(1, 0, 1)?.squeeze(1)? - 1.0)?
+            .clamp(-15.0, 15.0)?
+            .exp()?;
+        Ok((density, h.narrow(1, 1, self.features)?))
+    }
+
+    fn forward(&self, unit: &Tensor, directions: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
+        let (density, feature) = self.density_and_feature(unit)?;
+        let x = Tensor::cat(&[&feature, directions], 1)?;
+        let color = candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)?;
+        Ok((density, color))
+    }
+}
+
+/// The background NeRF over the contracted space outside the foreground domain.
+#[derive(Debug, Clone)]
+pub struct BackgroundField(Nerf);
 
 impl BackgroundField {
     pub fn new(
@@ -363,29 +435,17 @@ impl BackgroundField {
         device: &Device,
         rng: &mut StdRng,
     ) -> candle_core::Result<Self> {
-        let grid = seeded_grid(
-            &config.background_grid,
+        let grid = &config.background_grid;
+        Nerf::new(
+            "bg",
+            grid,
+            config.background_hidden,
+            15,
             varmap,
-            "bg.grid.table",
             device,
             rng,
-        )?;
-        let h = config.background_hidden;
-        let features = 15;
-        let density_layers = vec![
-            Dense::glorot(varmap, "bg.density.0", grid.output_dim(), h, rng, device)?,
-            Dense::glorot(varmap, "bg.density.1", h, 1 + features, rng, device)?,
-        ];
-        let color_layers = vec![
-            Dense::glorot(varmap, "bg.color.0", features + SH_DIM, h, rng, device)?,
-            Dense::glorot(varmap, "bg.color.1", h, 3, rng, device)?,
-        ];
-        Ok(Self {
-            grid,
-            density_layers,
-            color_layers,
-            features,
-        })
+        )
+        .map(Self)
     }
 
     /// Density `(n,)` and colour `(n, 3)` at contracted positions `(n, 3)` in `[-2, 2]³`, with
@@ -395,27 +455,13 @@ impl BackgroundField {
         contracted: &Tensor,
         directions: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let unit = ((contracted * 0.25)? + 0.5)?;
-        let h = mlp(&self.density_layers, &self.grid.forward(&unit)?)?;
-        // Truncated exponential, shifted so that density starts small.
-        let density = (h.narrow(1, 0, 1)?.squeeze(1)? - 1.0)?
-            .clamp(-15.0, 15.0)?
-            .exp()?;
-        let feature = h.narrow(1, 1, self.features)?;
-        let x = Tensor::cat(&[&feature, directions], 1)?;
-        let color = candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)?;
-        Ok((density, color))
+        self.0.forward(&((contracted * 0.25)? + 0.5)?, directions)
     }
 }
 
 /// The ground NeRF: density and colour at positions of its slab mapped to `[0, 1]³`.
 #[derive(Debug, Clone)]
-pub struct GroundField {
-    grid: HashGrid,
-    density_layers: Vec<Dense>,
-    color_layers: Vec<Dense>,
-    features: usize,
-}
+pub struct GroundField(Nerf);
 
 impl GroundField {
     pub fn new(
@@ -424,43 +470,21 @@ impl GroundField {
         device: &Device,
         rng: &mut StdRng,
     ) -> candle_core::Result<Self> {
-        let grid = seeded_grid(&config.grid, varmap, "ground.grid.table", device, rng)?;
-        let h = config.hidden;
-        let features = 7;
-        let density_layers = vec![
-            Dense::glorot(
-                varmap,
-                "ground.density.0",
-                grid.output_dim(),
-                h,
-                rng,
-                device,
-            )?,
-            Dense::glorot(varmap, "ground.density.1", h, 1 + features, rng, device)?,
-        ];
-        let color_layers = vec![
-            Dense::glorot(varmap, "ground.color.0", features + SH_DIM, h, rng, device)?,
-            Dense::glorot(varmap, "ground.color.1", h, 3, rng, device)?,
-        ];
-        Ok(Self {
-            grid,
-            density_layers,
-            color_layers,
-            features,
-        })
+        Nerf::new(
+            "ground",
+            &config.grid,
+            config.hidden,
+            7,
+            varmap,
+            device,
+            rng,
+        )
+        .map(Self)
     }
 
     /// Density `(n,)` alone, for regularisers.
     pub fn density(&self, unit: &Tensor) -> candle_core::Result<Tensor> {
-        Ok(self.density_and_feature(unit)?.0)
-    }
-
-    fn density_and_feature(&self, unit: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
-        let h = mlp(&self.density_layers, &self.grid.forward(unit)?)?;
-        let density = (h.narrow(1, 0, 1)?.squeeze(1)? - 1.0)?
-            .clamp(-15.0, 15.0)?
-            .exp()?;
-        Ok((density, h.narrow(1, 1, self.features)?))
+        Ok(self.0.density_and_feature(unit)?.0)
     }
 
     /// Density `(n,)` and colour `(n, 3)` at slab positions `(n, 3)` in `[0, 1]³`, with
@@ -470,10 +494,7 @@ impl GroundField {
         unit: &Tensor,
         directions: &Tensor,
     ) -> candle_core::Result<(Tensor, Tensor)> {
-        let (density, feature) = self.density_and_feature(unit)?;
-        let x = Tensor::cat(&[&feature, directions], 1)?;
-        let color = candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)?;
-        Ok((density, color))
+        self.0.forward(unit, directions)
     }
 }
 
