@@ -30,6 +30,9 @@ pub struct Config {
     pub lease_seconds: f64,
     pub heartbeat_seconds: f64,
     pub poll_seconds: f64,
+    /// A long stage (training) saves a checkpoint to the store this often, so that a job
+    /// taken over after a crash loses at most this much work.
+    pub checkpoint_seconds: f64,
     /// Finished jobs are removed after this many hours.
     pub retention_hours: f64,
     pub key_cache_seconds: f64,
@@ -66,6 +69,7 @@ const FIELDS: &[&str] = &[
     "lease_seconds",
     "heartbeat_seconds",
     "poll_seconds",
+    "checkpoint_seconds",
     "retention_hours",
     "key_cache_seconds",
     "work_dir",
@@ -90,6 +94,7 @@ impl Default for Config {
             lease_seconds: 30.0,
             heartbeat_seconds: 2.0,
             poll_seconds: 1.0,
+            checkpoint_seconds: 120.0,
             retention_hours: 24.0 * 30.0,
             key_cache_seconds: 5.0,
             work_dir: None,
@@ -140,6 +145,7 @@ impl Config {
             ("lease_seconds", self.lease_seconds),
             ("heartbeat_seconds", self.heartbeat_seconds),
             ("poll_seconds", self.poll_seconds),
+            ("checkpoint_seconds", self.checkpoint_seconds),
             ("webhook_timeout_seconds", self.webhook_timeout_seconds),
         ] {
             if !(value.is_finite() && value > 0.0) {

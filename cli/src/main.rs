@@ -677,6 +677,7 @@ fn worker_config(config: &Config) -> autorecon_worker::WorkerConfig {
     worker.lease = Config::seconds(config.lease_seconds);
     worker.heartbeat = Config::seconds(config.heartbeat_seconds);
     worker.poll_interval = Config::seconds(config.poll_seconds);
+    worker.checkpoint_interval = Config::seconds(config.checkpoint_seconds);
     worker.models_dir = config.models_dir();
     worker
 }

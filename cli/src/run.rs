@@ -207,6 +207,7 @@ fn run_stages(
             limits: &limits,
             known_cameras: None,
             models_dir,
+            checkpoint_interval: pipeline::DEFAULT_CHECKPOINT_INTERVAL,
         };
         let measured = reset_peak_rss();
         let t = Instant::now();

@@ -447,22 +447,21 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
 
 #[tokio::test]
 async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_machine() {
-    let mut service = Service::start("server", &[]);
+    let mut service = Service::start("server", &[("AUTORECON_CHECKPOINT_SECONDS", "3")]);
     let clip = make_scene_video(service.data(), 5, 20);
     let id = service
-        .submit(&clip, r#"{"preset":"preview","iterations":320}"#)
+        .submit(&clip, r#"{"preset":"preview","iterations":200}"#)
         .await;
+    let stored_checkpoint = service
+        .data()
+        .join("artifacts/jobs")
+        .join(&id)
+        .join("checkpoints/reconstruct/reconstruct.json");
     let mut first = service.spawn_worker("worker-1");
-    // A checkpoint is written every 250 steps.
+    // The worker stores a checkpoint every 3 s of training; its step file is written last.
     service
         .wait_for(&id, Duration::from_secs(540), |job| {
-            job["stage"] == "reconstruct"
-                && job["message"]
-                    .as_str()
-                    .and_then(|m| m.strip_prefix("reconstruct: step "))
-                    .and_then(|m| m.split('/').next())
-                    .and_then(|n| n.parse::<u32>().ok())
-                    .is_some_and(|n| n >= 275)
+            job["stage"] == "reconstruct" && stored_checkpoint.is_file()
         })
         .await;
     first.kill();
@@ -500,10 +499,10 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
         .unwrap();
     let resumed = report["reconstruct"]["resumed_from_step"].as_u64().unwrap();
     assert!(
-        resumed >= 250,
+        resumed > 0 && resumed < 200,
         "training resumed from the checkpoint, not from the start: {resumed}"
     );
-    assert_eq!(report["reconstruct"]["iterations"], 320);
+    assert_eq!(report["reconstruct"]["iterations"], 200);
     let runs = stage_runs(service.data(), &id).await;
     assert_eq!(
         runs.iter().filter(|(s, _)| s == "sfm").count(),

@@ -35,6 +35,8 @@ pub struct WorkerConfig {
     pub heartbeat: Duration,
     /// How long to wait before looking for work again when the queue is empty.
     pub poll_interval: Duration,
+    /// How often a long stage saves a checkpoint to the store.
+    pub checkpoint_interval: Duration,
     pub limits: pipeline::Limits,
 }
 
@@ -47,6 +49,7 @@ impl WorkerConfig {
             lease: Duration::from_secs(30),
             heartbeat: Duration::from_secs(2),
             poll_interval: Duration::from_secs(1),
+            checkpoint_interval: pipeline::DEFAULT_CHECKPOINT_INTERVAL,
             limits: pipeline::Limits::default(),
         }
     }
@@ -388,6 +391,7 @@ impl Worker {
         let work = work_dir.to_path_buf();
         let models_dir = self.config.models_dir.clone();
         let limits = self.config.limits.clone();
+        let checkpoint_interval = self.config.checkpoint_interval;
         let result = tokio::task::spawn_blocking(move || {
             let mut progress = progress;
             let ctx = pipeline::StageContext {
@@ -400,6 +404,7 @@ impl Worker {
                 limits: &limits,
                 known_cameras: known_cameras.as_deref(),
                 models_dir: &models_dir,
+                checkpoint_interval,
             };
             pipeline::run_stage(stage, &ctx, &mut progress)
         })

@@ -146,6 +146,8 @@ pub struct StageContext<'a> {
     pub known_cameras: Option<&'a Path>,
     /// Model weights (a missing folder means none: weight-free paths are used).
     pub models_dir: &'a Path,
+    /// Wall time between a long stage's checkpoints.
+    pub checkpoint_interval: Duration,
 }
 
 impl StageContext<'_> {
@@ -159,6 +161,9 @@ impl StageContext<'_> {
         checkpoint_dir(self.work_dir)
     }
 }
+
+/// Wall time between checkpoints of a long stage unless the worker says otherwise.
+pub const DEFAULT_CHECKPOINT_INTERVAL: Duration = Duration::from_secs(120);
 
 /// See [`StageContext::checkpoint_dir`].
 pub fn checkpoint_dir(work_dir: &Path) -> PathBuf {

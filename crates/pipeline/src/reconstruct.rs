@@ -13,7 +13,7 @@
 //! - `box.json`: the mesh's tight upright box; the decompose stage's is `coarse-box.json`.
 
 use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use autorecon_api::ErrorCode;
 use autorecon_geometry::knn::PointIndex;
@@ -62,8 +62,8 @@ pub struct ReconstructOptions {
     /// Where checkpoints go while training; a checkpoint found there with the same settings
     /// is resumed.
     pub checkpoint_dir: Option<PathBuf>,
-    /// Steps between checkpoints.
-    pub checkpoint_every: usize,
+    /// Wall time between checkpoints.
+    pub checkpoint_interval: Duration,
 }
 
 impl Default for ReconstructOptions {
@@ -73,7 +73,7 @@ impl Default for ReconstructOptions {
             iterations: None,
             seed: 0,
             checkpoint_dir: None,
-            checkpoint_every: 250,
+            checkpoint_interval: crate::DEFAULT_CHECKPOINT_INTERVAL,
         }
     }
 }
@@ -343,6 +343,7 @@ pub fn run_train(
         }
     }
     let mut last = None;
+    let mut checkpointed_at = Instant::now();
     while !trainer.is_done() {
         if progress.should_stop() {
             return Err(StageError::Stopped);
@@ -359,7 +360,7 @@ pub fn run_train(
             );
         }
         if let Some(path) = &checkpoint
-            && step % options.checkpoint_every.max(1) == 0
+            && checkpointed_at.elapsed() >= options.checkpoint_interval
             && step < config.iterations
         {
             if let Some(dir) = path.parent() {
@@ -368,6 +369,7 @@ pub fn run_train(
             trainer.save_checkpoint(path).map_err(neus_error)?;
             let files = Trainer::checkpoint_files(path);
             progress.checkpoint(&files.each_ref().map(PathBuf::as_path))?;
+            checkpointed_at = Instant::now();
         }
         last = Some(stats);
     }
@@ -526,6 +528,7 @@ pub(crate) fn run_train_stage(
         preset: preset_of(ctx.options.preset),
         iterations: ctx.options.iterations.map(|n| n as usize),
         checkpoint_dir: Some(ctx.checkpoint_dir()),
+        checkpoint_interval: ctx.checkpoint_interval,
         ..ReconstructOptions::default()
     };
     let report = run_train(&ctx.stage_dir(Stage::Decompose), dir, &options, progress)?;
