@@ -1,12 +1,10 @@
 //! Quality of per-point foreground labels (the decomposition's SfM point labels) against
 //! the ground-truth mesh.
 
-use autorecon_geometry::knn::PointIndex;
-use autorecon_geometry::{OrientedBox, TriMesh, Vector3};
+use autorecon_geometry::{OrientedBox, TriMesh, TriangleIndex, Vector3};
 use serde::Serialize;
 
-use crate::mesh::nearest_distances;
-use crate::sampling::sample_surface;
+use crate::mesh::surface_distances;
 
 /// Precision, recall and IoU of predicted foreground points.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -19,10 +17,6 @@ pub struct LabelScores {
     /// Points labelled foreground.
     pub predicted_positive: usize,
 }
-
-/// Most surface samples drawn for the distance test.
-const MAX_SURFACE_SAMPLES: usize = 400_000;
-const MIN_SURFACE_SAMPLES: usize = 20_000;
 
 fn ratio(num: usize, den: usize) -> f64 {
     if den == 0 {
@@ -38,10 +32,9 @@ fn ratio(num: usize, den: usize) -> f64 {
 /// scatter around the surface, and background points closer than that to the object are
 /// indistinguishable from it).
 ///
-/// The surface distance is measured to a dense uniform sampling of `gt_mesh` with a spacing
-/// of about a quarter of the tolerance (at most 400k samples), so it overestimates the true
-/// distance by at most about that spacing. Points inside a closed mesh far from its surface
-/// count as background, which is right for SfM points (they lie on visible surfaces).
+/// The distance is to the closest point of `gt_mesh`'s triangles. Points inside a closed mesh
+/// far from its surface count as background, which is right for SfM points (they lie on
+/// visible surfaces).
 ///
 /// A ratio with an empty denominator is 1 (nothing predicted: precision 1; nothing to find:
 /// recall 1; both empty: IoU 1).
@@ -58,23 +51,11 @@ pub fn label_scores(
     assert_eq!(points.len(), predicted_fg.len(), "one label per point");
     let diagonal = 2.0 * gt_box.half_extents.norm();
     let tol = tolerance * diagonal;
-    let spacing = (tol / 4.0).max(1e-12);
-    let wanted = (gt_mesh.area() / (spacing * spacing)).ceil();
-    let n = if wanted.is_finite() {
-        (wanted as usize).clamp(MIN_SURFACE_SAMPLES, MAX_SURFACE_SAMPLES)
-    } else {
-        MAX_SURFACE_SAMPLES
-    };
-    let surface = sample_surface(gt_mesh, n, 0x1abe1);
-    let truth: Vec<bool> = if surface.is_empty() {
-        vec![false; points.len()]
-    } else {
-        let index = PointIndex::new(&surface);
-        nearest_distances(&index, points)
-            .into_iter()
-            .map(|d| d <= tol)
-            .collect()
-    };
+    let surface = TriangleIndex::new(gt_mesh);
+    let truth: Vec<bool> = surface_distances(&surface, points)
+        .into_iter()
+        .map(|d| d <= tol)
+        .collect();
     let (mut tp, mut gt_positive, mut predicted_positive) = (0, 0, 0);
     for (&t, &p) in truth.iter().zip(predicted_fg) {
         tp += usize::from(t && p);
@@ -101,24 +82,25 @@ mod tests {
         let b = OrientedBox::axis_aligned(Vector3::zeros(), Vector3::repeat(1.0));
         // Tolerance 0.02 × √3 ≈ 0.035.
         let points = vec![
-            Vector3::new(0.5, 0.5, 1.0),  // on the top face
-            Vector3::new(0.0, 0.3, 0.6),  // on a side face
-            Vector3::new(1.02, 0.5, 0.5), // 0.02 outside: still the object
-            Vector3::new(0.5, 0.5, 0.5),  // deep inside: not a surface point
-            Vector3::new(2.0, 2.0, 0.0),  // background
-            Vector3::new(0.5, -0.2, 0.0), // background near the object
+            Vector3::new(0.5, 0.5, 1.0),    // on the top face
+            Vector3::new(0.0, 0.3, 0.6),    // on a side face
+            Vector3::new(1.02, 0.5, 0.5),   // 0.02 outside: still the object
+            Vector3::new(0.5, 0.5, 0.5),    // deep inside: not a surface point
+            Vector3::new(2.0, 2.0, 0.0),    // background
+            Vector3::new(0.5, -0.2, 0.0),   // background near the object
+            Vector3::new(0.3, 0.7, 1.0345), // just inside the tolerance: the object
         ];
-        let pred = [true, true, false, false, true, false];
+        let pred = [true, true, false, false, true, false, true];
         let s = label_scores(&points, &pred, &mesh, &b, 0.02);
-        assert_eq!((s.gt_positive, s.predicted_positive), (3, 3));
-        assert!((s.precision - 2.0 / 3.0).abs() < 1e-12);
-        assert!((s.recall - 2.0 / 3.0).abs() < 1e-12);
-        assert!((s.iou - 0.5).abs() < 1e-12);
-        let none = label_scores(&points, &[false; 6], &mesh, &b, 0.02);
+        assert_eq!((s.gt_positive, s.predicted_positive), (4, 4));
+        assert!((s.precision - 3.0 / 4.0).abs() < 1e-12);
+        assert!((s.recall - 3.0 / 4.0).abs() < 1e-12);
+        assert!((s.iou - 0.6).abs() < 1e-12);
+        let none = label_scores(&points, &[false; 7], &mesh, &b, 0.02);
         assert_eq!((none.precision, none.recall, none.iou), (1.0, 0.0, 0.0));
         let perfect = label_scores(
             &points,
-            &[true, true, true, false, false, false],
+            &[true, true, true, false, false, false, true],
             &mesh,
             &b,
             0.02,

@@ -1,7 +1,6 @@
 //! Chamfer distance and F-score between a reconstructed and the ground-truth mesh.
 
-use autorecon_geometry::knn::PointIndex;
-use autorecon_geometry::{OrientedBox, TriMesh, Vector3};
+use autorecon_geometry::{OrientedBox, TriMesh, TriangleIndex, Vector3};
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -12,9 +11,9 @@ use crate::sampling::sample_surface;
 pub struct ChamferResult {
     /// Mean of accuracy and completeness.
     pub chamfer_l2_pct: f64,
-    /// Mean distance from predicted samples to the nearest ground-truth sample.
+    /// Mean distance from predicted samples to the ground-truth surface.
     pub accuracy_pct: f64,
-    /// Mean distance from ground-truth samples to the nearest predicted sample.
+    /// Mean distance from ground-truth samples to the predicted surface.
     pub completeness_pct: f64,
     /// F-score at τ = 1 % of the longest side.
     pub fscore_1pct: f64,
@@ -22,9 +21,9 @@ pub struct ChamferResult {
     pub fscore_2pct: f64,
 }
 
-/// Distance from each query point to its nearest neighbour in `index`.
-pub(crate) fn nearest_distances(index: &PointIndex, queries: &[Vector3<f64>]) -> Vec<f64> {
-    queries.par_iter().map(|q| index.nearest(q).1).collect()
+/// Distance from each query point to the surface `index` holds.
+pub(crate) fn surface_distances(index: &TriangleIndex, queries: &[Vector3<f64>]) -> Vec<f64> {
+    queries.par_iter().map(|q| index.distance(q)).collect()
 }
 
 fn fscore(pred_to_gt: &[f64], gt_to_pred: &[f64], tau: f64) -> f64 {
@@ -38,18 +37,22 @@ fn fscore(pred_to_gt: &[f64], gt_to_pred: &[f64], tau: f64) -> f64 {
 }
 
 /// Chamfer-L2 of the paper's Table 2 (BlendedMVS): `samples` points are drawn uniformly by
-/// area on each mesh (deterministic for a `seed`; both meshes use the same stream, so a mesh
-/// against itself scores exactly 0), distances are divided by the longest side
+/// area on each mesh (deterministic for a `seed`), distances are divided by the longest side
 /// of `gt_box` (2 × its largest half extent) so that it measures 1, and
 ///
-/// - accuracy = mean over predicted samples of the Euclidean distance to the nearest
-///   ground-truth sample, completeness the same the other way round;
+/// - accuracy = mean over predicted samples of the Euclidean distance to the ground-truth
+///   *surface* (the closest point on its triangles), completeness the same the other way
+///   round;
 /// - Chamfer-L2 = (accuracy + completeness) / 2, in percent.
 ///
-/// This is the NeuS / DTU evaluation variant (mean of unsquared nearest-neighbour distances,
-/// here without DTU's outlier cut-off), not the sum of squared distances some papers call
-/// Chamfer-L2. F-score at τ: the harmonic mean of the fraction of predicted samples closer
-/// than τ to the ground truth and of ground-truth samples closer than τ to the prediction.
+/// The samples are a Monte Carlo estimate of the mean surface-to-surface distance, so a
+/// perfect surface scores 0 however it is triangulated. Distances to the other mesh's
+/// *samples* instead (nearest neighbour between two point sets) would add the sampling
+/// spacing: at 100k samples on the dev scenes' meshes that floor alone is 0.20–0.25 %.
+/// Mean of unsquared distances as in the NeuS / DTU evaluations, without DTU's outlier
+/// cut-off; not the sum of squared distances some papers call Chamfer-L2. F-score at τ: the
+/// harmonic mean of the fraction of predicted samples closer than τ to the ground truth and
+/// of ground-truth samples closer than τ to the prediction.
 ///
 /// An empty (or zero-area) mesh on either side gives infinite distances and F-scores of 0.
 pub fn chamfer(
@@ -72,14 +75,8 @@ pub fn chamfer(
         };
     }
     let (pred_to_gt, gt_to_pred) = rayon::join(
-        || {
-            let index = PointIndex::new(&gt_pts);
-            nearest_distances(&index, &pred_pts)
-        },
-        || {
-            let index = PointIndex::new(&pred_pts);
-            nearest_distances(&index, &gt_pts)
-        },
+        || surface_distances(&TriangleIndex::new(gt), &pred_pts),
+        || surface_distances(&TriangleIndex::new(pred), &gt_pts),
     );
     let scaled = |d: Vec<f64>| d.into_iter().map(|v| v / unit).collect::<Vec<_>>();
     let (pred_to_gt, gt_to_pred) = (scaled(pred_to_gt), scaled(gt_to_pred));
@@ -109,7 +106,44 @@ mod tests {
         let gt = unit_cube(Vector3::zeros());
         let b = OrientedBox::axis_aligned(Vector3::zeros(), Vector3::repeat(1.0));
         let r = chamfer(&gt, &gt, &b, 20_000, 3);
-        assert_eq!(r.chamfer_l2_pct, 0.0);
+        assert!(r.chamfer_l2_pct < 1e-9, "{r:?}");
+        assert_eq!((r.fscore_1pct, r.fscore_2pct), (1.0, 1.0));
+    }
+
+    /// The unit cube with every face cut into `n × n` quads, two triangles each.
+    fn subdivided_unit_cube(n: usize) -> TriMesh {
+        let mut mesh = TriMesh::default();
+        for axis in 0..3 {
+            for side in [0.0, 1.0] {
+                let base = mesh.vertices.len() as u32;
+                for i in 0..=n {
+                    for j in 0..=n {
+                        let mut v = Vector3::zeros();
+                        v[axis] = side;
+                        v[(axis + 1) % 3] = i as f64 / n as f64;
+                        v[(axis + 2) % 3] = j as f64 / n as f64;
+                        mesh.vertices.push(v);
+                    }
+                }
+                let at = |i: usize, j: usize| base + (i * (n + 1) + j) as u32;
+                for i in 0..n {
+                    for j in 0..n {
+                        mesh.faces.push([at(i, j), at(i + 1, j), at(i + 1, j + 1)]);
+                        mesh.faces.push([at(i, j), at(i + 1, j + 1), at(i, j + 1)]);
+                    }
+                }
+            }
+        }
+        mesh
+    }
+
+    #[test]
+    fn the_same_surface_triangulated_otherwise_scores_zero() {
+        let gt = unit_cube(Vector3::zeros());
+        let pred = subdivided_unit_cube(7);
+        let b = OrientedBox::axis_aligned(Vector3::zeros(), Vector3::repeat(1.0));
+        let r = chamfer(&gt, &pred, &b, 20_000, 5);
+        assert!(r.chamfer_l2_pct < 1e-9, "{r:?}");
         assert_eq!((r.fscore_1pct, r.fscore_2pct), (1.0, 1.0));
     }
 
@@ -120,7 +154,7 @@ mod tests {
         let pred = cuboid(Vector3::repeat(-0.01), Vector3::repeat(1.01));
         let b = OrientedBox::axis_aligned(Vector3::zeros(), Vector3::repeat(1.0));
         let r = chamfer(&gt, &pred, &b, 40_000, 1);
-        assert!((r.chamfer_l2_pct - 1.0).abs() < 0.35, "{r:?}");
+        assert!((r.chamfer_l2_pct - 1.0).abs() < 0.02, "{r:?}");
         assert!(r.fscore_2pct > 0.95 && r.fscore_1pct < 0.6, "{r:?}");
         // The same shape twice as large, with a box twice as large: the same percentages.
         let big = |m: &TriMesh| TriMesh {
@@ -138,7 +172,10 @@ mod tests {
         let pred = unit_cube(Vector3::new(0.01, 0.0, 0.0));
         let b = OrientedBox::axis_aligned(Vector3::zeros(), Vector3::repeat(1.0));
         let r = chamfer(&gt, &pred, &b, 40_000, 1);
-        assert!(r.chamfer_l2_pct > 0.3 && r.chamfer_l2_pct < 1.0, "{r:?}");
+        assert!(
+            (r.chamfer_l2_pct - 100.0 / 3.0 / 100.0).abs() < 0.02,
+            "{r:?}"
+        );
         let empty = chamfer(&gt, &TriMesh::default(), &b, 100, 0);
         assert!(empty.chamfer_l2_pct.is_infinite() && empty.fscore_1pct == 0.0);
     }

@@ -4,6 +4,7 @@
 //!
 //! Pure computation on values and paths: no network, database or async.
 
+pub mod bvh;
 pub mod camera;
 pub mod format;
 pub mod glb;
@@ -18,6 +19,7 @@ pub mod ply;
 pub mod rotation;
 pub mod sim3;
 
+pub use bvh::{SurfacePoint, TriangleIndex, closest_point_on_triangle};
 pub use camera::{Intrinsics, Pose};
 pub use format::{BoxFile, CamerasFile, FormatError, FrameEntry};
 pub use glb::write_glb;
