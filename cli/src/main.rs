@@ -144,6 +144,10 @@ enum Command {
         iterations: Option<usize>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// A JSON file of training settings that replace the preset's, field by field (the
+        /// names of `config` in the model's `.json` file; for tuning).
+        #[arg(long)]
+        train_config: Option<PathBuf>,
     },
     /// Model weights: fetch or import the DINOv2 checkpoint, list what is present.
     #[cfg(feature = "worker")]
@@ -384,10 +388,18 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             preset,
             iterations,
             seed,
+            train_config,
         } => {
             init_cli_logging();
             tokio::task::spawn_blocking(move || {
-                science::reconstruct(&decompose_dir, &out, &preset, iterations, seed)
+                science::reconstruct(
+                    &decompose_dir,
+                    &out,
+                    &preset,
+                    iterations,
+                    seed,
+                    train_config.as_deref(),
+                )
             })
             .await?
         }

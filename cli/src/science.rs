@@ -282,6 +282,47 @@ pub fn synth(
     Ok(())
 }
 
+/// The preset's training settings with the fields of the JSON object in `path` put over
+/// them, objects merged field by field.
+fn train_config_over(
+    preset: autorecon_neus::Preset,
+    path: &Path,
+) -> anyhow::Result<autorecon_neus::TrainConfig> {
+    fn merge(
+        base: &mut serde_json::Value,
+        over: serde_json::Value,
+        at: &str,
+    ) -> anyhow::Result<()> {
+        match (base, over) {
+            (serde_json::Value::Object(base), serde_json::Value::Object(over)) => {
+                for (key, value) in over {
+                    let Some(slot) = base.get_mut(&key) else {
+                        bail!("--train-config: unknown setting {at}{key}");
+                    };
+                    merge(slot, value, &format!("{at}{key}."))?;
+                }
+            }
+            (slot, value) => *slot = value,
+        }
+        Ok(())
+    }
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("--train-config: cannot read {}", path.display()))?;
+    let over: serde_json::Value = serde_json::from_str(&text)
+        .with_context(|| format!("--train-config: {} is not JSON", path.display()))?;
+    if !over.is_object() {
+        bail!("--train-config: {} must hold a JSON object", path.display());
+    }
+    let mut config = serde_json::to_value(autorecon_neus::TrainConfig::preset(preset))?;
+    merge(&mut config, over, "")?;
+    serde_json::from_value(config).with_context(|| {
+        format!(
+            "--train-config: {} has a field of the wrong type",
+            path.display()
+        )
+    })
+}
+
 /// `autorecon reconstruct`: NeuS on a decompose folder, then masks and meshes.
 pub fn reconstruct(
     decompose_dir: &Path,
@@ -289,10 +330,14 @@ pub fn reconstruct(
     preset: &str,
     iterations: Option<usize>,
     seed: u64,
+    train_config: Option<&Path>,
 ) -> anyhow::Result<()> {
     let preset = autorecon_neus::Preset::parse(preset).with_context(|| {
         format!("--preset: unknown preset {preset:?}: expected preview, standard or high")
     })?;
+    let train_config = train_config
+        .map(|path| train_config_over(preset, path))
+        .transpose()?;
     if iterations == Some(0) {
         bail!("--iterations must be at least 1");
     }
@@ -309,6 +354,7 @@ pub fn reconstruct(
         preset,
         iterations,
         seed,
+        train_config,
         checkpoint_dir: Some(out.join("checkpoint")),
         ..Default::default()
     };

@@ -20,7 +20,7 @@ pub use post::{
 pub use single_view::{SingleViewParams, segment_frame};
 pub use transformer::{camera_normalized_positions, training_targets};
 
-use autorecon_geometry::{Pose, Vector3};
+use autorecon_geometry::{PointIndex, Pose, Vector3};
 pub use autorecon_segmenter::Segmenter;
 use serde::{Deserialize, Serialize};
 
@@ -238,13 +238,67 @@ pub fn object_points(
             if d.foreground[i] {
                 return true;
             }
-            if !decide || !d.region.contains(&xyz[i]) || d.ground.distance(&xyz[i]) <= 0.0 {
+            if !decide || !above_ground_in_region(d, &xyz[i]) {
                 return false;
             }
             let f = row(i);
             grouped_cosine(f, &fg_mean, heads) > grouped_cosine(f, &bg_mean, heads)
         })
         .collect()
+}
+
+fn above_ground_in_region(d: &Decomposition, p: &Vector3<f64>) -> bool {
+    d.region.contains(p) && d.ground.distance(p) > 0.0
+}
+
+/// The object's points ([`object_points`]) and the other points above the ground inside the
+/// region that lie among them ([`with_neighbours`]). The box is fitted before these join:
+/// they are the object's surface by position alone, so they label the object without
+/// stretching its box.
+pub fn join_adjacent(xyz: &[Vector3<f64>], object: Vec<bool>, d: &Decomposition) -> Vec<bool> {
+    with_neighbours(xyz, object, |p| above_ground_in_region(d, p))
+}
+
+/// How far, in the object cloud's median nearest-neighbour spacing, a point may lie from the
+/// object's points to join them.
+const ADJACENT_SPACINGS: f64 = 2.0;
+
+/// `object` and the `candidate` points within [`ADJACENT_SPACINGS`] median spacings of one of
+/// its points (one pass, so the object does not creep along a cloud that touches it): SfM
+/// points on the object's surface that the filter or the segmentation left out lie among the
+/// object's own points; points an object point's spacing away from the surface lie apart.
+fn with_neighbours(
+    xyz: &[Vector3<f64>],
+    mut object: Vec<bool>,
+    candidate: impl Fn(&Vector3<f64>) -> bool,
+) -> Vec<bool> {
+    let members: Vec<Vector3<f64>> = xyz
+        .iter()
+        .zip(&object)
+        .filter(|(_, o)| **o)
+        .map(|(p, _)| *p)
+        .collect();
+    if members.len() < 2 {
+        return object;
+    }
+    let index = PointIndex::new(&members);
+    let mut spacing: Vec<f64> = members
+        .iter()
+        .map(|p| index.k_nearest(p, 2).get(1).map_or(f64::INFINITY, |n| n.1))
+        .collect();
+    let mid = spacing.len() / 2;
+    let spacing = *spacing.select_nth_unstable_by(mid, f64::total_cmp).1;
+    if !spacing.is_finite() || spacing <= 0.0 {
+        return object;
+    }
+    let reach = ADJACENT_SPACINGS * spacing;
+    let joins: Vec<usize> = (0..xyz.len())
+        .filter(|&i| !object[i] && candidate(&xyz[i]) && index.nearest(&xyz[i]).1 < reach)
+        .collect();
+    for i in joins {
+        object[i] = true;
+    }
+    object
 }
 
 /// Labels of all `n` input points from a decomposition of the `kept` ones; `d.foreground`
@@ -419,6 +473,34 @@ mod tests {
     use super::*;
     use crate::test_scene::{Scene, iou};
     use autorecon_geometry::box_iou;
+
+    #[test]
+    fn points_among_the_object_join_it_and_points_apart_do_not() {
+        // An object sampled on a grid of spacing 0.01, a point it left out in the middle of
+        // it, one just off its edge, one far off, and one that is no candidate.
+        let mut xyz = Vec::new();
+        for i in 0..10 {
+            for j in 0..10 {
+                xyz.push(Vector3::new(i as f64 * 0.01, j as f64 * 0.01, 0.5));
+            }
+        }
+        let mut object = vec![true; xyz.len()];
+        object[55] = false;
+        xyz.push(Vector3::new(0.105, 0.05, 0.5));
+        xyz.push(Vector3::new(0.2, 0.05, 0.5));
+        xyz.push(Vector3::new(0.05, 0.05, 0.51));
+        object.extend([false, false, false]);
+        let far_from_candidates = xyz.len() - 1;
+        let joined = with_neighbours(&xyz, object, |p| p.z < 0.505);
+        assert!(joined[55], "the point in the middle joins");
+        assert!(joined[100], "the point beside the edge joins");
+        assert!(!joined[101], "the point apart stays out");
+        assert!(
+            !joined[far_from_candidates],
+            "a point that is no candidate stays out"
+        );
+        assert_eq!(joined.iter().filter(|o| **o).count(), 101);
+    }
 
     #[test]
     fn end_to_end_on_a_synthetic_scene() {

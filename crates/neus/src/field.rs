@@ -233,6 +233,7 @@ pub struct ForegroundField {
     /// `inv_s = exp(10 · variance)`.
     variance: Tensor,
     features: usize,
+    active_levels: Option<usize>,
 }
 
 impl ForegroundField {
@@ -295,13 +296,21 @@ impl ForegroundField {
             color_layers,
             variance,
             features: config.geometry_features,
+            active_levels: None,
         })
     }
 
     /// SDF `(n,)` and geometry feature `(n, F)` at normalised positions `(n, 3)`.
     pub fn geometry(&self, positions: &Tensor) -> candle_core::Result<(Tensor, Tensor)> {
         let unit = ((positions + 1.0)? * 0.5)?;
-        let encoded = Tensor::cat(&[positions, &self.grid.forward(&unit)?], 1)?;
+        let mut grid = self.grid.forward(&unit)?;
+        if let Some(k) = self.active_levels {
+            let width = grid.dim(1)?;
+            let on = k * width / self.grid.levels();
+            let mask: Vec<f32> = (0..width).map(|i| f32::from(u8::from(i < on))).collect();
+            grid = grid.broadcast_mul(&Tensor::from_vec(mask, (1, width), grid.device())?)?;
+        }
+        let encoded = Tensor::cat(&[positions, &grid], 1)?;
         let h = mlp(&self.sdf_layers, &encoded)?;
         let sdf = h.narrow(1, 0, 1)?.squeeze(1)?;
         let feature = h.narrow(1, 1, self.features)?;
@@ -325,9 +334,20 @@ impl ForegroundField {
 
     /// The SDF's gradient by central differences of step `h`, `(n, 3)`.
     pub fn sdf_gradient(&self, positions: &Tensor, h: f32) -> candle_core::Result<Tensor> {
+        Ok(self.sdf_derivatives(positions, h, false)?.0)
+    }
+
+    /// The SDF's gradient `(n, 3)` by central differences of step `h` and, when `laplacian`
+    /// is asked for, its Laplacian `(n,)` from the same six samples and one at the centre.
+    pub fn sdf_derivatives(
+        &self,
+        positions: &Tensor,
+        h: f32,
+        laplacian: bool,
+    ) -> candle_core::Result<(Tensor, Option<Tensor>)> {
         let n = positions.dim(0)?;
         let device = positions.device();
-        let mut offsets = Vec::with_capacity(6 * 3);
+        let mut offsets = Vec::with_capacity(7 * 3);
         for axis in 0..3 {
             for sign in [1.0f32, -1.0] {
                 let mut o = [0f32; 3];
@@ -335,15 +355,32 @@ impl ForegroundField {
                 offsets.extend_from_slice(&o);
             }
         }
-        let offsets = Tensor::from_vec(offsets, (6, 1, 3), device)?;
+        let shifts = if laplacian { 7 } else { 6 };
+        offsets.resize(shifts * 3, 0.0);
+        let offsets = Tensor::from_vec(offsets, (shifts, 1, 3), device)?;
         let shifted = positions
             .unsqueeze(0)?
             .broadcast_add(&offsets)?
-            .reshape((6 * n, 3))?;
-        let s = self.sdf(&shifted)?.reshape((3, 2, n))?;
+            .reshape((shifts * n, 3))?;
+        let all = self.sdf(&shifted)?;
+        let s = all.narrow(0, 0, 6 * n)?.reshape((3, 2, n))?;
         let plus = s.narrow(1, 0, 1)?.squeeze(1)?;
         let minus = s.narrow(1, 1, 1)?.squeeze(1)?;
-        ((plus - minus)? / (2.0 * h as f64))?.t()
+        let gradient = ((&plus - &minus)? / (2.0 * h as f64))?.t()?;
+        let laplacian = if laplacian {
+            let centre = all.narrow(0, 6 * n, n)?;
+            let sum = (plus + minus)?.sum(0)?;
+            Some(((sum - (centre * 6.0)?)? / (h as f64 * h as f64))?)
+        } else {
+            None
+        };
+        Ok((gradient, laplacian))
+    }
+
+    /// Encoding levels in use: the finer ones are switched off while training is coarse to
+    /// fine (`None`: all).
+    pub fn set_active_levels(&mut self, levels: Option<usize>) {
+        self.active_levels = levels.filter(|&k| k < self.grid.levels());
     }
 }
 
@@ -560,6 +597,94 @@ mod tests {
             let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
             assert!((0.5..1.6).contains(&norm), "{grads:?}");
         }
+    }
+
+    #[test]
+    fn the_laplacian_is_the_seven_point_stencil_of_the_sdf() {
+        let varmap = VarMap::new();
+        let mut rng = init_rng(2);
+        let field = ForegroundField::new(&small(), &varmap, &Device::Cpu, &mut rng).unwrap();
+        let w0 = varmap.data().lock().unwrap()["fg.sdf.0.weight"].clone();
+        let (rows, cols) = w0.as_tensor().dims2().unwrap();
+        let values: Vec<f32> = (0..rows * cols)
+            .map(|_| rng.random_range(-0.3f32..0.3))
+            .collect();
+        w0.set(&Tensor::from_vec(values, (rows, cols), &Device::Cpu).unwrap())
+            .unwrap();
+        let table = varmap.data().lock().unwrap()["fg.grid.table"].clone();
+        let (rows, cols) = table.as_tensor().dims2().unwrap();
+        let noise: Vec<f32> = (0..rows * cols)
+            .map(|_| rng.random_range(-0.05f32..0.05))
+            .collect();
+        table
+            .set(&Tensor::from_vec(noise, (rows, cols), &Device::Cpu).unwrap())
+            .unwrap();
+        let p = [[0.31f32, -0.12, 0.45], [-0.5, 0.2, 0.1]];
+        let h = 0.01f32;
+        let points = Tensor::new(&p, &Device::Cpu).unwrap();
+        let (grad, lap) = field.sdf_derivatives(&points, h, true).unwrap();
+        let grad: Vec<Vec<f32>> = grad.to_vec2().unwrap();
+        let lap: Vec<f32> = lap.unwrap().to_vec1().unwrap();
+        let sdf_at = |q: [f32; 3]| -> f32 {
+            let t = Tensor::new(&[q], &Device::Cpu).unwrap();
+            field.sdf(&t).unwrap().to_vec1::<f32>().unwrap()[0]
+        };
+        for (i, q) in p.iter().enumerate() {
+            let mut expected_lap = -6.0 * sdf_at(*q);
+            for axis in 0..3 {
+                let (mut plus, mut minus) = (*q, *q);
+                plus[axis] += h;
+                minus[axis] -= h;
+                let (fp, fm) = (sdf_at(plus), sdf_at(minus));
+                expected_lap += fp + fm;
+                let g = (fp - fm) / (2.0 * h);
+                assert!((grad[i][axis] - g).abs() < 1e-3, "{grad:?} {g}");
+            }
+            expected_lap /= h * h;
+            assert!(
+                (lap[i] - expected_lap).abs() < 1e-2 * expected_lap.abs().max(1.0),
+                "{lap:?} {expected_lap}"
+            );
+        }
+        let (_, none) = field.sdf_derivatives(&points, h, false).unwrap();
+        assert!(none.is_none());
+    }
+
+    #[test]
+    fn switched_off_levels_do_not_reach_the_sdf() {
+        let varmap = VarMap::new();
+        let mut rng = init_rng(3);
+        let mut field = ForegroundField::new(&small(), &varmap, &Device::Cpu, &mut rng).unwrap();
+        // The encoding's weights start at zero: give them values so that the grid counts.
+        let w0 = varmap.data().lock().unwrap()["fg.sdf.0.weight"].clone();
+        let (rows, cols) = w0.as_tensor().dims2().unwrap();
+        let values: Vec<f32> = (0..rows * cols)
+            .map(|_| rng.random_range(-0.3f32..0.3))
+            .collect();
+        w0.set(&Tensor::from_vec(values, (rows, cols), &Device::Cpu).unwrap())
+            .unwrap();
+        let points = Tensor::new(&[[0.2f32, 0.1, -0.3], [0.7, -0.4, 0.0]], &Device::Cpu).unwrap();
+        let before: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
+        let table = varmap.data().lock().unwrap()["fg.grid.table"].clone();
+        let (rows, cols) = table.as_tensor().dims2().unwrap();
+        table
+            .set(&Tensor::ones((rows, cols), DType::F32, &Device::Cpu).unwrap())
+            .unwrap();
+        let all: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
+        field.set_active_levels(Some(0));
+        let none: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
+        field.set_active_levels(Some(2));
+        let coarse: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
+        for i in 0..2 {
+            // The seeded table is within ±1e-4 of zero: switching every level off is close to
+            // the untrained field, whatever the table holds now.
+            assert!((none[i] - before[i]).abs() < 1e-2, "{none:?} {before:?}");
+            assert!((all[i] - before[i]).abs() > 1e-2, "{all:?} {before:?}");
+            assert!((coarse[i] - all[i]).abs() > 1e-4 && (coarse[i] - none[i]).abs() > 1e-4);
+        }
+        field.set_active_levels(Some(field.grid.levels()));
+        let again: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
+        assert_eq!(again, all);
     }
 
     #[test]

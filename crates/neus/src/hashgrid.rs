@@ -335,6 +335,10 @@ impl HashGrid {
         self.layout.output_dim()
     }
 
+    pub fn levels(&self) -> usize {
+        self.layout.levels.len()
+    }
+
     /// Encodes `(n, 3)` positions in the unit cube (clamped) into `(n, levels × features)`.
     pub fn forward(&self, positions: &Tensor) -> candle_core::Result<Tensor> {
         positions.contiguous()?.apply_op2(

@@ -36,6 +36,10 @@ pub struct RenderConfig {
     /// Ground samples per ray that crosses the ground slab.
     #[serde(default = "default_ground_samples")]
     pub ground_samples: usize,
+    /// The occupancy grid marks only the bands around the surface, not the inside, so that
+    /// foreground samples skip the object's interior (off in models written before it).
+    #[serde(default)]
+    pub hollow_occupancy: bool,
 }
 
 fn default_ground_samples() -> usize {
@@ -49,6 +53,7 @@ impl Default for RenderConfig {
             background_samples: 24,
             background_near_fraction: 1e-3,
             ground_samples: default_ground_samples(),
+            hollow_occupancy: true,
         }
     }
 }
@@ -63,6 +68,12 @@ pub struct RayBatch {
     pub far: Vec<f32>,
     /// Where the ray leaves the domain: background sampling starts here.
     pub exit: Vec<f32>,
+    /// The occupied stretches of every ray, one after the other; ray `i`'s are
+    /// `runs[run_start[i]..run_start[i + 1]]` (`run_start` has one entry more than rays).
+    runs: Vec<(f32, f32)>,
+    run_start: Vec<u32>,
+    /// Total length of each ray's runs.
+    occupied: Vec<f32>,
 }
 
 impl RayBatch {
@@ -74,8 +85,9 @@ impl RayBatch {
         self.origins.is_empty()
     }
 
-    /// Adds a ray that meets the domain; its span is narrowed to the occupied cells (a ray
-    /// that meets none gets a zero-length span at its exit, so its foreground is empty).
+    /// Adds a ray that meets the domain; its foreground samples go to the occupied cells
+    /// along it (a ray that meets none gets a zero-length span at its exit, so its
+    /// foreground is empty).
     pub fn push(
         &mut self,
         domain: &Domain,
@@ -86,15 +98,40 @@ impl RayBatch {
         let Some((enter, exit)) = domain.intersect(origin, direction) else {
             return false;
         };
-        let (near, far) = occupancy
-            .span(origin, direction, enter, exit)
-            .unwrap_or((exit, exit));
+        if self.run_start.is_empty() {
+            self.run_start.push(0);
+        }
+        let mut runs = occupancy.runs(origin, direction, enter, exit);
+        if runs.is_empty() {
+            runs.push((exit, exit));
+        }
         self.origins.push(origin);
         self.directions.push(direction);
-        self.near.push(near);
-        self.far.push(far);
+        self.near.push(runs[0].0);
+        self.far.push(runs[runs.len() - 1].1);
         self.exit.push(exit);
+        self.occupied.push(runs.iter().map(|(a, b)| b - a).sum());
+        self.runs.extend(runs);
+        self.run_start.push(self.runs.len() as u32);
         true
+    }
+
+    /// Depth of ray `i` at `x` foreground steps from the start of its first run, of `samples`
+    /// steps over all of its runs: the gaps between runs take no steps. Before the first
+    /// run and after the last the depth goes on at the same rate.
+    pub fn foreground_depth(&self, i: usize, x: f32, samples: usize) -> f32 {
+        let runs = &self.runs[self.run_start[i] as usize..self.run_start[i + 1] as usize];
+        let mut u = x * self.occupied[i] / samples as f32;
+        if u <= 0.0 {
+            return runs[0].0 + u;
+        }
+        for &(a, b) in runs {
+            if u <= b - a {
+                return a + u;
+            }
+            u -= b - a;
+        }
+        runs[runs.len() - 1].1 + u
     }
 }
 
@@ -179,9 +216,8 @@ impl SceneModel {
         let mut points = Vec::with_capacity(rays.len() * (nf + 1) * 3);
         for (i, shift) in shifts.iter().enumerate().take(rays.len()) {
             let (o, d) = (rays.origins[i], rays.directions[i]);
-            let step = (rays.far[i] - rays.near[i]) / nf as f32;
             for k in 0..=nf {
-                let t = rays.near[i] + step * (k as f32 + shift);
+                let t = rays.foreground_depth(i, k as f32 + shift, nf);
                 points.extend_from_slice(&[o[0] + t * d[0], o[1] + t * d[1], o[2] + t * d[2]]);
             }
         }
@@ -450,8 +486,8 @@ impl SceneModel {
             }
             let ground_depths = &depths[next_ground * ng..(next_ground + 1) * ng];
             next_ground += 1;
-            let step = (rays.far[i] - rays.near[i]) / nf as f32;
-            let fg_depth = |k: usize| rays.near[i] + step * (k as f32 + 0.5 + sampling.shifts[i]);
+            let fg_depth =
+                |k: usize| rays.foreground_depth(i, k as f32 + 0.5 + sampling.shifts[i], nf);
             let (mut k, mut j) = (0, 0);
             while k < nf || j < ng {
                 if j == ng || (k < nf && fg_depth(k) <= ground_depths[j]) {
@@ -524,12 +560,13 @@ impl SceneModel {
     }
 
     /// Re-marks `grid` from the current SDF: cells within a cell diagonal (or four inverse
-    /// scales, whichever is wider) of the surface, or inside it.
+    /// scales, whichever is wider) of the surface, and unless the occupancy is hollow those
+    /// inside it.
     pub fn mark_occupancy(&self, grid: &mut OccupancyGrid) -> candle_core::Result<()> {
         let sdf = self.sdf_values(&grid.cell_centers(), 65_536)?;
         let inv_s = self.foreground.inv_s()?.to_vec1::<f32>()?[0];
         let threshold = grid.cell_diagonal().max(4.0 / inv_s);
-        grid.update(&sdf, threshold);
+        grid.update(&sdf, threshold, self.render.hollow_occupancy);
         Ok(())
     }
 
@@ -603,6 +640,53 @@ mod tests {
             assert!(batch.push(domain, occupancy, [-3.0, 0.1 * x, 0.9], across));
         }
         batch
+    }
+
+    #[test]
+    fn foreground_samples_skip_the_gaps_between_occupied_runs() {
+        let domain =
+            Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+        let mut occupancy = OccupancyGrid::full(32, &domain);
+        let sdf: Vec<f32> = occupancy
+            .cell_centers()
+            .iter()
+            .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() - 0.6)
+            .collect();
+        occupancy.update(&sdf, occupancy.cell_diagonal(), true);
+        let mut batch = RayBatch::default();
+        assert!(batch.push(&domain, &occupancy, [-3.0, 0.0, 0.0], [1.0, 0.0, 0.0]));
+        assert!(batch.push(&domain, &occupancy, [-3.0, 0.97, 0.97], [1.0, 0.0, 0.0]));
+        let runs = occupancy.runs([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0], 2.0, 4.0);
+        assert_eq!(runs.len(), 2);
+        let n = 16;
+        let depths: Vec<f32> = (0..=n)
+            .map(|k| batch.foreground_depth(0, k as f32, n))
+            .collect();
+        assert!((depths[0] - runs[0].0).abs() < 1e-5 && (depths[n] - runs[1].1).abs() < 1e-5);
+        assert!(depths.windows(2).all(|w| w[1] >= w[0]), "{depths:?}");
+        for t in &depths {
+            assert!(
+                runs.iter().any(|(a, b)| *t >= a - 1e-5 && *t <= b + 1e-5),
+                "{t} {runs:?}"
+            );
+        }
+        // Equal steps on either side of the gap, so the two bands share the samples by length.
+        let inside = |t: f32| t >= runs[0].0 - 1e-5 && t <= runs[0].1 + 1e-5;
+        let front = depths.iter().filter(|t| inside(**t)).count();
+        let share = (runs[0].1 - runs[0].0) / batch.occupied[0];
+        assert!(
+            (front as f32 / (n + 1) as f32 - share).abs() < 0.1,
+            "{front} {share}"
+        );
+        // Before the first run and after the last, depths go on at the same rate.
+        let step = batch.occupied[0] / n as f32;
+        assert!((batch.foreground_depth(0, -0.5, n) - (runs[0].0 - 0.5 * step)).abs() < 1e-5);
+        assert!(
+            (batch.foreground_depth(0, n as f32 + 0.5, n) - (runs[1].1 + 0.5 * step)).abs() < 1e-5
+        );
+        // A ray through no occupied cell samples nothing but its exit.
+        assert_eq!(batch.near[1], batch.far[1]);
+        assert_eq!(batch.foreground_depth(1, 3.0, n), batch.exit[1]);
     }
 
     #[test]

@@ -192,14 +192,16 @@ impl OccupancyGrid {
         (s(0).powi(2) + s(1).powi(2) + s(2).powi(2)).sqrt()
     }
 
-    /// Marks cells whose centre SDF is below `threshold`, then grows them by one cell so that
-    /// a surface between two centres is never cut away.
-    pub fn update(&mut self, sdf_at_centers: &[f32], threshold: f32) {
+    /// Marks the cells whose centre SDF is below `threshold`, or with `hollow` only those
+    /// within `threshold` of zero, then grows them by one cell so that a surface between two
+    /// centres is never cut away. Hollow, the inside of the object stays empty: a ray's
+    /// samples go to the bands around its surface crossings, not through the object.
+    pub fn update(&mut self, sdf_at_centers: &[f32], threshold: f32, hollow: bool) {
         let r = self.resolution;
         // NaN counts as occupied.
         let seed: Vec<bool> = sdf_at_centers
             .iter()
-            .map(|s| s.is_nan() || *s < threshold)
+            .map(|&s| s.is_nan() || s < threshold && (!hollow || s > -threshold))
             .collect();
         let mut grown = seed.clone();
         for k in 0..r {
@@ -251,9 +253,23 @@ impl OccupancyGrid {
         near: f32,
         far: f32,
     ) -> Option<(f32, f32)> {
+        let runs = self.runs(origin, direction, near, far);
+        Some((runs.first()?.0, runs.last()?.1))
+    }
+
+    /// The occupied stretches of `[near, far]` along the ray, in order and disjoint, each
+    /// reaching half a cell beyond its first and last occupied sample; empty when the ray
+    /// meets no occupied cell.
+    pub fn runs(
+        &self,
+        origin: [f32; 3],
+        direction: [f32; 3],
+        near: f32,
+        far: f32,
+    ) -> Vec<(f32, f32)> {
         let step = self.cell_diagonal() / 3.0_f32.sqrt() * 0.5;
-        let mut first = None;
-        let mut last = near;
+        let mut runs: Vec<(f32, f32)> = Vec::new();
+        let mut open: Option<(f32, f32)> = None;
         let mut t = near;
         while t <= far {
             let p = [
@@ -262,13 +278,23 @@ impl OccupancyGrid {
                 origin[2] + t * direction[2],
             ];
             if self.is_occupied(p) {
-                first.get_or_insert(t);
-                last = t;
+                let (a, _) = open.unwrap_or((t, t));
+                open = Some((a, t));
+            } else if let Some(run) = open.take() {
+                runs.push(run);
             }
             t += step;
         }
-        let first = first?;
-        Some(((first - step).max(near), (last + step).min(far)))
+        runs.extend(open);
+        let mut merged: Vec<(f32, f32)> = Vec::with_capacity(runs.len());
+        for (a, b) in runs {
+            let (a, b) = ((a - step).max(near), (b + step).min(far));
+            match merged.last_mut() {
+                Some(last) if a <= last.1 => last.1 = last.1.max(b),
+                _ => merged.push((a, b)),
+            }
+        }
+        merged
     }
 }
 
@@ -334,7 +360,7 @@ mod tests {
             .iter()
             .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() - 0.3)
             .collect();
-        grid.update(&sdf, grid.cell_diagonal());
+        grid.update(&sdf, grid.cell_diagonal(), false);
         assert!(grid.occupied_fraction() < 0.2);
         let (near, far) = d.intersect([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0]).unwrap();
         let (a, b) = grid
@@ -345,6 +371,50 @@ mod tests {
         assert!(
             grid.span([-3.0, 0.9, 0.9], [1.0, 0.0, 0.0], near, far)
                 .is_none()
+        );
+    }
+
+    #[test]
+    fn occupancy_runs_are_the_bands_around_the_surface() {
+        let d = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+        let mut grid = OccupancyGrid::full(32, &d);
+        let sdf: Vec<f32> = grid
+            .cell_centers()
+            .iter()
+            .map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt() - 0.6)
+            .collect();
+        let mut solid = grid.clone();
+        solid.update(&sdf, grid.cell_diagonal(), false);
+        let (near, far) = d.intersect([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0]).unwrap();
+        assert_eq!(
+            solid
+                .runs([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0], near, far)
+                .len(),
+            1
+        );
+        grid.update(&sdf, grid.cell_diagonal(), true);
+        let runs = grid.runs([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0], near, far);
+        // In through the sphere's front band, out through its back band; its middle is empty.
+        assert_eq!(runs.len(), 2, "{runs:?}");
+        let (front, back) = (runs[0], runs[1]);
+        assert!(front.0 < 3.0 - 0.6 && front.1 > 3.0 - 0.6, "{runs:?}");
+        assert!(back.0 < 3.0 + 0.6 && back.1 > 3.0 + 0.6, "{runs:?}");
+        assert!(front.1 < 3.0 - 0.2 && back.0 > 3.0 + 0.2, "{runs:?}");
+        let occupied: f32 = runs.iter().map(|(a, b)| b - a).sum();
+        assert!(occupied < 0.6 * (back.1 - front.0), "{runs:?}");
+        assert_eq!(
+            grid.span([-3.0, 0.0, 0.0], [1.0, 0.0, 0.0], near, far),
+            Some((front.0, back.1))
+        );
+        // A ray that only grazes the band gets one run; one that misses, none.
+        assert_eq!(
+            grid.runs([-3.0, 0.6, 0.0], [1.0, 0.0, 0.0], near, far)
+                .len(),
+            1
+        );
+        assert!(
+            grid.runs([-3.0, 0.95, 0.95], [1.0, 0.0, 0.0], near, far)
+                .is_empty()
         );
     }
 }

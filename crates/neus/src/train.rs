@@ -79,6 +79,15 @@ pub struct TrainConfig {
     pub warmup: usize,
     pub eikonal_weight: f64,
     pub eikonal_points: usize,
+    /// Weight of the mean absolute Laplacian of the SDF at the eikonal points (0: off).
+    #[serde(default)]
+    pub curvature_weight: f64,
+    /// Coarse to fine: the SDF's encoding starts with `coarse_levels` levels and switches the
+    /// finer ones on evenly until `coarse_to_fine` of training (0: all levels from the start).
+    #[serde(default)]
+    pub coarse_to_fine: f64,
+    #[serde(default = "default_coarse_levels")]
+    pub coarse_levels: usize,
     /// Weight of `L_fg` and `L_g`, cosine-annealed to zero over `prior_anneal` of training.
     pub prior_weight: f64,
     pub prior_anneal: f64,
@@ -108,6 +117,9 @@ impl TrainConfig {
             warmup: 100,
             eikonal_weight: 0.1,
             eikonal_points: 1024,
+            curvature_weight: 0.0,
+            coarse_to_fine: 0.0,
+            coarse_levels: default_coarse_levels(),
             prior_weight: 0.1,
             prior_anneal: 0.25,
             prior_points: 1024,
@@ -159,6 +171,10 @@ fn field_at_finest_1024(log2_table_size: u32) -> FieldConfig {
     }
 }
 
+fn default_coarse_levels() -> usize {
+    4
+}
+
 /// Losses of one step.
 #[derive(Debug, Clone, Copy, Default, Serialize)]
 pub struct StepStats {
@@ -167,6 +183,8 @@ pub struct StepStats {
     pub color_l1: f32,
     pub psnr: f32,
     pub eikonal: f32,
+    /// Mean absolute Laplacian of the SDF (0 when its weight is 0).
+    pub curvature: f32,
     pub foreground_prior: f32,
     pub ground_prior: f32,
     /// The ground field's mean opacity at foreground points.
@@ -296,6 +314,18 @@ impl Trainer {
         c.prior_weight * 0.5 * (1.0 + (std::f64::consts::PI * self.step as f64 / end).cos())
     }
 
+    /// Encoding levels the SDF uses at this step (`None`: all).
+    fn active_levels(&self) -> Option<usize> {
+        let c = &self.config;
+        let end = c.coarse_to_fine * c.iterations as f64;
+        let total = c.field.grid.levels;
+        if end <= 0.0 || self.step as f64 >= end || c.coarse_levels >= total {
+            return None;
+        }
+        let progress = self.step as f64 / end;
+        Some(c.coarse_levels + ((total - c.coarse_levels) as f64 * progress) as usize)
+    }
+
     /// Re-marks the occupancy grid from the current SDF.
     pub fn update_occupancy(&mut self) -> candle_core::Result<()> {
         self.model.mark_occupancy(&mut self.occupancy)
@@ -384,6 +414,8 @@ impl Trainer {
             *slot = clock.elapsed().as_secs_f64();
             clock = std::time::Instant::now();
         };
+        let levels = self.active_levels();
+        self.model.foreground.set_active_levels(levels);
         if self.step >= c.occupancy_start && self.step.is_multiple_of(c.occupancy_every) {
             self.update_occupancy()?;
         }
@@ -403,11 +435,20 @@ impl Trainer {
         lap(&mut seconds.render);
         let eik_points = self.random_domain_points(c.eikonal_points);
         let eik_points = Tensor::from_vec(eik_points, (c.eikonal_points, 3), &device)?;
-        let grad = self.model.foreground.sdf_gradient(&eik_points, 4e-3)?;
+        let (grad, laplacian) =
+            self.model
+                .foreground
+                .sdf_derivatives(&eik_points, 4e-3, c.curvature_weight > 0.0)?;
         let eikonal = ((grad.sqr()?.sum(1)? + 1e-10)?.sqrt()? - 1.0)?
             .sqr()?
             .mean_all()?;
         loss = (loss + (&eikonal * c.eikonal_weight)?)?;
+        let mut curvature = 0f32;
+        if let Some(laplacian) = laplacian {
+            let term = laplacian.abs()?.mean_all()?;
+            curvature = term.to_scalar()?;
+            loss = (loss + (term * c.curvature_weight)?)?;
+        }
 
         let prior_w = self.prior_weight();
         let mut fg_prior = 0f32;
@@ -459,6 +500,9 @@ impl Trainer {
         self.adam.step(&grads, self.learning_rate())?;
         lap(&mut seconds.optimizer);
         self.step += 1;
+        if self.is_done() {
+            self.model.foreground.set_active_levels(None);
+        }
         let l1: f32 = color_l1.to_scalar()?;
         Ok(StepStats {
             step: self.step,
@@ -466,6 +510,7 @@ impl Trainer {
             color_l1: l1,
             psnr: -10.0 * mse.max(1e-10).log10(),
             eikonal: eikonal.to_scalar()?,
+            curvature,
             foreground_prior: fg_prior,
             ground_prior,
             ground_keep_out,

@@ -10,9 +10,9 @@
 //! - `points.ply`: every sfm point in the sfm file's order, colours kept, scalars
 //!   `point_id`, `track_length`, `reprojection_error`, `label` (1 on the object, 0 not, so
 //!   that `label > 0` is the object: the foreground, plus points inside the segmentation's
-//!   region whose features side with the foreground, see `autorecon_decompose::object_points`)
-//!   and `state` (0 filtered, 1 background, 2 foreground; the PLY writer stores it as a float);
-//! - `box.json`: the tight box of the `label > 0` points (what is scored), ground plane
+//!   region whose features side with the foreground, see `autorecon_decompose::object_points`,
+//!   and the points there among them, `join_adjacent`) and `state` (0 filtered, 1 background, 2 foreground; the PLY writer stores it as a float);
+//! - `box.json`: the tight box of the `label > 0` points before `join_adjacent` (what is scored), ground plane
 //!   `[0, 0, 1, 0]`;
 //! - `region.json`: the enlarged box NeuS models as foreground, same format;
 //! - `ingest.json` and `sfm-report.json` (the sfm folder's report), when the sfm folder has
@@ -24,7 +24,7 @@ use std::time::Instant;
 use autorecon_api::ErrorCode;
 use autorecon_decompose::{
     DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, Method, decompose_points,
-    object_frame, object_points, refit_box,
+    join_adjacent, object_frame, object_points, refit_box,
 };
 use autorecon_features::{FeatureError, PointFeatures, aggregate};
 use autorecon_geometry::{BoxFile, CamerasFile, FrameEntry, OrientedBox, PointCloud, Sim3, ply};
@@ -105,7 +105,7 @@ impl From<&Sim3> for ObjectFrame {
     }
 }
 
-const LABELS_DOC: &str = "label: 1 object (foreground, or inside the region with features closer to the foreground's than to the background's), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
+const LABELS_DOC: &str = "label: 1 object (foreground, or inside the region with features closer to the foreground's than to the background's, or within two median spacings of such points), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
 
 fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
     StageError::Internal(format!("{what}: {err}"))
@@ -512,6 +512,7 @@ pub fn decompose_with_features(
         &d,
     );
     let d = refit_box(&cloud.positions, &object, &d, &params.post);
+    let object = join_adjacent(&cloud.positions, object, &d);
     step("decompose", t);
     if progress.should_stop() {
         return Err(StageError::Stopped);

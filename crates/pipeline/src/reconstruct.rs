@@ -59,6 +59,9 @@ pub struct ReconstructOptions {
     /// Overrides the preset's iteration count (tests, quick looks).
     pub iterations: Option<usize>,
     pub seed: u64,
+    /// Training settings to use instead of the preset's (`iterations` and `seed` still
+    /// apply).
+    pub train_config: Option<TrainConfig>,
     /// Where checkpoints go while training; a checkpoint found there with the same settings
     /// is resumed.
     pub checkpoint_dir: Option<PathBuf>,
@@ -72,6 +75,7 @@ impl Default for ReconstructOptions {
             preset: Preset::Preview,
             iterations: None,
             seed: 0,
+            train_config: None,
             checkpoint_dir: None,
             checkpoint_interval: crate::DEFAULT_CHECKPOINT_INTERVAL,
         }
@@ -80,7 +84,10 @@ impl Default for ReconstructOptions {
 
 impl ReconstructOptions {
     pub fn train_config(&self) -> TrainConfig {
-        let mut config = TrainConfig::preset(self.preset);
+        let mut config = self
+            .train_config
+            .clone()
+            .unwrap_or_else(|| TrainConfig::preset(self.preset));
         if let Some(n) = self.iterations {
             config.iterations = n;
         }
