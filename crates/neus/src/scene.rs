@@ -146,7 +146,7 @@ impl View {
 }
 
 /// A coarse occupancy grid over the domain's bounding cube: cells where the SDF may be close
-/// to or below zero. Rays are sampled only between their first and last occupied cells.
+/// to or below zero. A ray's foreground samples go to its occupied stretches only.
 #[derive(Debug, Clone)]
 pub struct OccupancyGrid {
     pub resolution: usize,
