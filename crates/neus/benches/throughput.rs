@@ -154,7 +154,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         candle_core::DType::F32,
         &Device::Cpu,
     )?;
-    let grid = autorecon_neus::HashGrid::from_table(grid_config, table.as_tensor().clone())?;
+    let mut grid = autorecon_neus::HashGrid::from_table(grid_config, table.as_tensor().clone())?;
+    // As in training: the table's gradient is collected outside the backward.
+    let _collected = grid.collect_gradient();
     let positions = Tensor::rand(0f32, 1f32, (n_fg, 3), &Device::Cpu)?;
     let hash = time(|| {
         let out = grid.forward(&positions).unwrap();

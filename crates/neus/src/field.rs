@@ -346,35 +346,12 @@ impl ForegroundField {
         laplacian: bool,
     ) -> candle_core::Result<(Tensor, Option<Tensor>)> {
         let n = positions.dim(0)?;
-        let device = positions.device();
-        let mut offsets = Vec::with_capacity(7 * 3);
-        for axis in 0..3 {
-            for sign in [1.0f32, -1.0] {
-                let mut o = [0f32; 3];
-                o[axis] = sign * h;
-                offsets.extend_from_slice(&o);
-            }
-        }
-        let shifts = if laplacian { 7 } else { 6 };
-        offsets.resize(shifts * 3, 0.0);
-        let offsets = Tensor::from_vec(offsets, (shifts, 1, 3), device)?;
-        let shifted = positions
-            .unsqueeze(0)?
-            .broadcast_add(&offsets)?
-            .reshape((shifts * n, 3))?;
-        let all = self.sdf(&shifted)?;
-        let s = all.narrow(0, 0, 6 * n)?.reshape((3, 2, n))?;
-        let plus = s.narrow(1, 0, 1)?.squeeze(1)?;
-        let minus = s.narrow(1, 1, 1)?.squeeze(1)?;
-        let gradient = ((&plus - &minus)? / (2.0 * h as f64))?.t()?;
-        let laplacian = if laplacian {
-            let centre = all.narrow(0, 6 * n, n)?;
-            let sum = (plus + minus)?.sum(0)?;
-            Some(((sum - (centre * 6.0)?)? / (h as f64 * h as f64))?)
-        } else {
-            None
-        };
-        Ok((gradient, laplacian))
+        let sdf = self.sdf(&difference_points(positions, h, laplacian)?)?;
+        derivatives_from(&sdf, n, h, laplacian)
+    }
+
+    pub(crate) fn grid_mut(&mut self) -> &mut HashGrid {
+        &mut self.grid
     }
 
     /// Encoding levels in use: the finer ones are switched off while training is coarse to
@@ -382,6 +359,59 @@ impl ForegroundField {
     pub fn set_active_levels(&mut self, levels: Option<usize>) {
         self.active_levels = levels.filter(|&k| k < self.grid.levels());
     }
+}
+
+/// The points whose SDF [`derivatives_from`] takes for the derivatives at `positions`
+/// `(n, 3)`: the six shifted by `±h` along each axis, in blocks of `n`, and with `laplacian`
+/// the positions themselves after them.
+pub fn difference_points(
+    positions: &Tensor,
+    h: f32,
+    laplacian: bool,
+) -> candle_core::Result<Tensor> {
+    let n = positions.dim(0)?;
+    let mut offsets = Vec::with_capacity(7 * 3);
+    for axis in 0..3 {
+        for sign in [1.0f32, -1.0] {
+            let mut o = [0f32; 3];
+            o[axis] = sign * h;
+            offsets.extend_from_slice(&o);
+        }
+    }
+    let shifts = difference_shifts(laplacian);
+    offsets.resize(shifts * 3, 0.0);
+    let offsets = Tensor::from_vec(offsets, (shifts, 1, 3), positions.device())?;
+    positions
+        .unsqueeze(0)?
+        .broadcast_add(&offsets)?
+        .reshape((shifts * n, 3))
+}
+
+/// How many points [`difference_points`] gives per position.
+pub fn difference_shifts(laplacian: bool) -> usize {
+    if laplacian { 7 } else { 6 }
+}
+
+/// The gradient `(n, 3)` and, with `laplacian`, the Laplacian `(n,)` from the SDF at the
+/// points of [`difference_points`] for `n` positions and step `h`.
+pub fn derivatives_from(
+    sdf: &Tensor,
+    n: usize,
+    h: f32,
+    laplacian: bool,
+) -> candle_core::Result<(Tensor, Option<Tensor>)> {
+    let s = sdf.narrow(0, 0, 6 * n)?.reshape((3, 2, n))?;
+    let plus = s.narrow(1, 0, 1)?.squeeze(1)?;
+    let minus = s.narrow(1, 1, 1)?.squeeze(1)?;
+    let gradient = ((&plus - &minus)? / (2.0 * h as f64))?.t()?;
+    let laplacian = if laplacian {
+        let centre = sdf.narrow(0, 6 * n, n)?;
+        let sum = (plus + minus)?.sum(0)?;
+        Some(((sum - (centre * 6.0)?)? / (h as f64 * h as f64))?)
+    } else {
+        None
+    };
+    Ok((gradient, laplacian))
 }
 
 /// A NeRF on a hash grid over `[0, 1]³`: a density network whose output also carries a
@@ -466,6 +496,10 @@ impl Nerf {
 pub struct BackgroundField(Nerf);
 
 impl BackgroundField {
+    pub(crate) fn grid_mut(&mut self) -> &mut HashGrid {
+        &mut self.0.grid
+    }
+
     pub fn new(
         config: &FieldConfig,
         varmap: &VarMap,
@@ -501,6 +535,10 @@ impl BackgroundField {
 pub struct GroundField(Nerf);
 
 impl GroundField {
+    pub(crate) fn grid_mut(&mut self) -> &mut HashGrid {
+        &mut self.0.grid
+    }
+
     pub fn new(
         config: &GroundConfig,
         varmap: &VarMap,

@@ -5,10 +5,15 @@
 //! finer ones through the spatial hash. The op's forward and backward run on the CPU with rayon;
 //! the backward gives the table's gradient (positions get none: normals and the eikonal term
 //! come from finite differences of the field).
+//!
+//! While training, a grid can collect its table's gradient in a [`TableGradient`] instead:
+//! every encoding of a step scatters into that one buffer, which the optimiser takes and
+//! clears, rather than candle's backward allocating, zeroing and adding a table-sized tensor
+//! for each encoding (tens of megabytes a step, on one thread).
 
-use std::sync::Arc;
+use std::sync::{Arc, Mutex, MutexGuard};
 
-use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -185,6 +190,7 @@ fn positions_of<'a>(
 
 struct Encode {
     layout: Arc<GridLayout>,
+    sink: Option<Arc<TableGradient>>,
 }
 
 impl CustomOp2 for Encode {
@@ -229,6 +235,19 @@ impl CustomOp2 for Encode {
         _res: &Tensor,
         grad_res: &Tensor,
     ) -> candle_core::Result<(Option<Tensor>, Option<Tensor>)> {
+        if let Some(sink) = &self.sink {
+            let positions = positions.contiguous()?;
+            let grad_res = grad_res.contiguous()?;
+            let (p_storage, p_layout) = positions.storage_and_layout();
+            let (g_storage, g_layout) = grad_res.storage_and_layout();
+            let (Storage::Cpu(p), Storage::Cpu(g)) = (&*p_storage, &*g_storage) else {
+                candle_core::bail!("hash grid: a table gradient is collected on the cpu only")
+            };
+            let (points, n) = positions_of(p, p_layout)?;
+            let grad_out = grad_out_of(g, g_layout, n, &self.layout)?;
+            scatter_gradient(&self.layout, points, grad_out, &mut sink.lock());
+            return Ok((None, None));
+        }
         let grad_table = positions.contiguous()?.apply_op2_no_bwd(
             &grad_res.contiguous()?,
             &EncodeBackward {
@@ -239,8 +258,60 @@ impl CustomOp2 for Encode {
     }
 }
 
-/// The table's gradient from the output's: each level scatters into its own slice, so levels
-/// run in parallel without atomics.
+/// The output gradient `(n, width)` as a slice.
+fn grad_out_of<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    n: usize,
+    grid: &GridLayout,
+) -> candle_core::Result<&'a [f32]> {
+    let width = grid.output_dim();
+    if layout.shape().dims2()? != (n, width) {
+        candle_core::bail!(
+            "hash grid: output gradient must be ({n}, {width}), got {:?}",
+            layout.shape()
+        )
+    }
+    contiguous_f32(storage, layout, "hash grid: output gradient")
+}
+
+/// Adds the table's gradient from the output's to `grad` (the table's size): each level
+/// scatters into its own slice, so levels run in parallel without atomics.
+fn scatter_gradient(layout: &GridLayout, positions: &[f32], grad_out: &[f32], grad: &mut [f32]) {
+    let f = layout.features;
+    let width = layout.output_dim();
+    let mut slices = Vec::with_capacity(layout.levels.len());
+    let mut rest = grad;
+    for level in &layout.levels {
+        let (head, tail) = rest.split_at_mut(level.size * f);
+        slices.push(head);
+        rest = tail;
+    }
+    let smoothstep = layout.smoothstep;
+    slices
+        .into_par_iter()
+        .zip(layout.levels.par_iter())
+        .enumerate()
+        .for_each(|(li, (slice, level))| {
+            let mut corners = [(0usize, 0f32); 8];
+            for (i, p) in positions.chunks_exact(3).enumerate() {
+                let g = &grad_out[i * width + li * f..i * width + (li + 1) * f];
+                if g.iter().all(|v| *v == 0.0) {
+                    continue;
+                }
+                level_corners(level, [p[0], p[1], p[2]], smoothstep, &mut corners);
+                for &(index, weight) in &corners {
+                    let local = index - level.offset;
+                    let dst = &mut slice[local * f..(local + 1) * f];
+                    for (d, gv) in dst.iter_mut().zip(g) {
+                        *d += weight * gv;
+                    }
+                }
+            }
+        });
+}
+
+/// The table's gradient from the output's, as a new tensor.
 struct EncodeBackward {
     layout: Arc<GridLayout>,
 }
@@ -258,46 +329,32 @@ impl CustomOp2 for EncodeBackward {
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
         let (positions, n) = positions_of(s1, l1)?;
-        let width = self.layout.output_dim();
-        if l2.shape().dims2()? != (n, width) {
-            candle_core::bail!(
-                "hash grid: output gradient must be ({n}, {width}), got {:?}",
-                l2.shape()
-            )
-        }
-        let grad_out = contiguous_f32(s2, l2, "hash grid: output gradient")?;
+        let grad_out = grad_out_of(s2, l2, n, &self.layout)?;
         let f = self.layout.features;
         let mut grad = vec![0f32; self.layout.entries * f];
-        let mut slices = Vec::with_capacity(self.layout.levels.len());
-        let mut rest = grad.as_mut_slice();
-        for level in &self.layout.levels {
-            let (head, tail) = rest.split_at_mut(level.size * f);
-            slices.push(head);
-            rest = tail;
-        }
-        let smoothstep = self.layout.smoothstep;
-        slices
-            .into_par_iter()
-            .zip(self.layout.levels.par_iter())
-            .enumerate()
-            .for_each(|(li, (slice, level))| {
-                let mut corners = [(0usize, 0f32); 8];
-                for (i, p) in positions.chunks_exact(3).enumerate() {
-                    let g = &grad_out[i * width + li * f..i * width + (li + 1) * f];
-                    if g.iter().all(|v| *v == 0.0) {
-                        continue;
-                    }
-                    level_corners(level, [p[0], p[1], p[2]], smoothstep, &mut corners);
-                    for &(index, weight) in &corners {
-                        let local = index - level.offset;
-                        let dst = &mut slice[local * f..(local + 1) * f];
-                        for (d, gv) in dst.iter_mut().zip(g) {
-                            *d += weight * gv;
-                        }
-                    }
-                }
-            });
+        scatter_gradient(&self.layout, positions, grad_out, &mut grad);
         Ok((CpuStorage::F32(grad), Shape::from((self.layout.entries, f))))
+    }
+}
+
+/// A table's gradient collected over a training step's encodings, outside candle's backward.
+#[derive(Debug)]
+pub struct TableGradient {
+    values: Mutex<Vec<f32>>,
+}
+
+impl TableGradient {
+    fn new(len: usize) -> Self {
+        Self {
+            values: Mutex::new(vec![0.0; len]),
+        }
+    }
+
+    /// The gradient so far, the table's size, row-major; whoever takes it clears what it used.
+    pub fn lock(&self) -> MutexGuard<'_, Vec<f32>> {
+        self.values
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 }
 
@@ -306,6 +363,7 @@ impl CustomOp2 for EncodeBackward {
 pub struct HashGrid {
     layout: Arc<GridLayout>,
     table: Tensor,
+    sink: Option<Arc<TableGradient>>,
 }
 
 impl HashGrid {
@@ -320,7 +378,11 @@ impl HashGrid {
                 table.dims()
             )
         }
-        Ok(Self { layout, table })
+        Ok(Self {
+            layout,
+            table,
+            sink: None,
+        })
     }
 
     pub fn layout(&self) -> &GridLayout {
@@ -339,12 +401,22 @@ impl HashGrid {
         self.layout.levels.len()
     }
 
+    /// From now on the table's gradient goes to the returned buffer, not to candle's
+    /// backward (which then gives the table none); calling it again gives the same buffer.
+    pub fn collect_gradient(&mut self) -> Arc<TableGradient> {
+        let len = self.layout.entries * self.layout.features;
+        self.sink
+            .get_or_insert_with(|| Arc::new(TableGradient::new(len)))
+            .clone()
+    }
+
     /// Encodes `(n, 3)` positions in the unit cube (clamped) into `(n, levels × features)`.
     pub fn forward(&self, positions: &Tensor) -> candle_core::Result<Tensor> {
         positions.contiguous()?.apply_op2(
             &self.table,
             Encode {
                 layout: self.layout.clone(),
+                sink: self.sink.clone(),
             },
         )
     }
@@ -487,6 +559,58 @@ mod tests {
             }
             assert!(checked > 10, "too few touched rows checked: {checked}");
         }
+    }
+
+    #[test]
+    fn a_collected_gradient_is_the_backward_one_summed_over_encodings() {
+        let config = small_config();
+        let (var, grid) = random_grid(&config, 4);
+        let mut rng = StdRng::seed_from_u64(5);
+        let batch = |rng: &mut StdRng, n: usize| {
+            let points: Vec<f32> = (0..n * 3).map(|_| rng.random_range(0.0..1.0)).collect();
+            Tensor::from_vec(points, (n, 3), &Device::Cpu).unwrap()
+        };
+        let (a, b) = (batch(&mut rng, 50), batch(&mut rng, 30));
+        let loss = |g: &HashGrid| {
+            let first = g.forward(&a).unwrap().sqr().unwrap().sum_all().unwrap();
+            let second = (g.forward(&b).unwrap() * 3.0).unwrap().sum_all().unwrap();
+            (first + second).unwrap()
+        };
+        let expected: Vec<f32> = loss(&grid)
+            .backward()
+            .unwrap()
+            .get(var.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+
+        let mut collecting = grid.clone();
+        let sink = collecting.collect_gradient();
+        assert!(Arc::ptr_eq(&sink, &collecting.collect_gradient()));
+        let grads = loss(&collecting).backward().unwrap();
+        assert!(
+            grads.get(var.as_tensor()).is_none(),
+            "the backward gives none"
+        );
+        let collected = sink.lock().clone();
+        assert_eq!(collected.len(), expected.len());
+        assert!(expected.iter().any(|g| *g != 0.0));
+        for (i, (c, e)) in collected.iter().zip(&expected).enumerate() {
+            assert!(
+                (c - e).abs() <= 1e-5 * (1.0 + e.abs()),
+                "entry {i}: {c} vs {e}"
+            );
+        }
+        // The grid it was cloned from still gives its gradient to the backward.
+        assert!(
+            loss(&grid)
+                .backward()
+                .unwrap()
+                .get(var.as_tensor())
+                .is_some()
+        );
     }
 
     fn grid_with(config: &HashGridConfig, table: &[Vec<f32>]) -> HashGrid {

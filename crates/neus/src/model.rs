@@ -20,6 +20,7 @@ use crate::field::{
     BackgroundField, FieldConfig, ForegroundField, GroundField, SH_DIM, init_rng,
     spherical_harmonics,
 };
+use crate::hashgrid::HashGrid;
 use crate::scene::{Domain, GroundSlab, OccupancyGrid};
 
 /// Transmittance below which the rest of a ray is not evaluated.
@@ -164,9 +165,11 @@ fn widen(
     }
 }
 
-/// What rendering a batch gives: `(rays, 5)` as the composite op's output.
+/// What rendering a batch gives: `(rays, 5)` as the composite op's output, and the SDF at
+/// the extra points given to [`SceneModel::render_with`].
 pub struct Rendered {
     pub composite: Tensor,
+    pub extra_sdf: Option<Tensor>,
 }
 
 pub struct SceneModel {
@@ -210,6 +213,18 @@ impl SceneModel {
         })
     }
 
+    /// The hash grids with the names of their tables' variables.
+    pub(crate) fn hash_grids_mut(&mut self) -> Vec<(&'static str, &mut HashGrid)> {
+        let mut grids = vec![
+            ("fg.grid.table", self.foreground.grid_mut()),
+            ("bg.grid.table", self.background.grid_mut()),
+        ];
+        if let Some((ground, _)) = &mut self.ground {
+            grids.push(("ground.grid.table", ground.grid_mut()));
+        }
+        grids
+    }
+
     /// Foreground sample points of each ray (`nf + 1` per ray), shifted by `shifts` of a step.
     fn foreground_points(&self, rays: &RayBatch, shifts: &[f32]) -> Vec<f32> {
         let nf = self.render.foreground_samples;
@@ -244,6 +259,18 @@ impl SceneModel {
         rays: &RayBatch,
         jitter: Option<&mut dyn rand::RngCore>,
     ) -> candle_core::Result<Rendered> {
+        self.render_with(rays, jitter, None)
+    }
+
+    /// [`SceneModel::render`], also evaluating the SDF at `extra` points `(m, 3)` in the same
+    /// pass over the foreground network: one pass, so one gradient of its tables and weights
+    /// to accumulate in the backward instead of one per evaluation.
+    pub fn render_with(
+        &self,
+        rays: &RayBatch,
+        jitter: Option<&mut dyn rand::RngCore>,
+        extra: Option<&Tensor>,
+    ) -> candle_core::Result<Rendered> {
         let r = rays.len();
         let nf = self.render.foreground_samples;
         let nb = self.render.background_samples;
@@ -267,7 +294,24 @@ impl SceneModel {
             (r * (nf + 1), 3),
             device,
         )?;
-        let (sdf, feature) = self.foreground.geometry(&fg_points)?;
+        let n_fg = r * (nf + 1);
+        let (sdf, feature, extra_sdf) = match extra {
+            Some(extra) => {
+                let m = extra.dim(0)?;
+                let (sdf, feature) = self
+                    .foreground
+                    .geometry(&Tensor::cat(&[&fg_points, extra], 0)?)?;
+                (
+                    sdf.narrow(0, 0, n_fg)?,
+                    feature.narrow(0, 0, n_fg)?,
+                    Some(sdf.narrow(0, n_fg, m)?),
+                )
+            }
+            None => {
+                let (sdf, feature) = self.foreground.geometry(&fg_points)?;
+                (sdf, feature, None)
+            }
+        };
         let fg_alpha = self.foreground_alpha(&sdf, r)?;
 
         let alpha_values: Vec<f32> = fg_alpha.detach().flatten_all()?.to_vec1()?;
@@ -348,6 +392,7 @@ impl SceneModel {
             };
             return Ok(Rendered {
                 composite: composite_with(&alpha, &rgb, widen(foreground, r, front, nb))?,
+                extra_sdf,
             });
         }
 
@@ -396,6 +441,7 @@ impl SceneModel {
                 &Tensor::cat(&[&front_rgb, &bg_rgb], 1)?,
                 widen(foreground, r, front, nb),
             )?,
+            extra_sdf,
         })
     }
 
@@ -764,6 +810,48 @@ mod tests {
         let table = grads.get(data["ground.grid.table"].as_tensor()).unwrap();
         let magnitude: f32 = table.abs().unwrap().sum_all().unwrap().to_scalar().unwrap();
         assert!(magnitude > 0.0, "the ground's table learns");
+    }
+
+    #[test]
+    fn extra_points_share_the_rendering_pass_and_change_nothing_else() {
+        let domain =
+            Domain::from_bounds(Vector3::new(-1.0, -1.0, 0.0), Vector3::new(1.0, 1.0, 2.0));
+        let render = RenderConfig {
+            foreground_samples: 24,
+            background_samples: 8,
+            ..RenderConfig::default()
+        };
+        let model = SceneModel::new(&small_field(), render, domain, &Device::Cpu, 5).unwrap();
+        let occupancy = OccupancyGrid::full(16, &domain);
+        let batch = rays(&domain, &occupancy);
+        let extra = Tensor::new(
+            &[
+                [0.1f32, 0.2, -0.3],
+                [0.5, -0.5, 0.4],
+                [0.0, 0.0, 0.0],
+                [-0.9, 0.7, 0.9],
+            ],
+            &Device::Cpu,
+        )
+        .unwrap();
+        let plain = model.render(&batch, None).unwrap();
+        assert!(plain.extra_sdf.is_none());
+        let shared = model.render_with(&batch, None, Some(&extra)).unwrap();
+        let max_difference = |a: &Tensor, b: &Tensor| -> f32 {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap()
+        };
+        assert!(max_difference(&plain.composite, &shared.composite) < 1e-5);
+        let sdf = shared.extra_sdf.unwrap();
+        assert_eq!(sdf.dims(), [4]);
+        let alone = model.foreground.sdf(&extra).unwrap();
+        assert!(max_difference(&sdf, &alone) < 1e-5);
     }
 
     #[test]

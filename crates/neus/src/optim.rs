@@ -1,13 +1,17 @@
 //! Adam on host memory. Hash-grid tables are updated lazily: an entry whose gradient is
 //! exactly zero this step (no sample touched it) keeps its value and moments, as Instant-NGP
-//! does, which also keeps a large table's step cheap.
+//! does, which also keeps a large table's step cheap. A table whose grid collects its own
+//! gradient ([`TableGradient`]) is updated from that buffer, which the step clears.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, Device, InplaceOp2, Layout, Tensor, Var, bail};
+use candle_core::{CpuStorage, Device, InplaceOp1, InplaceOp2, Layout, Tensor, Var, bail};
 use rayon::prelude::*;
+
+use crate::hashgrid::TableGradient;
 
 struct Slot {
     name: String,
@@ -17,6 +21,7 @@ struct Slot {
     sparse: bool,
     lr_scale: f64,
     eps: f32,
+    collected: Option<Arc<TableGradient>>,
 }
 
 pub struct Adam {
@@ -48,7 +53,20 @@ impl Adam {
             sparse,
             lr_scale,
             eps: if sparse { 1e-15 } else { 1e-8 },
+            collected: None,
         });
+    }
+
+    /// Takes the gradient of the variable added as `name` from `gradient` (its grid collects
+    /// it) instead of from the backward's gradients; false when there is no such variable.
+    pub fn collect_from(&mut self, name: &str, gradient: Arc<TableGradient>) -> bool {
+        match self.slots.iter_mut().find(|slot| slot.name == name) {
+            Some(slot) => {
+                slot.collected = Some(gradient);
+                true
+            }
+            None => false,
+        }
     }
 
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> candle_core::Result<()> {
@@ -57,6 +75,24 @@ impl Adam {
         let c1 = 1.0 - b1.powi(self.steps);
         let c2 = 1.0 - b2.powi(self.steps);
         for slot in &mut self.slots {
+            if let Some(collected) = &slot.collected {
+                let mut grad = collected.lock();
+                let update = AdamUpdate {
+                    moments: RefCell::new((&mut slot.first, &mut slot.second)),
+                    rate: (lr * slot.lr_scale) as f32,
+                    b1,
+                    b2,
+                    c1,
+                    c2,
+                    eps: slot.eps,
+                    sparse: slot.sparse,
+                };
+                slot.var.as_tensor().inplace_op1(&CollectedUpdate {
+                    update,
+                    grad: RefCell::new(&mut grad),
+                })?;
+                continue;
+            }
             let Some(grad) = grads.get(slot.var.as_tensor()) else {
                 continue;
             };
@@ -194,6 +230,36 @@ impl InplaceOp2 for AdamUpdate<'_> {
     }
 }
 
+/// [`AdamUpdate`] from a collected gradient, which it leaves zero.
+struct CollectedUpdate<'a, 'g> {
+    update: AdamUpdate<'a>,
+    grad: RefCell<&'g mut Vec<f32>>,
+}
+
+impl InplaceOp1 for CollectedUpdate<'_, '_> {
+    fn name(&self) -> &'static str {
+        "adam-collected"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> candle_core::Result<()> {
+        let CpuStorage::F32(theta) = s else {
+            bail!("adam: f32 parameters expected")
+        };
+        let Some((p0, p1)) = l.contiguous_offsets() else {
+            bail!("adam: contiguous parameters expected")
+        };
+        let mut grad = self.grad.borrow_mut();
+        self.update.apply(&mut theta[p0..p1], &grad)?;
+        grad.par_chunks_mut(16_384).for_each(|chunk| {
+            chunk
+                .iter_mut()
+                .filter(|g| **g != 0.0)
+                .for_each(|g| *g = 0.0)
+        });
+        Ok(())
+    }
+}
+
 impl AdamUpdate<'_> {
     fn apply(&self, theta: &mut [f32], g: &[f32]) -> candle_core::Result<()> {
         let mut moments = self.moments.borrow_mut();
@@ -274,6 +340,63 @@ mod tests {
         let t: Vec<f32> = table.as_tensor().to_vec1().unwrap();
         assert!(d.iter().all(|x| x.abs() < 0.05), "{d:?}");
         assert!(t[0].abs() < 0.05 && t[1] == 5.0, "{t:?}");
+    }
+
+    #[test]
+    fn a_collected_table_gradient_steps_as_the_backward_one_and_is_cleared() {
+        use crate::hashgrid::{GridLayout, HashGrid, HashGridConfig};
+        let config = HashGridConfig {
+            levels: 3,
+            log2_table_size: 8,
+            base_resolution: 2,
+            finest_resolution: 16,
+            ..HashGridConfig::default()
+        };
+        let entries = GridLayout::new(&config).entries();
+        let start = Tensor::rand(-0.1f32, 0.1, (entries, 2), &Device::Cpu).unwrap();
+        let points = Tensor::rand(0f32, 1.0, (40, 3), &Device::Cpu).unwrap();
+        let mut tables = Vec::new();
+        let mut sink = None;
+        for collect in [false, true] {
+            let var = Var::from_tensor(&start).unwrap();
+            let mut grid = HashGrid::from_table(&config, var.as_tensor().clone()).unwrap();
+            let mut adam = Adam::new();
+            adam.add("grid.table", var.clone(), true, 1.0);
+            if collect {
+                let gradient = grid.collect_gradient();
+                assert!(adam.collect_from("grid.table", gradient.clone()));
+                assert!(!adam.collect_from("other", gradient.clone()));
+                sink = Some(gradient);
+            }
+            for _ in 0..3 {
+                let loss = grid
+                    .forward(&points)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap();
+                adam.step(&loss.backward().unwrap(), 0.01).unwrap();
+            }
+            tables.push(
+                var.as_tensor()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap(),
+            );
+        }
+        let before: Vec<f32> = start.flatten_all().unwrap().to_vec1().unwrap();
+        let moved = tables[0]
+            .iter()
+            .zip(&before)
+            .filter(|(a, b)| a != b)
+            .count();
+        assert!(moved > 10, "{moved} entries moved");
+        for (a, b) in tables[0].iter().zip(&tables[1]) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+        assert!(sink.unwrap().lock().iter().all(|g| *g == 0.0));
     }
 
     #[test]

@@ -10,11 +10,16 @@ use serde::{Deserialize, Serialize};
 
 use crate::composite::{FOREGROUND_OPACITY, RED};
 use crate::error::NeusError;
-use crate::field::{FieldConfig, all_finite};
+use crate::field::{
+    FieldConfig, all_finite, derivatives_from, difference_points, difference_shifts,
+};
 use crate::hashgrid::HashGridConfig;
 use crate::model::{RayBatch, RenderConfig, SceneModel};
 use crate::optim::Adam;
 use crate::scene::{Domain, OccupancyGrid, View};
+
+/// Step of the central differences that give the eikonal term's gradient (normalised units).
+const DIFFERENCE_STEP: f32 = 4e-3;
 
 /// One view with its image: `rgb` holds `width × height × 3` values in [0, 1], rows top first.
 #[derive(Debug, Clone)]
@@ -238,7 +243,7 @@ impl Trainer {
                 )));
             }
         }
-        let model = SceneModel::new(
+        let mut model = SceneModel::new(
             &config.field,
             config.render.clone(),
             domain,
@@ -274,6 +279,12 @@ impl Trainer {
             );
         }
         drop(data);
+        if device.is_cpu() {
+            for (name, grid) in model.hash_grids_mut() {
+                let collected = adam.collect_from(name, grid.collect_gradient());
+                debug_assert!(collected, "{name} is a variable");
+            }
+        }
         let rng = StdRng::seed_from_u64(config.seed ^ 0x9e37_79b9_7f4a_7c15);
         Ok(Self {
             model,
@@ -424,8 +435,31 @@ impl Trainer {
         let device = self.model.device.clone();
         let r = rays.len();
         let target = Tensor::from_vec(target, (r, 3), &device)?;
+        // The SDF at the eikonal and prior points is evaluated in the rendering's pass.
+        let eik_points = self.random_domain_points(c.eikonal_points);
+        let eik_points = Tensor::from_vec(eik_points, (c.eikonal_points, 3), &device)?;
+        let with_laplacian = c.curvature_weight > 0.0;
+        let mut extra = vec![difference_points(
+            &eik_points,
+            DIFFERENCE_STEP,
+            with_laplacian,
+        )?];
+        let prior_w = self.prior_weight();
+        let mut priors = Vec::new();
+        if prior_w > 0.0 {
+            for ground in [false, true] {
+                if let Some((p, threshold)) = self.prior_batch(ground) {
+                    extra.push(p);
+                    priors.push((ground, threshold));
+                }
+            }
+        }
+        let extra = Tensor::cat(&extra, 0)?;
         let mut jitter = StdRng::seed_from_u64(self.rng.random());
-        let rendered = self.model.render(&rays, Some(&mut jitter))?;
+        let rendered = self
+            .model
+            .render_with(&rays, Some(&mut jitter), Some(&extra))?;
+        let extra_sdf = rendered.extra_sdf.clone().expect("extra points were given");
         let rgb = rendered.composite.narrow(1, RED, 3)?;
         let residual = (rgb - &target)?;
         let color_l1 = residual.abs()?.mean_all()?;
@@ -433,12 +467,13 @@ impl Trainer {
         let mut loss = color_l1.clone();
 
         lap(&mut seconds.render);
-        let eik_points = self.random_domain_points(c.eikonal_points);
-        let eik_points = Tensor::from_vec(eik_points, (c.eikonal_points, 3), &device)?;
-        let (grad, laplacian) =
-            self.model
-                .foreground
-                .sdf_derivatives(&eik_points, 4e-3, c.curvature_weight > 0.0)?;
+        let eik_count = difference_shifts(with_laplacian) * c.eikonal_points;
+        let (grad, laplacian) = derivatives_from(
+            &extra_sdf.narrow(0, 0, eik_count)?,
+            c.eikonal_points,
+            DIFFERENCE_STEP,
+            with_laplacian,
+        )?;
         let eikonal = ((grad.sqr()?.sum(1)? + 1e-10)?.sqrt()? - 1.0)?
             .sqr()?
             .mean_all()?;
@@ -450,24 +485,29 @@ impl Trainer {
             loss = (loss + (term * c.curvature_weight)?)?;
         }
 
-        let prior_w = self.prior_weight();
         let mut fg_prior = 0f32;
         let mut ground_prior = 0f32;
-        if prior_w > 0.0 {
-            if let Some((p, tau)) = self.prior_batch(false) {
-                let term = (self.model.foreground.sdf(&p)?.abs()? - tau)?
-                    .relu()?
-                    .mean_all()?;
-                fg_prior = term.to_scalar()?;
-                loss = (loss + (term * prior_w)?)?;
+        let mut next = eik_count;
+        for (ground, threshold) in priors {
+            let n = threshold.dim(0)?;
+            let distance = extra_sdf.narrow(0, next, n)?.abs()?;
+            next += n;
+            // L_fg pulls object points within their threshold of the surface, L_g pushes
+            // ground points beyond theirs.
+            let term = if ground {
+                (threshold - distance)?
+            } else {
+                (distance - threshold)?
             }
-            if let Some((p, theta)) = self.prior_batch(true) {
-                let term = (theta - self.model.foreground.sdf(&p)?.abs()?)?
-                    .relu()?
-                    .mean_all()?;
-                ground_prior = term.to_scalar()?;
-                loss = (loss + (term * prior_w)?)?;
+            .relu()?
+            .mean_all()?;
+            let value = term.to_scalar()?;
+            if ground {
+                ground_prior = value;
+            } else {
+                fg_prior = value;
             }
+            loss = (loss + (term * prior_w)?)?;
         }
         let mut ground_keep_out = 0f32;
         if c.ground_keep_out_weight > 0.0 && self.model.ground.is_some() {
