@@ -75,26 +75,12 @@ impl Adam {
         let c1 = 1.0 - b1.powi(self.steps);
         let c2 = 1.0 - b2.powi(self.steps);
         for slot in &mut self.slots {
-            if let Some(collected) = &slot.collected {
-                let mut grad = collected.lock();
-                let update = AdamUpdate {
-                    moments: RefCell::new((&mut slot.first, &mut slot.second)),
-                    rate: (lr * slot.lr_scale) as f32,
-                    b1,
-                    b2,
-                    c1,
-                    c2,
-                    eps: slot.eps,
-                    sparse: slot.sparse,
-                };
-                slot.var.as_tensor().inplace_op1(&CollectedUpdate {
-                    update,
-                    grad: RefCell::new(&mut grad),
-                })?;
-                continue;
-            }
-            let Some(grad) = grads.get(slot.var.as_tensor()) else {
-                continue;
+            let grad = match &slot.collected {
+                Some(_) => None,
+                None => match grads.get(slot.var.as_tensor()) {
+                    Some(grad) => Some(grad),
+                    None => continue,
+                },
             };
             let update = AdamUpdate {
                 moments: RefCell::new((&mut slot.first, &mut slot.second)),
@@ -105,6 +91,18 @@ impl Adam {
                 c2,
                 eps: slot.eps,
                 sparse: slot.sparse,
+            };
+            let Some(grad) = grad else {
+                let collected = slot
+                    .collected
+                    .as_ref()
+                    .expect("no gradient but a collected one");
+                let mut grad = collected.lock();
+                slot.var.as_tensor().inplace_op1(&CollectedUpdate {
+                    update,
+                    grad: RefCell::new(&mut grad),
+                })?;
+                continue;
             };
             if slot.var.device().is_cpu() {
                 slot.var
