@@ -234,6 +234,7 @@ pub struct ForegroundField {
     variance: Tensor,
     features: usize,
     active_levels: Option<usize>,
+    inv_s_cap: Option<f32>,
 }
 
 impl ForegroundField {
@@ -297,6 +298,7 @@ impl ForegroundField {
             variance,
             features: config.geometry_features,
             active_levels: None,
+            inv_s_cap: None,
         })
     }
 
@@ -329,7 +331,14 @@ impl ForegroundField {
 
     /// NeuS's inverse standard deviation, `(1,)`.
     pub fn inv_s(&self) -> candle_core::Result<Tensor> {
-        (&self.variance * 10.0)?.exp()?.clamp(1.0, 1e5)
+        let cap = self.inv_s_cap.unwrap_or(1e5).min(1e5);
+        (&self.variance * 10.0)?.exp()?.clamp(1.0, cap)
+    }
+
+    /// Holds the inverse standard deviation at or below `cap` (`None`: only the fixed bound);
+    /// a capped value passes no gradient to the learned variance.
+    pub fn set_inv_s_cap(&mut self, cap: Option<f32>) {
+        self.inv_s_cap = cap;
     }
 
     /// The SDF's gradient by central differences of step `h`, `(n, 3)`.

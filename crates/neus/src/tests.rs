@@ -241,3 +241,39 @@ fn an_empty_field_and_bad_inputs_are_reported() {
         Err(NeusError::RegionNotSeen)
     ));
 }
+
+#[test]
+fn a_capped_inverse_deviation_follows_its_ramp_and_is_free_after_it() {
+    let size = (32, 24);
+    let domain = domain();
+    let config = TrainConfig {
+        inv_s_cap_start: 5.0,
+        inv_s_cap_end: 10.0,
+        inv_s_cap_ramp: 0.5,
+        ..tiny_config(20)
+    };
+    let mut trainer = Trainer::new(
+        images(2, size),
+        domain,
+        priors(&domain),
+        config,
+        &Device::Cpu,
+    )
+    .unwrap();
+    // The variance starts at 0.3, so inv_s = e³ ≈ 20.1, over the whole ramp's cap; capped,
+    // it learns nothing, so the first free step starts from e³ and moves it by one small step.
+    let free = 3f32.exp();
+    for step in 0..11 {
+        let stats = trainer.train_step().unwrap();
+        let (expected, tolerance) = if step < 10 {
+            (5.0 * 2f32.powf(step as f32 / 10.0), 1e-3)
+        } else {
+            (free, 2e-2)
+        };
+        assert!(
+            (stats.inv_s - expected).abs() < tolerance * expected,
+            "step {step}: inv_s {} against {expected}",
+            stats.inv_s
+        );
+    }
+}

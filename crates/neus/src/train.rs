@@ -103,6 +103,16 @@ pub struct TrainConfig {
     /// field off the object's lower part (not annealed).
     #[serde(default)]
     pub ground_keep_out_weight: f64,
+    /// Sharpness schedule: NeuS's inverse standard deviation is held below a cap that grows
+    /// geometrically from `inv_s_cap_start` to `inv_s_cap_end` over `inv_s_cap_ramp` of
+    /// training and is free afterwards, so that the surface still feels rays that pass near
+    /// it while it settles (ramp 0: never capped).
+    #[serde(default)]
+    pub inv_s_cap_start: f64,
+    #[serde(default)]
+    pub inv_s_cap_end: f64,
+    #[serde(default)]
+    pub inv_s_cap_ramp: f64,
     pub occupancy_resolution: usize,
     pub occupancy_every: usize,
     pub occupancy_start: usize,
@@ -130,6 +140,9 @@ impl TrainConfig {
             prior_points: 1024,
             opacity_weight: 0.01,
             ground_keep_out_weight: 0.1,
+            inv_s_cap_start: 0.0,
+            inv_s_cap_end: 0.0,
+            inv_s_cap_ramp: 0.0,
             occupancy_resolution: 64,
             occupancy_every: 16,
             occupancy_start: 200,
@@ -325,6 +338,17 @@ impl Trainer {
         c.prior_weight * 0.5 * (1.0 + (std::f64::consts::PI * self.step as f64 / end).cos())
     }
 
+    /// The cap on the inverse standard deviation at this step (`None`: free).
+    fn inv_s_cap(&self) -> Option<f32> {
+        let c = &self.config;
+        let end = c.inv_s_cap_ramp * c.iterations as f64;
+        if end <= 0.0 || self.step as f64 >= end || c.inv_s_cap_start <= 0.0 {
+            return None;
+        }
+        let (from, to) = (c.inv_s_cap_start, c.inv_s_cap_end.max(c.inv_s_cap_start));
+        Some((from * (to / from).powf(self.step as f64 / end)) as f32)
+    }
+
     /// Encoding levels the SDF uses at this step (`None`: all).
     fn active_levels(&self) -> Option<usize> {
         let c = &self.config;
@@ -427,6 +451,8 @@ impl Trainer {
         };
         let levels = self.active_levels();
         self.model.foreground.set_active_levels(levels);
+        let inv_s_cap = self.inv_s_cap();
+        self.model.foreground.set_inv_s_cap(inv_s_cap);
         if self.step >= c.occupancy_start && self.step.is_multiple_of(c.occupancy_every) {
             self.update_occupancy()?;
         }
@@ -542,6 +568,7 @@ impl Trainer {
         self.step += 1;
         if self.is_done() {
             self.model.foreground.set_active_levels(None);
+            self.model.foreground.set_inv_s_cap(None);
         }
         let l1: f32 = color_l1.to_scalar()?;
         Ok(StepStats {

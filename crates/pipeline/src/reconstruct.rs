@@ -361,8 +361,8 @@ pub fn run_train(
             progress.report(
                 step as f64 / config.iterations as f64,
                 &format!(
-                    "reconstruct: step {step}/{}, psnr {:.1}",
-                    config.iterations, stats.psnr
+                    "reconstruct: step {step}/{}, psnr {:.1}, inv_s {:.0}",
+                    config.iterations, stats.psnr, stats.inv_s
                 ),
             );
         }
