@@ -150,8 +150,14 @@ impl TrainConfig {
             seed: 0,
         };
         match preset {
+            // The surface starts inside the object and grows out: a free inv_s climbs past
+            // 100 in a sixth of preview's steps and the surface stops short of the object's
+            // top, so it is held under a cap that rises to 300 over 60 % of training.
             Preset::Preview => Self {
                 field: field_at_finest_1024(17),
+                inv_s_cap_start: 20.0,
+                inv_s_cap_end: 300.0,
+                inv_s_cap_ramp: 0.6,
                 ..base
             },
             // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU.
