@@ -27,7 +27,7 @@ for arg in "$@"; do
 done
 
 if cargo nextest --version >/dev/null 2>&1; then
-    # The `test` cargo profile: our crates at opt-level 1, dependencies at 3 (Cargo.toml).
+    # The `test` cargo profile: opt-level 1, the numeric code at 3 (Cargo.toml).
     exec cargo nextest run "${scope[@]}" --cargo-profile test --no-fail-fast "$@"
 else
     echo "test.sh: cargo-nextest not found (scripts/setup.sh installs it), using cargo test" >&2

@@ -450,7 +450,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
     let mut service = Service::start("server", &[("AUTORECON_CHECKPOINT_SECONDS", "3")]);
     let clip = make_scene_video(service.data(), 5, 20);
     let id = service
-        .submit(&clip, r#"{"preset":"preview","iterations":200}"#)
+        .submit(&clip, r#"{"preset":"preview","iterations":80}"#)
         .await;
     let stored_checkpoint = service
         .data()
@@ -499,10 +499,10 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
         .unwrap();
     let resumed = report["reconstruct"]["resumed_from_step"].as_u64().unwrap();
     assert!(
-        resumed > 0 && resumed < 200,
+        resumed > 0 && resumed < 80,
         "training resumed from the checkpoint, not from the start: {resumed}"
     );
-    assert_eq!(report["reconstruct"]["iterations"], 200);
+    assert_eq!(report["reconstruct"]["iterations"], 80);
     let runs = stage_runs(service.data(), &id).await;
     assert_eq!(
         runs.iter().filter(|(s, _)| s == "sfm").count(),

@@ -21,7 +21,8 @@ use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions};
-use sqlx::{AnyPool, Executor};
+use sqlx::migrate::{Migration, MigrationType, Migrator};
+use sqlx::{AnyPool, Executor, SqlSafeStr};
 
 pub use deliveries::{Delivery, DeliveryAttempt, DeliveryResult, DeliveryState};
 pub use keys::{ApiKey, CreatedKey, KeyLimits, hash_secret};
@@ -61,8 +62,36 @@ pub struct JobStore {
     backend: Backend,
 }
 
-static SQLITE_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations/sqlite");
-static POSTGRES_MIGRATIONS: sqlx::migrate::Migrator = sqlx::migrate!("../../migrations/postgres");
+/// The schema's migrations, `migrations/{sqlite,postgres}/NNNN_NAME.sql`: (version, name,
+/// SQLite text, PostgreSQL text). Version and checksum are what sqlx records in
+/// `_sqlx_migrations`, so a database migrated by any earlier build stays valid.
+const MIGRATIONS: &[(i64, &str, &str, &str)] = &[(
+    1,
+    "init",
+    include_str!("../../../migrations/sqlite/0001_init.sql"),
+    include_str!("../../../migrations/postgres/0001_init.sql"),
+)];
+
+fn migrator(backend: Backend) -> Migrator {
+    Migrator::with_migrations(
+        MIGRATIONS
+            .iter()
+            .map(|&(version, name, sqlite, postgres)| {
+                let sql = match backend {
+                    Backend::Sqlite => sqlite,
+                    Backend::Postgres => postgres,
+                };
+                Migration::new(
+                    version,
+                    name.into(),
+                    MigrationType::Simple,
+                    sql.into_sql_str(),
+                    false,
+                )
+            })
+            .collect(),
+    )
+}
 
 impl JobStore {
     /// Connects and applies pending migrations. `sqlite://PATH` creates the file when
@@ -111,10 +140,7 @@ impl JobStore {
                     .await?
             }
         };
-        match backend {
-            Backend::Sqlite => SQLITE_MIGRATIONS.run(&pool).await?,
-            Backend::Postgres => POSTGRES_MIGRATIONS.run(&pool).await?,
-        }
+        migrator(backend).run(&pool).await?;
         Ok(Self { pool, backend })
     }
 
@@ -151,4 +177,24 @@ pub fn now_ms() -> i64 {
 
 pub(crate) fn duration_ms(d: Duration) -> i64 {
     i64::try_from(d.as_millis()).unwrap_or(i64::MAX)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn every_migration_file_is_listed_once_in_order() {
+        let listed: Vec<String> = super::MIGRATIONS
+            .iter()
+            .map(|(version, name, ..)| format!("{version:04}_{name}.sql"))
+            .collect();
+        for backend in ["sqlite", "postgres"] {
+            let dir = format!("{}/../../migrations/{backend}", env!("CARGO_MANIFEST_DIR"));
+            let mut files: Vec<String> = std::fs::read_dir(&dir)
+                .unwrap()
+                .map(|entry| entry.unwrap().file_name().into_string().unwrap())
+                .collect();
+            files.sort();
+            assert_eq!(files, listed, "{dir}");
+        }
+    }
 }
