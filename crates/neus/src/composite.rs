@@ -4,7 +4,8 @@
 //! ordered along each ray, with which of them are the foreground field's (the first few of
 //! each row, or any marked set where other fields' samples lie between). Output `(rays, 5)`:
 //! colour, total opacity, foreground opacity. The backward pass is the usual
-//! suffix recursion, without dividing by `1 − α`.
+//! suffix recursion, without dividing by `1 − α`, and gives samples behind a transmittance of
+//! [`MIN_TRANSMITTANCE`] exactly zero gradient.
 
 use std::sync::Arc;
 
@@ -17,6 +18,11 @@ use crate::cpu::contiguous_f32;
 pub const RED: usize = 0;
 pub const OPACITY: usize = 3;
 pub const FOREGROUND_OPACITY: usize = 4;
+
+/// Transmittance below which a sample's contribution is negligible: the renderer does not
+/// evaluate its colour and the backward gives it no gradient, so that the networks' backward
+/// passes (the hash tables' scatter above all) skip the samples hidden behind a surface.
+pub const MIN_TRANSMITTANCE: f32 = 1e-3;
 
 /// Rays per rayon task.
 const CHUNK: usize = 64;
@@ -186,12 +192,14 @@ impl CustomOp3 for CompositeBackward {
                                     0.0
                                 };
                             let ti = transmittances[i];
-                            let w = ti * a[i];
                             let dst = &mut row[4 * i..4 * i + 4];
-                            dst[0] = ti * (s - suffix);
-                            dst[1] = w * g[0];
-                            dst[2] = w * g[1];
-                            dst[3] = w * g[2];
+                            if ti >= MIN_TRANSMITTANCE {
+                                let w = ti * a[i];
+                                dst[0] = ti * (s - suffix);
+                                dst[1] = w * g[0];
+                                dst[2] = w * g[1];
+                                dst[3] = w * g[2];
+                            }
                             suffix = a[i] * s + (1.0 - a[i]) * suffix;
                         }
                     }
@@ -336,8 +344,27 @@ mod tests {
                 .map(|(o, w)| (0..5).map(|k| o[k] * w[k] as f64).sum::<f64>())
                 .sum()
         };
+        // Samples behind a negligible transmittance get exactly zero gradient; the rest the
+        // composite's own.
+        let hidden: Vec<bool> = a
+            .chunks(samples)
+            .flat_map(|row| {
+                let mut t = 1.0f32;
+                row.iter().map(move |&ai| {
+                    let before = t;
+                    t *= 1.0 - ai;
+                    before < MIN_TRANSMITTANCE
+                })
+            })
+            .collect();
+        assert!(hidden.iter().any(|&h| h) && hidden.iter().any(|&h| !h));
         let h = 1e-3f32;
         for i in 0..a.len() {
+            if hidden[i] {
+                assert_eq!(ga[i], 0.0, "alpha {i} is hidden");
+                assert!(gc[3 * i..3 * i + 3].iter().all(|&g| g == 0.0));
+                continue;
+            }
             let (mut plus, mut minus) = (a.clone(), a.clone());
             plus[i] += h;
             minus[i] -= h;
@@ -348,7 +375,7 @@ mod tests {
                 ga[i]
             );
         }
-        for i in 0..c.len() {
+        for i in (0..c.len()).filter(|i| !hidden[i / 3]) {
             let (mut plus, mut minus) = (c.clone(), c.clone());
             plus[i] += h;
             minus[i] -= h;

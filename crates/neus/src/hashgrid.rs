@@ -114,20 +114,55 @@ impl GridLayout {
 
     /// The encoding of one point, written into `out` (length `output_dim`).
     fn encode_point(&self, table: &[f32], position: [f32; 3], out: &mut [f32]) {
-        let f = self.features;
-        let mut corners = [(0usize, 0f32); 8];
-        for (li, level) in self.levels.iter().enumerate() {
-            level_corners(level, position, self.smoothstep, &mut corners);
-            let dst = &mut out[li * f..(li + 1) * f];
-            dst.fill(0.0);
-            for &(index, weight) in &corners {
-                let src = &table[index * f..(index + 1) * f];
-                for (d, s) in dst.iter_mut().zip(src) {
-                    *d += weight * s;
+        let position = clamp_to_unit(position);
+        match self.features {
+            1 => self.encode_fixed::<1>(table, position, out),
+            2 => self.encode_fixed::<2>(table, position, out),
+            4 => self.encode_fixed::<4>(table, position, out),
+            f => {
+                let mut corners = [(0usize, 0f32); 8];
+                for (level, dst) in self.levels.iter().zip(out.chunks_exact_mut(f)) {
+                    level_corners(level, position, self.smoothstep, &mut corners);
+                    dst.fill(0.0);
+                    for &(index, weight) in &corners {
+                        let src = &table[index * f..(index + 1) * f];
+                        for (d, s) in dst.iter_mut().zip(src) {
+                            *d += weight * s;
+                        }
+                    }
                 }
             }
         }
     }
+
+    /// [`GridLayout::encode_point`] for `F` features per level: the sums stay in registers.
+    #[inline(always)]
+    fn encode_fixed<const F: usize>(&self, table: &[f32], position: [f32; 3], out: &mut [f32]) {
+        let mut corners = [(0usize, 0f32); 8];
+        for (level, dst) in self.levels.iter().zip(out.chunks_exact_mut(F)) {
+            level_corners(level, position, self.smoothstep, &mut corners);
+            let mut sum = [0f32; F];
+            for &(index, weight) in &corners {
+                let src = &table[index * F..(index + 1) * F];
+                for k in 0..F {
+                    sum[k] += weight * src[k];
+                }
+            }
+            dst.copy_from_slice(&sum);
+        }
+    }
+}
+
+/// The position clamped to the unit cube, a coordinate that is not finite set to 0.
+#[inline]
+fn clamp_to_unit(position: [f32; 3]) -> [f32; 3] {
+    position.map(|p| {
+        if p.is_finite() {
+            p.clamp(0.0, 1.0)
+        } else {
+            0.0
+        }
+    })
 }
 
 #[inline]
@@ -141,20 +176,17 @@ fn corner_index(level: &Level, c: [u32; 3]) -> usize {
     }
 }
 
-/// Table rows (absolute) and interpolation weights of the 8 corners around `position`.
-#[inline]
+/// Table rows (absolute) and interpolation weights of the 8 corners around `position`, which
+/// [`clamp_to_unit`] has clamped.
+#[inline(always)]
 fn level_corners(level: &Level, position: [f32; 3], smoothstep: bool, out: &mut [(usize, f32); 8]) {
     let r = level.resolution as f32;
     let mut cell = [0u32; 3];
     let mut t = [0f32; 3];
     for a in 0..3 {
-        let p = if position[a].is_finite() {
-            position[a].clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
-        let x = p * r;
-        let c = (x.floor() as u32).min(level.resolution - 1);
+        // Not negative, so truncation is the floor (without a libm call on baseline x86-64).
+        let x = position[a] * r;
+        let c = (x as u32).min(level.resolution - 1);
         let mut frac = x - c as f32;
         if smoothstep {
             frac = frac * frac * (3.0 - 2.0 * frac);
@@ -287,28 +319,86 @@ fn scatter_gradient(layout: &GridLayout, positions: &[f32], grad_out: &[f32], gr
         slices.push(head);
         rest = tail;
     }
-    let smoothstep = layout.smoothstep;
     slices
         .into_par_iter()
         .zip(layout.levels.par_iter())
         .enumerate()
         .for_each(|(li, (slice, level))| {
-            let mut corners = [(0usize, 0f32); 8];
-            for (i, p) in positions.chunks_exact(3).enumerate() {
-                let g = &grad_out[i * width + li * f..i * width + (li + 1) * f];
-                if g.iter().all(|v| *v == 0.0) {
-                    continue;
-                }
-                level_corners(level, [p[0], p[1], p[2]], smoothstep, &mut corners);
-                for &(index, weight) in &corners {
-                    let local = index - level.offset;
-                    let dst = &mut slice[local * f..(local + 1) * f];
-                    for (d, gv) in dst.iter_mut().zip(g) {
-                        *d += weight * gv;
-                    }
-                }
+            let level = LevelGradient {
+                level,
+                column: li * f,
+                width,
+                smoothstep: layout.smoothstep,
+            };
+            match f {
+                1 => level.scatter_fixed::<1>(positions, grad_out, slice),
+                2 => level.scatter_fixed::<2>(positions, grad_out, slice),
+                4 => level.scatter_fixed::<4>(positions, grad_out, slice),
+                _ => level.scatter(f, positions, grad_out, slice),
             }
         });
+}
+
+/// One level's share of [`scatter_gradient`]: its columns of the output gradient go to its
+/// slice of the table's.
+struct LevelGradient<'a> {
+    level: &'a Level,
+    column: usize,
+    width: usize,
+    smoothstep: bool,
+}
+
+impl LevelGradient<'_> {
+    fn scatter(&self, f: usize, positions: &[f32], grad_out: &[f32], slice: &mut [f32]) {
+        let mut corners = [(0usize, 0f32); 8];
+        for (p, row) in positions
+            .chunks_exact(3)
+            .zip(grad_out.chunks_exact(self.width))
+        {
+            let g = &row[self.column..self.column + f];
+            if g.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            let p = clamp_to_unit([p[0], p[1], p[2]]);
+            level_corners(self.level, p, self.smoothstep, &mut corners);
+            for &(index, weight) in &corners {
+                let local = index - self.level.offset;
+                let dst = &mut slice[local * f..(local + 1) * f];
+                for (d, gv) in dst.iter_mut().zip(g) {
+                    *d += weight * gv;
+                }
+            }
+        }
+    }
+
+    fn scatter_fixed<const F: usize>(
+        &self,
+        positions: &[f32],
+        grad_out: &[f32],
+        slice: &mut [f32],
+    ) {
+        let mut corners = [(0usize, 0f32); 8];
+        for (p, row) in positions
+            .chunks_exact(3)
+            .zip(grad_out.chunks_exact(self.width))
+        {
+            let g: [f32; F] = row[self.column..self.column + F]
+                .try_into()
+                .expect("a level's columns");
+            if g.iter().all(|v| *v == 0.0) {
+                continue;
+            }
+            let p = clamp_to_unit([p[0], p[1], p[2]]);
+            level_corners(self.level, p, self.smoothstep, &mut corners);
+            for &(index, weight) in &corners {
+                let local = index - self.level.offset;
+                let dst = &mut slice[local * F..(local + 1) * F];
+                for k in 0..F {
+                    dst[k] += weight * g[k];
+                }
+            }
+        }
+    }
 }
 
 /// The table's gradient from the output's, as a new tensor.
@@ -496,9 +586,11 @@ mod tests {
 
     #[test]
     fn table_gradient_matches_finite_differences() {
-        for smoothstep in [false, true] {
+        // Two features per level and the other widths, the generic one (3) among them.
+        for (smoothstep, features_per_level) in [(false, 2), (true, 2), (false, 1), (true, 3)] {
             let config = HashGridConfig {
                 smoothstep,
+                features_per_level,
                 ..small_config()
             };
             let (var, grid) = random_grid(&config, 2);
@@ -541,7 +633,7 @@ mod tests {
             let entries = table.len();
             let mut checked = 0;
             for row in (0..entries).step_by(entries / 97 + 1) {
-                for col in 0..2 {
+                for col in 0..features_per_level {
                     let h = 1e-2f32;
                     let mut shifted = table.clone();
                     shifted[row][col] += h;
@@ -552,7 +644,8 @@ mod tests {
                     let a = analytic[row][col];
                     assert!(
                         (numeric - a).abs() <= 1e-3 * (1.0 + a.abs()),
-                        "smoothstep {smoothstep} row {row} col {col}: {a} vs {numeric}"
+                        "smoothstep {smoothstep}, {features_per_level} features, row {row} col {col}: \
+                         {a} vs {numeric}"
                     );
                     checked += usize::from(a != 0.0);
                 }

@@ -15,16 +15,13 @@ use candle_nn::VarMap;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::composite::{ForegroundSamples, composite_with};
+use crate::composite::{ForegroundSamples, MIN_TRANSMITTANCE, composite_with};
 use crate::field::{
     BackgroundField, FieldConfig, ForegroundField, GroundField, SH_DIM, init_rng,
     spherical_harmonics,
 };
 use crate::hashgrid::HashGrid;
 use crate::scene::{Domain, GroundSlab, OccupancyGrid};
-
-/// Transmittance below which the rest of a ray is not evaluated.
-const MIN_TRANSMITTANCE: f32 = 1e-3;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RenderConfig {
