@@ -328,12 +328,26 @@ enum KeysCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    pin_thread_count();
     let cli = Cli::parse();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
     runtime.block_on(run(cli))
+}
+
+/// Sets `RAYON_NUM_THREADS` to rayon's own default when it is unset: candle otherwise counts
+/// the physical cores by parsing `/proc/cpuinfo` before every matrix product, a few percent of
+/// a training step spent on one thread.
+#[allow(unsafe_code)]
+fn pin_thread_count() {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return;
+    }
+    let threads = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
+    // SAFETY: no other thread exists yet, so nothing reads the environment concurrently.
+    unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
 }
 
 async fn run(cli: Cli) -> anyhow::Result<()> {

@@ -12,7 +12,7 @@ use rand_distr_normal::normal;
 use serde::{Deserialize, Serialize};
 
 use crate::hashgrid::{GridLayout, HashGrid, HashGridConfig};
-use crate::ops::{bias_add, bias_relu};
+use crate::ops::{linear, linear_relu};
 
 /// Registers a tensor as a named trainable variable of `varmap`.
 pub(crate) fn register(varmap: &VarMap, name: &str, value: Tensor) -> candle_core::Result<Tensor> {
@@ -109,11 +109,10 @@ impl Dense {
     }
 
     pub fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
-        let h = x.matmul(&self.weight)?;
         if relu {
-            bias_relu(&h, &self.bias)
+            linear_relu(x, &self.weight, &self.bias)
         } else {
-            bias_add(&h, &self.bias)
+            linear(x, &self.weight, &self.bias)
         }
     }
 }

@@ -17,7 +17,7 @@ use candle_core::{CpuStorage, CustomOp2, DType, Layout, Shape, Storage, Tensor};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::cpu::contiguous_f32;
+use crate::cpu::{contiguous_f32, par_filled};
 
 /// Points per rayon task in the forward pass.
 const CHUNK: usize = 512;
@@ -249,14 +249,12 @@ impl CustomOp2 for Encode {
         }
         let table = contiguous_f32(s2, l2, "hash grid: table")?;
         let width = self.layout.output_dim();
-        let mut out = vec![0f32; n * width];
-        out.par_chunks_mut(width * CHUNK)
-            .zip(positions.par_chunks(3 * CHUNK))
-            .for_each(|(rows, points)| {
-                for (row, p) in rows.chunks_mut(width).zip(points.chunks_exact(3)) {
-                    self.layout.encode_point(table, [p[0], p[1], p[2]], row);
-                }
-            });
+        let out = par_filled(n * width, width * CHUNK, |chunk, rows| {
+            let points = &positions[chunk * CHUNK * 3..];
+            for (row, p) in rows.chunks_mut(width).zip(points.chunks_exact(3)) {
+                self.layout.encode_point(table, [p[0], p[1], p[2]], row);
+            }
+        });
         Ok((CpuStorage::F32(out), Shape::from((n, width))))
     }
 
