@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use autorecon_neus::ball;
 use autorecon_neus::composite::composite;
-use autorecon_neus::ops::{bias_add, bias_relu};
+use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::{Device, Preset, TrainConfig, Trainer};
 use candle_core::{Tensor, Var};
 
@@ -185,11 +185,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let run = |net: &[(Var, Var)], x: &Tensor| {
         let mut h = x.clone();
         for (i, (w, b)) in net.iter().enumerate() {
-            let y = h.matmul(w.as_tensor()).unwrap();
             h = if i + 1 < net.len() {
-                bias_relu(&y, b.as_tensor()).unwrap()
+                linear_relu(&h, w.as_tensor(), b.as_tensor()).unwrap()
             } else {
-                bias_add(&y, b.as_tensor()).unwrap()
+                linear(&h, w.as_tensor(), b.as_tensor()).unwrap()
             };
         }
         h

@@ -165,40 +165,38 @@ impl CustomOp3 for CompositeBackward {
         let grad = contiguous_f32(s3, l3, "composite: output gradient")?;
         let out = par_filled(rays * samples * 4, samples * 4 * CHUNK, |chunk, rows| {
             let mut transmittances = vec![0f32; samples];
-            {
-                for (k, row) in rows.chunks_mut(samples * 4).enumerate() {
-                    let r = chunk * CHUNK + k;
-                    let a = &alpha[r * samples..(r + 1) * samples];
-                    let c = &rgb[r * samples * 3..(r + 1) * samples * 3];
-                    let g = &grad[r * 5..r * 5 + 5];
-                    let mut t = 1.0f32;
-                    for (i, &ai) in a.iter().enumerate() {
-                        transmittances[i] = t;
-                        t *= 1.0 - ai;
+            for (k, row) in rows.chunks_mut(samples * 4).enumerate() {
+                let r = chunk * CHUNK + k;
+                let a = &alpha[r * samples..(r + 1) * samples];
+                let c = &rgb[r * samples * 3..(r + 1) * samples * 3];
+                let g = &grad[r * 5..r * 5 + 5];
+                let mut t = 1.0f32;
+                for (i, &ai) in a.iter().enumerate() {
+                    transmittances[i] = t;
+                    t *= 1.0 - ai;
+                }
+                // suffix = Σ_{j>i} Π_{i<k<j} (1 − α_k) α_j s_j
+                let mut suffix = 0f32;
+                for i in (0..samples).rev() {
+                    let s = g[0] * c[3 * i]
+                        + g[1] * c[3 * i + 1]
+                        + g[2] * c[3 * i + 2]
+                        + g[OPACITY]
+                        + if self.foreground.contains(r, i, samples) {
+                            g[FOREGROUND_OPACITY]
+                        } else {
+                            0.0
+                        };
+                    let ti = transmittances[i];
+                    let dst = &mut row[4 * i..4 * i + 4];
+                    if ti >= MIN_TRANSMITTANCE {
+                        let w = ti * a[i];
+                        dst[0] = ti * (s - suffix);
+                        dst[1] = w * g[0];
+                        dst[2] = w * g[1];
+                        dst[3] = w * g[2];
                     }
-                    // suffix = Σ_{j>i} Π_{i<k<j} (1 − α_k) α_j s_j
-                    let mut suffix = 0f32;
-                    for i in (0..samples).rev() {
-                        let s = g[0] * c[3 * i]
-                            + g[1] * c[3 * i + 1]
-                            + g[2] * c[3 * i + 2]
-                            + g[OPACITY]
-                            + if self.foreground.contains(r, i, samples) {
-                                g[FOREGROUND_OPACITY]
-                            } else {
-                                0.0
-                            };
-                        let ti = transmittances[i];
-                        let dst = &mut row[4 * i..4 * i + 4];
-                        if ti >= MIN_TRANSMITTANCE {
-                            let w = ti * a[i];
-                            dst[0] = ti * (s - suffix);
-                            dst[1] = w * g[0];
-                            dst[2] = w * g[1];
-                            dst[3] = w * g[2];
-                        }
-                        suffix = a[i] * s + (1.0 - a[i]) * suffix;
-                    }
+                    suffix = a[i] * s + (1.0 - a[i]) * suffix;
                 }
             }
         });
