@@ -654,6 +654,7 @@ mod tests {
     use super::*;
     use crate::composite::{FOREGROUND_OPACITY, OPACITY};
     use crate::hashgrid::HashGridConfig;
+    use crate::ops::tests::max_difference;
 
     fn small_field() -> FieldConfig {
         let grid = HashGridConfig {
@@ -834,16 +835,6 @@ mod tests {
         let plain = model.render(&batch, None).unwrap();
         assert!(plain.extra_sdf.is_none());
         let shared = model.render_with(&batch, None, Some(&extra)).unwrap();
-        let max_difference = |a: &Tensor, b: &Tensor| -> f32 {
-            (a - b)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar()
-                .unwrap()
-        };
         assert!(max_difference(&plain.composite, &shared.composite) < 1e-5);
         let sdf = shared.extra_sdf.unwrap();
         assert_eq!(sdf.dims(), [4]);

@@ -167,54 +167,28 @@ impl CustomOp3 for Linear {
         } else {
             grad
         };
-        let grad_x = grad.apply_op2_no_bwd(&w.contiguous()?, &InputGradient)?;
-        let grad_w = x.contiguous()?.apply_op2_no_bwd(&grad, &WeightGradient)?;
+        let grad_x = grad.apply_op2_no_bwd(&w.contiguous()?, &LinearGradient::Input)?;
+        let grad_w = x
+            .contiguous()?
+            .apply_op2_no_bwd(&grad, &LinearGradient::Weight)?;
         let grad_b = grad.apply_op1_no_bwd(&ColumnSum)?;
         Ok((Some(grad_x), Some(grad_w), Some(grad_b)))
     }
 }
 
-/// `g Wᵀ`, the input's gradient, from the output's `g` `(rows, outputs)` and `W`
-/// `(inputs, outputs)`.
-struct InputGradient;
-
-impl CustomOp2 for InputGradient {
-    fn name(&self) -> &'static str {
-        "linear-input-gradient"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (rows, outputs) = dims2(l1, "linear: output gradient")?;
-        let (inputs, weight_columns) = dims2(l2, "linear: weight")?;
-        if weight_columns != outputs {
-            candle_core::bail!("linear: gradient and weight do not fit")
-        }
-        let g = contiguous_f32(s1, l1, "linear: output gradient")?;
-        let w = contiguous_f32(s2, l2, "linear: weight")?;
-        let out = product(
-            rows,
-            inputs,
-            outputs,
-            View::rows(g, outputs),
-            View::transposed(w, outputs),
-        )?;
-        Ok((CpuStorage::F32(out), Shape::from((rows, inputs))))
-    }
+/// A dense layer's input gradient `g Wᵀ` (arguments `g` `(rows, outputs)` and `W`
+/// `(inputs, outputs)`) or weight gradient `xᵀ g` (arguments `x` `(rows, inputs)` and `g`).
+enum LinearGradient {
+    Input,
+    Weight,
 }
 
-/// `xᵀ g`, the weight's gradient, from the input `x` `(rows, inputs)` and the output's
-/// gradient `g` `(rows, outputs)`.
-struct WeightGradient;
-
-impl CustomOp2 for WeightGradient {
+impl CustomOp2 for LinearGradient {
     fn name(&self) -> &'static str {
-        "linear-weight-gradient"
+        match self {
+            Self::Input => "linear-input-gradient",
+            Self::Weight => "linear-weight-gradient",
+        }
     }
 
     fn cpu_fwd(
@@ -224,21 +198,33 @@ impl CustomOp2 for WeightGradient {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> candle_core::Result<(CpuStorage, Shape)> {
-        let (rows, inputs) = dims2(l1, "linear: input")?;
-        let (grad_rows, outputs) = dims2(l2, "linear: output gradient")?;
-        if grad_rows != rows {
-            candle_core::bail!("linear: input and gradient do not fit")
-        }
-        let x = contiguous_f32(s1, l1, "linear: input")?;
-        let g = contiguous_f32(s2, l2, "linear: output gradient")?;
-        let out = product(
-            inputs,
-            outputs,
-            rows,
-            View::transposed(x, inputs),
-            View::rows(g, outputs),
-        )?;
-        Ok((CpuStorage::F32(out), Shape::from((inputs, outputs))))
+        let (a_rows, a_columns) = dims2(l1, "linear: gradient's first argument")?;
+        let (b_rows, b_columns) = dims2(l2, "linear: gradient's second argument")?;
+        let a = contiguous_f32(s1, l1, "linear: gradient's first argument")?;
+        let b = contiguous_f32(s2, l2, "linear: gradient's second argument")?;
+        let (m, n, k, lhs, rhs) = match self {
+            Self::Input if b_columns == a_columns => (
+                a_rows,
+                b_rows,
+                a_columns,
+                View::rows(a, a_columns),
+                View::transposed(b, b_columns),
+            ),
+            Self::Weight if b_rows == a_rows => (
+                a_columns,
+                b_columns,
+                a_rows,
+                View::transposed(a, a_columns),
+                View::rows(b, b_columns),
+            ),
+            _ => candle_core::bail!(
+                "linear: {:?} and {:?} do not fit for a gradient",
+                l1.shape(),
+                l2.shape()
+            ),
+        };
+        let out = product(m, n, k, lhs, rhs)?;
+        Ok((CpuStorage::F32(out), Shape::from((m, n))))
     }
 }
 
@@ -323,11 +309,12 @@ pub fn linear(x: &Tensor, w: &Tensor, b: &Tensor) -> candle_core::Result<Tensor>
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
-    fn max_difference(a: &Tensor, b: &Tensor) -> f32 {
+    /// The largest absolute difference between two tensors of the same shape.
+    pub(crate) fn max_difference(a: &Tensor, b: &Tensor) -> f32 {
         (a - b)
             .unwrap()
             .abs()
