@@ -160,12 +160,17 @@ impl TrainConfig {
                 inv_s_cap_ramp: 0.6,
                 ..base
             },
-            // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU.
+            // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU, with
+            // preview's cap on inv_s (free, inv_s passes 10⁴ and the mesh keeps stray surface:
+            // duck's chamfer 0.79 % against 0.56 % capped).
             Preset::Standard => Self {
                 iterations: 5000,
                 rays_per_batch: 1024,
                 field: field_at_finest_1024(18),
                 mesh_resolution: 256,
+                inv_s_cap_start: 20.0,
+                inv_s_cap_end: 300.0,
+                inv_s_cap_ramp: 0.6,
                 ..base
             },
             Preset::High => Self {
