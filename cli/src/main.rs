@@ -328,7 +328,7 @@ enum KeysCommand {
 }
 
 fn main() -> anyhow::Result<()> {
-    pin_thread_count();
+    set_default_rayon_threads();
     let cli = Cli::parse();
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -341,7 +341,7 @@ fn main() -> anyhow::Result<()> {
 /// the physical cores by parsing `/proc/cpuinfo` before every matrix product, a few percent of
 /// a training step spent on one thread.
 #[allow(unsafe_code)]
-fn pin_thread_count() {
+fn set_default_rayon_threads() {
     if std::env::var_os("RAYON_NUM_THREADS").is_some() {
         return;
     }
