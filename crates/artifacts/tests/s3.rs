@@ -1,11 +1,10 @@
 //! Round trip against a real S3-compatible server.
 //!
-//! Set `AUTORECON_TEST_S3_ENDPOINT` (for example `http://127.0.0.1:9000`) to run it, e.g. with
-//! moto: `moto_server -H 127.0.0.1 -p 9000`. The test creates a fresh bucket with an unsigned
-//! `PUT /<bucket>` (moto and MinIO in anonymous mode accept it) and uses the credentials of
+//! Needs `AUTORECON_TEST_S3_ENDPOINT` (for example `http://127.0.0.1:9000`, moto's
+//! `moto_server -H 127.0.0.1 -p 9000`; `scripts/test.sh` starts one) and fails without it.
+//! The test creates a fresh bucket with an unsigned `PUT /<bucket>` (moto accepts it) and
+//! uses the credentials of
 //! `AUTORECON_TEST_S3_ACCESS_KEY` / `AUTORECON_TEST_S3_SECRET_KEY` (default `test` / `test`).
-
-use std::io::Write;
 
 use autorecon_artifacts::{ArtifactStore, MULTIPART_THRESHOLD, PART_SIZE, S3Settings};
 use bytes::Bytes;
@@ -26,13 +25,11 @@ fn pattern(len: usize, seed: u64) -> Vec<u8> {
 #[tokio::test]
 async fn s3_round_trip() {
     let Ok(endpoint) = std::env::var("AUTORECON_TEST_S3_ENDPOINT") else {
-        // Written to the stderr handle directly: libtest captures `eprintln!`, and a skipped
-        // test should be visible in a normal `cargo test` run.
-        let _ = writeln!(
-            std::io::stderr(),
-            "skipping s3 test: AUTORECON_TEST_S3_ENDPOINT is not set"
+        panic!(
+            "s3_round_trip needs an S3-compatible server and AUTORECON_TEST_S3_ENDPOINT is not \
+             set: run the tests with scripts/test.sh, which starts moto_server, or point the \
+             variable at a server"
         );
-        return;
     };
     let endpoint = endpoint.trim_end_matches('/').to_owned();
     let bucket = format!("autorecon-test-{}", uuid::Uuid::new_v4().simple());

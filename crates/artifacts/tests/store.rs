@@ -490,7 +490,9 @@ async fn from_url_variants() {
         assert!(
             matches!(
                 err,
-                ArtifactError::InvalidUrl(_) | ArtifactError::InvalidKey(_)
+                ArtifactError::InvalidUrl(_)
+                    | ArtifactError::MalformedUrl { .. }
+                    | ArtifactError::InvalidKey(_)
             ),
             "{bad}: {err:?}"
         );
