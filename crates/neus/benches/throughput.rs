@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use autorecon_neus::ball;
 use autorecon_neus::composite::composite;
 use autorecon_neus::ops::{linear, linear_relu};
-use autorecon_neus::{Device, Preset, TrainConfig, Trainer};
+use autorecon_neus::{Device, FieldConfig, HashGridConfig, TrainConfig, Trainer};
 use candle_core::{Tensor, Var};
 
 const RUNS: usize = 7;
@@ -20,6 +20,25 @@ const RUNS: usize = 7;
 // As the binary: large tensors come and go every step.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// The `preview` preset's settings, as `autorecon_pipeline::reconstruct::train_config` gives
+/// them (this crate cannot depend on the pipeline).
+fn preview_config() -> TrainConfig {
+    TrainConfig {
+        field: FieldConfig {
+            grid: HashGridConfig {
+                log2_table_size: 17,
+                finest_resolution: 1024,
+                ..HashGridConfig::default()
+            },
+            ..FieldConfig::default()
+        },
+        inv_s_cap_start: 20.0,
+        inv_s_cap_end: 300.0,
+        inv_s_cap_ramp: 0.6,
+        ..TrainConfig::default()
+    }
+}
 
 fn median(mut v: Vec<Duration>) -> Duration {
     v.sort();
@@ -53,7 +72,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(30);
-    let mut config = TrainConfig::preset(Preset::Preview);
+    let mut config = preview_config();
     let without = std::env::var("NEUS_BENCH_WITHOUT").unwrap_or_default();
     for part in without.split(',').filter(|p| !p.is_empty()) {
         match part {

@@ -23,6 +23,10 @@ use crate::field::{
 use crate::hashgrid::HashGrid;
 use crate::scene::{Domain, GroundSlab, OccupancyGrid};
 
+mod ground;
+
+use ground::GroundSampling;
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RenderConfig {
     /// Foreground intervals per ray.
@@ -133,15 +137,6 @@ impl RayBatch {
     }
 }
 
-/// Where a batch's ground samples sit: each ray's foreground shift, and its row of `offsets`
-/// (`stride` per ray) whose ground offsets start at `first_offset`.
-struct GroundSampling<'a> {
-    shifts: &'a [f32],
-    offsets: &'a [f32],
-    stride: usize,
-    first_offset: usize,
-}
-
 /// `foreground` for rows of `front` samples followed by `extra` that are not the foreground's.
 fn widen(
     foreground: ForegroundSamples,
@@ -160,6 +155,56 @@ fn widen(
         }
         other => other,
     }
+}
+
+/// `count` sample offsets in [0, 1): drawn from `jitter`, else all 0.5.
+fn sample_offsets(count: usize, jitter: Option<&mut dyn rand::RngCore>) -> Vec<f32> {
+    let mut offsets = vec![0.5f32; count];
+    if let Some(rng) = jitter {
+        for o in &mut offsets {
+            *o = rng.random_range(0.0..1.0);
+        }
+    }
+    offsets
+}
+
+/// The foreground samples in front of a transmittance of [`MIN_TRANSMITTANCE`], as indices
+/// into the flattened `(rays, nf)` alpha, and the rays whose transmittance is still above it
+/// behind their foreground.
+fn visible_samples(
+    fg_alpha: &Tensor,
+    rays: usize,
+    nf: usize,
+) -> candle_core::Result<(Vec<u32>, Vec<u32>)> {
+    let alpha_values: Vec<f32> = fg_alpha.detach().flatten_all()?.to_vec1()?;
+    let mut kept_samples: Vec<u32> = Vec::with_capacity(rays * nf);
+    let mut open_rays: Vec<u32> = Vec::with_capacity(rays);
+    for i in 0..rays {
+        let mut t = 1.0f32;
+        for k in 0..nf {
+            if t < MIN_TRANSMITTANCE {
+                break;
+            }
+            kept_samples.push((i * nf + k) as u32);
+            t *= 1.0 - alpha_values[i * nf + k];
+        }
+        if t >= MIN_TRANSMITTANCE {
+            open_rays.push(i as u32);
+        }
+    }
+    Ok((kept_samples, open_rays))
+}
+
+/// The opacity `1 − exp(−σ δ)` of intervals of lengths `deltas` in a field of `density`.
+fn interval_alpha(density: Tensor, deltas: Tensor) -> candle_core::Result<Tensor> {
+    1.0 - (density * deltas)?.neg()?.exp()?
+}
+
+/// `values` of shape `(n, ...)` put at rows `idx` of zeros of shape `(rows, ...)`.
+fn scatter_rows(values: &Tensor, idx: &Tensor, rows: usize) -> candle_core::Result<Tensor> {
+    let mut shape = values.dims().to_vec();
+    shape[0] = rows;
+    Tensor::zeros(shape, values.dtype(), values.device())?.index_add(idx, values, 0)
 }
 
 /// What rendering a batch gives: `(rays, 5)` as the composite op's output, and the SDF at
@@ -278,80 +323,17 @@ impl SceneModel {
         };
         // Per ray: the foreground's shift, then the background's and the ground's offsets.
         let stride = 1 + nb + ng;
-        let mut offsets = vec![0.5f32; r * stride];
-        if let Some(rng) = jitter {
-            for o in &mut offsets {
-                *o = rng.random_range(0.0..1.0);
-            }
-        }
+        let offsets = sample_offsets(r * stride, jitter);
         let shifts: Vec<f32> = (0..r).map(|i| offsets[i * stride] - 0.5).collect();
-        let device = &self.device;
-        let fg_points = Tensor::from_vec(
-            self.foreground_points(rays, &shifts),
-            (r * (nf + 1), 3),
-            device,
-        )?;
-        let n_fg = r * (nf + 1);
-        let (sdf, feature, extra_sdf) = match extra {
-            Some(extra) => {
-                let m = extra.dim(0)?;
-                let (sdf, feature) = self
-                    .foreground
-                    .geometry(&Tensor::cat(&[&fg_points, extra], 0)?)?;
-                (
-                    sdf.narrow(0, 0, n_fg)?,
-                    feature.narrow(0, 0, n_fg)?,
-                    Some(sdf.narrow(0, n_fg, m)?),
-                )
-            }
-            None => {
-                let (sdf, feature) = self.foreground.geometry(&fg_points)?;
-                (sdf, feature, None)
-            }
-        };
+        let (sdf, feature, extra_sdf) = self.foreground_geometry(rays, &shifts, extra)?;
         let fg_alpha = self.foreground_alpha(&sdf, r)?;
-
-        let alpha_values: Vec<f32> = fg_alpha.detach().flatten_all()?.to_vec1()?;
-        let mut kept_samples: Vec<u32> = Vec::with_capacity(r * nf);
-        let mut open_rays: Vec<u32> = Vec::with_capacity(r);
-        for i in 0..r {
-            let mut t = 1.0f32;
-            for k in 0..nf {
-                if t < MIN_TRANSMITTANCE {
-                    break;
-                }
-                kept_samples.push((i * nf + k) as u32);
-                t *= 1.0 - alpha_values[i * nf + k];
-            }
-            if t >= MIN_TRANSMITTANCE {
-                open_rays.push(i as u32);
-            }
-        }
-
-        let features = feature.dim(1)?;
-        let fg_feature = feature
-            .reshape((r, nf + 1, features))?
-            .narrow(1, 0, nf)?
-            .reshape((r * nf, features))?;
+        let (kept_samples, open_rays) = visible_samples(&fg_alpha, r, nf)?;
         let sh = Tensor::from_vec(
             spherical_harmonics(&rays.directions),
             (r, 1, SH_DIM),
-            device,
+            &self.device,
         )?;
-        let fg_sh = sh
-            .broadcast_as((r, nf, SH_DIM))?
-            .reshape((r * nf, SH_DIM))?;
-        let fg_rgb = if kept_samples.len() == r * nf {
-            self.foreground.color(&fg_feature, &fg_sh)?
-        } else {
-            let idx = Tensor::from_vec(kept_samples.clone(), kept_samples.len(), device)?;
-            let colors = self.foreground.color(
-                &fg_feature.index_select(&idx, 0)?,
-                &fg_sh.index_select(&idx, 0)?,
-            )?;
-            Tensor::zeros((r * nf, 3), colors.dtype(), device)?.index_add(&idx, &colors, 0)?
-        }
-        .reshape((r, nf, 3))?;
+        let fg_rgb = self.foreground_rgb(&feature, &sh, &kept_samples, r)?;
 
         let ground = GroundSampling {
             shifts: &shifts,
@@ -366,39 +348,144 @@ impl SceneModel {
             };
         let front = front_alpha.dim(1)?;
 
-        if nb == 0 || open_rays.is_empty() {
-            let (alpha, rgb) = if nb == 0 {
-                (front_alpha, front_rgb)
-            } else {
+        let (alpha, rgb) = if nb == 0 {
+            (front_alpha, front_rgb)
+        } else {
+            let (bg_alpha, bg_rgb) = if open_rays.is_empty() {
                 (
-                    Tensor::cat(
-                        &[
-                            &front_alpha,
-                            &Tensor::zeros((r, nb), front_alpha.dtype(), device)?,
-                        ],
-                        1,
-                    )?,
-                    Tensor::cat(
-                        &[
-                            &front_rgb,
-                            &Tensor::zeros((r, nb, 3), front_rgb.dtype(), device)?,
-                        ],
-                        1,
-                    )?,
+                    Tensor::zeros((r, nb), front_alpha.dtype(), &self.device)?,
+                    Tensor::zeros((r, nb, 3), front_rgb.dtype(), &self.device)?,
                 )
+            } else {
+                self.background(rays, open_rays, &offsets, stride)?
             };
-            return Ok(Rendered {
-                composite: composite_with(&alpha, &rgb, widen(foreground, r, front, nb))?,
-                extra_sdf,
-            });
-        }
+            (
+                Tensor::cat(&[&front_alpha, &bg_alpha], 1)?,
+                Tensor::cat(&[&front_rgb, &bg_rgb], 1)?,
+            )
+        };
+        Ok(Rendered {
+            composite: composite_with(&alpha, &rgb, widen(foreground, r, front, nb))?,
+            extra_sdf,
+        })
+    }
 
+    /// The SDF and the geometry feature at the foreground samples of `rays` (shifted by
+    /// `shifts` of a step), and the SDF at the `extra` points, all in one pass.
+    fn foreground_geometry(
+        &self,
+        rays: &RayBatch,
+        shifts: &[f32],
+        extra: Option<&Tensor>,
+    ) -> candle_core::Result<(Tensor, Tensor, Option<Tensor>)> {
+        let nf = self.render.foreground_samples;
+        let n_fg = rays.len() * (nf + 1);
+        let fg_points = Tensor::from_vec(
+            self.foreground_points(rays, shifts),
+            (n_fg, 3),
+            &self.device,
+        )?;
+        match extra {
+            Some(extra) => {
+                let m = extra.dim(0)?;
+                let (sdf, feature) = self
+                    .foreground
+                    .geometry(&Tensor::cat(&[&fg_points, extra], 0)?)?;
+                Ok((
+                    sdf.narrow(0, 0, n_fg)?,
+                    feature.narrow(0, 0, n_fg)?,
+                    Some(sdf.narrow(0, n_fg, m)?),
+                ))
+            }
+            None => {
+                let (sdf, feature) = self.foreground.geometry(&fg_points)?;
+                Ok((sdf, feature, None))
+            }
+        }
+    }
+
+    /// The foreground's colour `(r, nf, 3)` of its samples in `kept` (flat indices into
+    /// `(r, nf)`), zero elsewhere, from the geometry feature at the samples and `sh`, the
+    /// spherical harmonics `(r, 1, SH_DIM)` of each ray's direction.
+    fn foreground_rgb(
+        &self,
+        feature: &Tensor,
+        sh: &Tensor,
+        kept: &[u32],
+        r: usize,
+    ) -> candle_core::Result<Tensor> {
+        let nf = self.render.foreground_samples;
+        let features = feature.dim(1)?;
+        let fg_feature = feature
+            .reshape((r, nf + 1, features))?
+            .narrow(1, 0, nf)?
+            .reshape((r * nf, features))?;
+        let fg_sh = sh
+            .broadcast_as((r, nf, SH_DIM))?
+            .reshape((r * nf, SH_DIM))?;
+        let rgb = if kept.len() == r * nf {
+            self.foreground.color(&fg_feature, &fg_sh)?
+        } else {
+            let idx = Tensor::from_vec(kept.to_vec(), kept.len(), &self.device)?;
+            let colors = self.foreground.color(
+                &fg_feature.index_select(&idx, 0)?,
+                &fg_sh.index_select(&idx, 0)?,
+            )?;
+            scatter_rows(&colors, &idx, r * nf)?
+        };
+        rgb.reshape((r, nf, 3))
+    }
+
+    /// The background's alpha `(r, nb)` and colour `(r, nb, 3)` of the rays in `open_rays`,
+    /// zero for the others.
+    fn background(
+        &self,
+        rays: &RayBatch,
+        open_rays: Vec<u32>,
+        offsets: &[f32],
+        stride: usize,
+    ) -> candle_core::Result<(Tensor, Tensor)> {
+        let (r, nb) = (rays.len(), self.render.background_samples);
+        let open = open_rays.len();
+        let device = &self.device;
+        let (bg_points, bg_deltas, bg_dirs) =
+            self.background_samples(rays, &open_rays, offsets, stride);
+        let bg_points = Tensor::from_vec(bg_points, (open * nb, 3), device)?;
+        let bg_sh = Tensor::from_vec(spherical_harmonics(&bg_dirs), (open, 1, SH_DIM), device)?
+            .broadcast_as((open, nb, SH_DIM))?
+            .reshape((open * nb, SH_DIM))?;
+        let (density, bg_rgb) = self.background.forward(&bg_points, &bg_sh)?;
+        let deltas = Tensor::from_vec(bg_deltas, open * nb, device)?;
+        let bg_alpha = interval_alpha(density, deltas)?.reshape((open, nb))?;
+        let bg_rgb = bg_rgb.reshape((open, nb, 3))?;
+        if open == r {
+            Ok((bg_alpha, bg_rgb))
+        } else {
+            let idx = Tensor::from_vec(open_rays, open, device)?;
+            Ok((
+                scatter_rows(&bg_alpha, &idx, r)?,
+                scatter_rows(&bg_rgb, &idx, r)?,
+            ))
+        }
+    }
+
+    /// The background samples of the rays in `open_rays`: from where each leaves the domain,
+    /// evenly spaced in inverse distance (shifted by its offsets), as contracted points, the
+    /// lengths of their intervals (the last one long) and one direction per ray.
+    fn background_samples(
+        &self,
+        rays: &RayBatch,
+        open_rays: &[u32],
+        offsets: &[f32],
+        stride: usize,
+    ) -> (Vec<f32>, Vec<f32>, Vec<[f32; 3]>) {
+        let nb = self.render.background_samples;
         let open = open_rays.len();
         let mut bg_points = Vec::with_capacity(open * nb * 3);
         let mut bg_deltas = Vec::with_capacity(open * nb);
         let mut bg_dirs = Vec::with_capacity(open);
         let span = 1.0 - self.render.background_near_fraction;
-        for &i in &open_rays {
+        for &i in open_rays {
             let i = i as usize;
             let (o, d) = (rays.origins[i], rays.directions[i]);
             bg_dirs.push(d);
@@ -415,150 +502,7 @@ impl SceneModel {
                 bg_deltas.push(if k + 1 < nb { ts[k + 1] - t } else { 1e4 });
             }
         }
-        let bg_points = Tensor::from_vec(bg_points, (open * nb, 3), device)?;
-        let bg_sh = Tensor::from_vec(spherical_harmonics(&bg_dirs), (open, 1, SH_DIM), device)?
-            .broadcast_as((open, nb, SH_DIM))?
-            .reshape((open * nb, SH_DIM))?;
-        let (density, bg_rgb) = self.background.forward(&bg_points, &bg_sh)?;
-        let deltas = Tensor::from_vec(bg_deltas, open * nb, device)?;
-        let bg_alpha = (1.0 - (density * deltas)?.neg()?.exp()?)?.reshape((open, nb))?;
-        let bg_rgb = bg_rgb.reshape((open, nb, 3))?;
-        let (bg_alpha, bg_rgb) = if open == r {
-            (bg_alpha, bg_rgb)
-        } else {
-            let idx = Tensor::from_vec(open_rays, open, device)?;
-            (
-                Tensor::zeros((r, nb), bg_alpha.dtype(), device)?.index_add(&idx, &bg_alpha, 0)?,
-                Tensor::zeros((r, nb, 3), bg_rgb.dtype(), device)?.index_add(&idx, &bg_rgb, 0)?,
-            )
-        };
-        Ok(Rendered {
-            composite: composite_with(
-                &Tensor::cat(&[&front_alpha, &bg_alpha], 1)?,
-                &Tensor::cat(&[&front_rgb, &bg_rgb], 1)?,
-                widen(foreground, r, front, nb),
-            )?,
-            extra_sdf,
-        })
-    }
-
-    /// The ground field's samples of the rays that cross its slab, merged by depth with the
-    /// foreground's: alpha `(r, nf + ng)`, colour `(r, nf + ng, 3)` and which samples are the
-    /// foreground's. A ray that misses the slab keeps its foreground samples first, then
-    /// empty ones. None without a ground field or when no ray crosses its slab.
-    fn merge_ground(
-        &self,
-        rays: &RayBatch,
-        sampling: &GroundSampling<'_>,
-        sh: &Tensor,
-        fg_alpha: &Tensor,
-        fg_rgb: &Tensor,
-    ) -> candle_core::Result<Option<(Tensor, Tensor, ForegroundSamples)>> {
-        let Some((field, slab)) = &self.ground else {
-            return Ok(None);
-        };
-        let (r, nf, ng) = (
-            rays.len(),
-            self.render.foreground_samples,
-            self.render.ground_samples,
-        );
-        let mut ground_rays: Vec<u32> = Vec::new();
-        let mut depths = Vec::new();
-        let mut unit_points = Vec::new();
-        let mut deltas = Vec::new();
-        for i in 0..r {
-            let (o, d) = (rays.origins[i], rays.directions[i]);
-            let Some((enter, leave)) = slab.intersect(o, d) else {
-                continue;
-            };
-            let leave = leave.min(rays.exit[i]);
-            if leave <= enter {
-                continue;
-            }
-            let step = (leave - enter) / ng as f32;
-            ground_rays.push(i as u32);
-            for j in 0..ng {
-                let u = sampling.offsets[i * sampling.stride + sampling.first_offset + j];
-                let t = enter + step * (j as f32 + u);
-                depths.push(t);
-                unit_points.extend_from_slice(&slab.to_unit([
-                    o[0] + t * d[0],
-                    o[1] + t * d[1],
-                    o[2] + t * d[2],
-                ]));
-                deltas.push(step);
-            }
-        }
-        if ground_rays.is_empty() {
-            return Ok(None);
-        }
-        let device = &self.device;
-        let gr = ground_rays.len();
-        let idx = Tensor::from_vec(ground_rays.clone(), gr, device)?;
-        let points = Tensor::from_vec(unit_points, (gr * ng, 3), device)?;
-        let g_sh = sh
-            .index_select(&idx, 0)?
-            .broadcast_as((gr, ng, SH_DIM))?
-            .reshape((gr * ng, SH_DIM))?;
-        let (density, rgb) = field.forward(&points, &g_sh)?;
-        let deltas = Tensor::from_vec(deltas, gr * ng, device)?;
-        let alpha = (1.0 - (density * deltas)?.neg()?.exp()?)?.reshape((gr, ng))?;
-        let rgb = rgb.reshape((gr, ng, 3))?;
-        let (alpha, rgb) = if gr == r {
-            (alpha, rgb)
-        } else {
-            (
-                Tensor::zeros((r, ng), alpha.dtype(), device)?.index_add(&idx, &alpha, 0)?,
-                Tensor::zeros((r, ng, 3), rgb.dtype(), device)?.index_add(&idx, &rgb, 0)?,
-            )
-        };
-
-        // Gather order into [foreground (r·nf) | ground (r·ng)], row by row.
-        let mut order: Vec<u32> = Vec::with_capacity(r * (nf + ng));
-        let mut marks: Vec<bool> = Vec::with_capacity(r * (nf + ng));
-        let mut next_ground = 0usize;
-        for i in 0..r {
-            let fg_index = |k: usize| (i * nf + k) as u32;
-            let ground_index = |j: usize| (r * nf + i * ng + j) as u32;
-            let crosses = ground_rays.get(next_ground) == Some(&(i as u32));
-            if !crosses {
-                order.extend((0..nf).map(fg_index));
-                order.extend((0..ng).map(ground_index));
-                marks.extend((0..nf + ng).map(|p| p < nf));
-                continue;
-            }
-            let ground_depths = &depths[next_ground * ng..(next_ground + 1) * ng];
-            next_ground += 1;
-            let fg_depth =
-                |k: usize| rays.foreground_depth(i, k as f32 + 0.5 + sampling.shifts[i], nf);
-            let (mut k, mut j) = (0, 0);
-            while k < nf || j < ng {
-                if j == ng || (k < nf && fg_depth(k) <= ground_depths[j]) {
-                    order.push(fg_index(k));
-                    marks.push(true);
-                    k += 1;
-                } else {
-                    order.push(ground_index(j));
-                    marks.push(false);
-                    j += 1;
-                }
-            }
-        }
-        let order = Tensor::from_vec(order, r * (nf + ng), device)?;
-        let alpha = Tensor::cat(&[fg_alpha.reshape(r * nf)?, alpha.reshape(r * ng)?], 0)?
-            .index_select(&order, 0)?
-            .reshape((r, nf + ng))?;
-        let rgb = Tensor::cat(
-            &[fg_rgb.reshape((r * nf, 3))?, rgb.reshape((r * ng, 3))?],
-            0,
-        )?
-        .index_select(&order, 0)?
-        .reshape((r, nf + ng, 3))?;
-        Ok(Some((
-            alpha,
-            rgb,
-            ForegroundSamples::Marked(Arc::new(marks)),
-        )))
+        (bg_points, bg_deltas, bg_dirs)
     }
 
     /// The ground field's opacity over one of its sample steps at normalised `points`, those

@@ -43,7 +43,10 @@ fn tiny_config(iterations: usize) -> TrainConfig {
         occupancy_start: 100,
         occupancy_every: 20,
         mesh_resolution: 48,
-        ..TrainConfig::preset(Preset::Preview)
+        inv_s_cap_start: 20.0,
+        inv_s_cap_end: 300.0,
+        inv_s_cap_ramp: 0.6,
+        ..TrainConfig::default()
     }
 }
 
@@ -187,7 +190,10 @@ fn checkpoints_resume_the_step_and_refuse_other_settings() {
     let mut other = new_trainer(30);
     assert!(matches!(
         other.load_checkpoint(&path),
-        Err(NeusError::Checkpoint(_))
+        Err(NeusError::Checkpoint {
+            source: CheckpointError::OtherSettings,
+            ..
+        })
     ));
     std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -1,7 +1,4 @@
-//! Training: ray batches from the views, the losses of the paper's eq. 7, the schedule, and
-//! checkpoints.
-
-use std::path::{Path, PathBuf};
+//! Training: ray batches from the views, the losses of the paper's eq. 7 and the schedule.
 
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
@@ -13,7 +10,6 @@ use crate::error::NeusError;
 use crate::field::{
     FieldConfig, all_finite, derivatives_from, difference_points, difference_shifts,
 };
-use crate::hashgrid::HashGridConfig;
 use crate::model::{RayBatch, RenderConfig, SceneModel};
 use crate::optim::Adam;
 use crate::scene::{Domain, OccupancyGrid, View};
@@ -43,33 +39,6 @@ pub struct PointPrior {
 pub struct Priors {
     pub foreground: Vec<PointPrior>,
     pub ground: Vec<PointPrior>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Preset {
-    Preview,
-    Standard,
-    High,
-}
-
-impl Preset {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Preset::Preview => "preview",
-            Preset::Standard => "standard",
-            Preset::High => "high",
-        }
-    }
-
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "preview" => Some(Preset::Preview),
-            "standard" => Some(Preset::Standard),
-            "high" => Some(Preset::High),
-            _ => None,
-        }
-    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -120,9 +89,10 @@ pub struct TrainConfig {
     pub seed: u64,
 }
 
-impl TrainConfig {
-    pub fn preset(preset: Preset) -> Self {
-        let base = Self {
+/// 2000 steps of 512 rays with the default field and renderer, uncapped inverse deviation.
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
             iterations: 2000,
             rays_per_batch: 512,
             field: FieldConfig::default(),
@@ -148,55 +118,7 @@ impl TrainConfig {
             occupancy_start: 200,
             mesh_resolution: 192,
             seed: 0,
-        };
-        match preset {
-            // The surface starts inside the object and grows out: a free inv_s climbs past
-            // 100 in a sixth of preview's steps and the surface stops short of the object's
-            // top, so it is held under a cap that rises to 300 over 60 % of training.
-            Preset::Preview => Self {
-                field: field_at_finest_1024(17),
-                inv_s_cap_start: 20.0,
-                inv_s_cap_end: 300.0,
-                inv_s_cap_ramp: 0.6,
-                ..base
-            },
-            // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU, with
-            // preview's cap on inv_s (free, inv_s passes 10⁴ and the mesh keeps stray surface:
-            // duck's chamfer 0.79 % against 0.56 % capped).
-            Preset::Standard => Self {
-                iterations: 5000,
-                rays_per_batch: 1024,
-                field: field_at_finest_1024(18),
-                mesh_resolution: 256,
-                inv_s_cap_start: 20.0,
-                inv_s_cap_end: 300.0,
-                inv_s_cap_ramp: 0.6,
-                ..base
-            },
-            Preset::High => Self {
-                iterations: 20000,
-                rays_per_batch: 2048,
-                render: RenderConfig {
-                    foreground_samples: 96,
-                    ..RenderConfig::default()
-                },
-                mesh_resolution: 384,
-                ..base
-            },
         }
-    }
-}
-
-/// The default field with a hash grid whose finest level is 1024 cells across, enough for
-/// frames of a few hundred pixels, and a table of `2^log2_table_size` entries per level.
-fn field_at_finest_1024(log2_table_size: u32) -> FieldConfig {
-    FieldConfig {
-        grid: HashGridConfig {
-            log2_table_size,
-            finest_resolution: 1024,
-            ..HashGridConfig::default()
-        },
-        ..FieldConfig::default()
     }
 }
 
@@ -329,6 +251,16 @@ impl Trainer {
 
     pub fn is_done(&self) -> bool {
         self.step >= self.config.iterations
+    }
+
+    /// Goes on from `step`, with a random stream of its own so that a resumed run does not
+    /// draw the first batches again.
+    pub(crate) fn resume_at(&mut self, step: usize) {
+        self.step = step;
+        self.rng = StdRng::seed_from_u64(
+            (self.config.seed ^ 0x9e37_79b9_7f4a_7c15)
+                .wrapping_add((step as u64).wrapping_mul(0xd1b5_4a32_d192_ed03)),
+        );
     }
 
     fn learning_rate(&self) -> f64 {
@@ -627,86 +559,6 @@ impl Trainer {
         OccupancyGrid::full(32, &self.model.domain).cell_centers()
     }
 
-    /// Writes the weights (safetensors) and the step reached (JSON beside them): what
-    /// [`load_model`] needs.
-    pub fn save_weights(&self, path: &Path) -> Result<(), NeusError> {
-        let tmp = path.with_extension("safetensors.tmp");
-        self.model.varmap.save(&tmp)?;
-        std::fs::rename(&tmp, path)
-            .map_err(|e| NeusError::Io(format!("{}: {e}", path.display())))?;
-        let domain = &self.model.domain;
-        let meta = ModelMeta {
-            step: self.step,
-            config: self.config.clone(),
-            domain_min: (domain.center - domain.half_extents).into(),
-            domain_max: (domain.center + domain.half_extents).into(),
-        };
-        let meta_path = path.with_extension("json");
-        let meta_tmp = path.with_extension("json.tmp");
-        std::fs::write(
-            &meta_tmp,
-            serde_json::to_vec_pretty(&meta).map_err(|e| NeusError::Io(e.to_string()))?,
-        )
-        .and_then(|()| std::fs::rename(&meta_tmp, &meta_path))
-        .map_err(|e| NeusError::Io(format!("{}: {e}", meta_path.display())))?;
-        Ok(())
-    }
-
-    /// The files of a checkpoint at `path`, in the order [`Trainer::save_checkpoint`] completes
-    /// them: optimiser state, weights, then the step, whose file marks the checkpoint whole.
-    pub fn checkpoint_files(path: &Path) -> [PathBuf; 3] {
-        [
-            path.with_extension("optimizer.safetensors"),
-            path.to_path_buf(),
-            path.with_extension("json"),
-        ]
-    }
-
-    /// Writes the optimiser's moments, then [`Trainer::save_weights`], so that a resumed run
-    /// goes on as this one would.
-    pub fn save_checkpoint(&self, path: &Path) -> Result<(), NeusError> {
-        let [optimizer, _, _] = Self::checkpoint_files(path);
-        let tmp = optimizer.with_extension("tmp");
-        candle_core::safetensors::save(&self.adam.state()?, &tmp)?;
-        std::fs::rename(&tmp, &optimizer)
-            .map_err(|e| NeusError::Io(format!("{}: {e}", optimizer.display())))?;
-        self.save_weights(path)
-    }
-
-    /// Loads weights, the step and the optimiser's moments from a checkpoint written with the
-    /// same configuration. Moments missing or of another step start afresh.
-    pub fn load_checkpoint(&mut self, path: &Path) -> Result<Resume, NeusError> {
-        let [optimizer, _, meta_path] = Self::checkpoint_files(path);
-        let meta = ModelMeta::read(&meta_path)?;
-        if meta.config != self.config || !meta.domain().approx_eq(&self.model.domain) {
-            return Err(NeusError::Checkpoint("written with other settings".into()));
-        }
-        self.model.varmap.load(path)?;
-        self.step = meta.step;
-        // A stream of its own, so that the resumed run does not draw the first batches again.
-        self.rng = StdRng::seed_from_u64(
-            (self.config.seed ^ 0x9e37_79b9_7f4a_7c15)
-                .wrapping_add((meta.step as u64).wrapping_mul(0xd1b5_4a32_d192_ed03)),
-        );
-        let moments_restored = optimizer.is_file()
-            && candle_core::safetensors::load(&optimizer, &Device::Cpu)
-                .ok()
-                .filter(|state| {
-                    state
-                        .get("steps")
-                        .and_then(|t| t.to_vec1::<u32>().ok())
-                        .is_some_and(|v| v == [meta.step as u32])
-                })
-                .is_some_and(|state| self.adam.restore(&state).is_ok());
-        if self.step >= self.config.occupancy_start {
-            self.update_occupancy()?;
-        }
-        Ok(Resume {
-            step: self.step,
-            moments_restored,
-        })
-    }
-
     pub fn all_weights_finite(&self) -> Result<bool, NeusError> {
         let data = self
             .model
@@ -721,55 +573,4 @@ impl Trainer {
         }
         Ok(true)
     }
-}
-
-/// Where [`Trainer::load_checkpoint`] took training up.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Resume {
-    pub step: usize,
-    /// The optimiser's moments came back too (else they start afresh).
-    pub moments_restored: bool,
-}
-
-/// What accompanies a checkpoint's weights (`<name>.json` beside `<name>.safetensors`).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct ModelMeta {
-    pub step: usize,
-    pub config: TrainConfig,
-    pub domain_min: [f64; 3],
-    pub domain_max: [f64; 3],
-}
-
-impl ModelMeta {
-    pub fn read(path: &Path) -> Result<Self, NeusError> {
-        let bytes =
-            std::fs::read(path).map_err(|e| NeusError::Io(format!("{}: {e}", path.display())))?;
-        serde_json::from_slice(&bytes)
-            .map_err(|e| NeusError::Checkpoint(format!("{}: {e}", path.display())))
-    }
-
-    pub fn domain(&self) -> Domain {
-        Domain::from_bounds(self.domain_min.into(), self.domain_max.into())
-    }
-}
-
-/// A trained model from weights written by [`Trainer::save_weights`], with its occupancy
-/// grid rebuilt from the SDF.
-pub fn load_model(
-    path: &Path,
-    device: &Device,
-) -> Result<(SceneModel, OccupancyGrid, ModelMeta), NeusError> {
-    let meta = ModelMeta::read(&path.with_extension("json"))?;
-    let domain = meta.domain();
-    let mut model = SceneModel::new(
-        &meta.config.field,
-        meta.config.render.clone(),
-        domain,
-        device,
-        meta.config.seed,
-    )?;
-    model.varmap.load(path)?;
-    let mut occupancy = OccupancyGrid::full(meta.config.occupancy_resolution, &domain);
-    model.mark_occupancy(&mut occupancy)?;
-    Ok((model, occupancy, meta))
 }
