@@ -164,6 +164,7 @@ pub struct ErrorBody {
 
 /// Quality/speed trade-off of the reconstruction.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum Preset {
     Preview,
@@ -184,12 +185,30 @@ impl Preset {
 
 /// Which 2D feature backend the decomposition uses.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum FeatureBackend {
+    /// `dinov2` when its weights are in the models folder, else `color`.
     #[default]
     Auto,
     Dinov2,
     Color,
+}
+
+impl FeatureBackend {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FeatureBackend::Auto => "auto",
+            FeatureBackend::Dinov2 => "dinov2",
+            FeatureBackend::Color => "color",
+        }
+    }
+}
+
+impl std::fmt::Display for FeatureBackend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
 }
 
 pub const DEFAULT_MAX_FRAMES: u32 = 120;

@@ -120,10 +120,9 @@ enum Command {
         /// present, else NCut), `ncut` or `transformer`.
         #[arg(long, default_value = "auto")]
         method: String,
-        /// Point features: `auto` (dinov2 when its weights are present, else color), `dinov2`
-        /// or `color`.
-        #[arg(long, default_value = "auto")]
-        features: String,
+        /// Point features (`auto`: dinov2 when its weights are present, else color).
+        #[arg(long, value_enum, default_value_t = autorecon_api::FeatureBackend::default())]
+        features: autorecon_api::FeatureBackend,
         /// Model weights folder.
         #[arg(long, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
         models_dir: PathBuf,
@@ -136,9 +135,9 @@ enum Command {
         decompose_dir: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        /// `preview`, `standard` or `high`.
-        #[arg(long, default_value = "preview")]
-        preset: String,
+        /// The reconstruction's quality/speed trade-off.
+        #[arg(long, value_enum, default_value_t = autorecon_api::Preset::default())]
+        preset: autorecon_api::Preset,
         /// Training steps instead of the preset's.
         #[arg(long)]
         iterations: Option<usize>,
@@ -262,15 +261,15 @@ enum Command {
 #[cfg(feature = "worker")]
 #[derive(Debug, Args)]
 struct PipelineArgs {
-    /// `preview`, `standard` or `high`.
-    #[arg(long, default_value = "standard")]
-    preset: String,
+    /// The reconstruction's quality/speed trade-off.
+    #[arg(long, value_enum, default_value_t = autorecon_api::Preset::default())]
+    preset: autorecon_api::Preset,
     /// Reconstruction steps instead of the preset's.
     #[arg(long)]
     iterations: Option<u32>,
-    /// Point features: `auto`, `dinov2` or `color`.
-    #[arg(long, default_value = "auto")]
-    features: String,
+    /// Point features (`auto`: dinov2 when its weights are present, else color).
+    #[arg(long, value_enum, default_value_t = autorecon_api::FeatureBackend::default())]
+    features: autorecon_api::FeatureBackend,
     /// Frames kept from the video (default 120).
     #[arg(long)]
     max_frames: Option<u32>,
@@ -282,12 +281,7 @@ struct PipelineArgs {
 #[cfg(feature = "worker")]
 impl PipelineArgs {
     fn options(&self) -> anyhow::Result<autorecon_api::JobOptions> {
-        run::job_options(
-            &self.preset,
-            self.iterations,
-            &self.features,
-            self.max_frames,
-        )
+        run::job_options(self.preset, self.iterations, self.features, self.max_frames)
     }
 }
 
@@ -391,7 +385,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             init_cli_logging();
             tokio::task::spawn_blocking(move || {
-                science::decompose(&sfm_dir, &out, &method, &features, &models_dir)
+                science::decompose(&sfm_dir, &out, &method, features, &models_dir)
             })
             .await?
         }
@@ -409,7 +403,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 science::reconstruct(
                     &decompose_dir,
                     &out,
-                    &preset,
+                    preset,
                     iterations,
                     seed,
                     train_config.as_deref(),

@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use serde::Serialize;
 
-use autorecon_api::{InputKind, JobOptions, Stage};
+use autorecon_api::{FeatureBackend, InputKind, JobOptions, Preset, Stage};
 use autorecon_eval::SceneScores;
 use autorecon_pipeline::{self as pipeline, StageError, StageProgress, StageTiming};
 
@@ -142,7 +142,7 @@ fn stage_failure(stage: Stage, err: StageError) -> anyhow::Error {
         StageError::Input { code, message } => {
             anyhow::anyhow!("{} failed: {}: {message}", stage.as_str(), code.as_str())
         }
-        other => anyhow::anyhow!("{} failed: {other}", stage.as_str()),
+        other => anyhow::anyhow!("{} failed: {}", stage.as_str(), other.chain()),
     }
 }
 
@@ -255,18 +255,14 @@ fn run_stages(
 }
 
 pub fn job_options(
-    preset: &str,
+    preset: Preset,
     iterations: Option<u32>,
-    features: &str,
+    features: FeatureBackend,
     max_frames: Option<u32>,
 ) -> anyhow::Result<JobOptions> {
     let options = JobOptions {
-        preset: serde_json::from_value(serde_json::Value::String(preset.into())).map_err(|_| {
-            anyhow::anyhow!("--preset: expected preview, standard or high, got {preset:?}")
-        })?,
-        features: serde_json::from_value(serde_json::Value::String(features.into())).map_err(
-            |_| anyhow::anyhow!("--features: expected auto, dinov2 or color, got {features:?}"),
-        )?,
+        preset,
+        features,
         iterations,
         max_frames,
         webhook_url: None,
@@ -404,10 +400,7 @@ pub fn eval_dataset(
             dataset.display()
         );
     }
-    let backend = autorecon_dinov2::select_backend(
-        autorecon_pipeline::decompose::backend_name(options.features),
-        models_dir,
-    )?;
+    let backend = autorecon_dinov2::select_backend(options.features, models_dir)?;
     let mut rows = Vec::new();
     for scene in &scenes {
         let name = scene

@@ -147,10 +147,7 @@ pub fn sfm(
         &autorecon_sfm::SfmOptions::default(),
         &mut progress,
     )
-    .map_err(|err| match err {
-        StageError::Input { code, message } => anyhow::anyhow!("{}: {message}", code.as_str()),
-        other => anyhow::anyhow!(other),
-    })?;
+    .map_err(stage_error)?;
     println!(
         "sfm: {}/{} frames registered, {} points, mean reprojection error {:.3} px, {:.1} s",
         report.frames_registered,
@@ -168,7 +165,7 @@ pub fn decompose(
     sfm_dir: &Path,
     out: &Path,
     method: &str,
-    features: &str,
+    features: autorecon_api::FeatureBackend,
     models_dir: &Path,
 ) -> anyhow::Result<()> {
     let method: MethodChoice = method
@@ -182,7 +179,7 @@ pub fn decompose(
     }
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
     let options = DecomposeOptions {
-        backend: features.into(),
+        backend: features,
         method,
         models_dir: models_dir.to_path_buf(),
         ..DecomposeOptions::default()
@@ -190,12 +187,7 @@ pub fn decompose(
     let mut progress = TerminalProgress::new();
     let report =
         autorecon_pipeline::decompose::run_decompose(sfm_dir, out, &options, &mut progress)
-            .map_err(|err| match err {
-                StageError::Input { code, message } => {
-                    anyhow::anyhow!("{}: {message}", code.as_str())
-                }
-                other => anyhow::anyhow!(other),
-            })?;
+            .map_err(stage_error)?;
     let h = report.box_half_extents;
     println!(
         "decompose ({}, {}): {} of {} points on the object ({} filtered), box {:.3} x {:.3} x {:.3}{}, {:.1} s",
@@ -285,7 +277,7 @@ pub fn synth(
 /// The preset's training settings with the fields of the JSON object in `path` put over
 /// them, objects merged field by field.
 fn train_config_over(
-    preset: autorecon_neus::Preset,
+    preset: autorecon_api::Preset,
     path: &Path,
 ) -> anyhow::Result<autorecon_neus::TrainConfig> {
     fn merge(
@@ -313,7 +305,7 @@ fn train_config_over(
     if !over.is_object() {
         bail!("--train-config: {} must hold a JSON object", path.display());
     }
-    let mut config = serde_json::to_value(autorecon_neus::TrainConfig::preset(preset))?;
+    let mut config = serde_json::to_value(autorecon_pipeline::reconstruct::train_config(preset))?;
     merge(&mut config, over, "")?;
     serde_json::from_value(config).with_context(|| {
         format!(
@@ -327,14 +319,11 @@ fn train_config_over(
 pub fn reconstruct(
     decompose_dir: &Path,
     out: &Path,
-    preset: &str,
+    preset: autorecon_api::Preset,
     iterations: Option<usize>,
     seed: u64,
     train_config: Option<&Path>,
 ) -> anyhow::Result<()> {
-    let preset = autorecon_neus::Preset::parse(preset).with_context(|| {
-        format!("--preset: unknown preset {preset:?}: expected preview, standard or high")
-    })?;
     let train_config = train_config
         .map(|path| train_config_over(preset, path))
         .transpose()?;
@@ -365,10 +354,7 @@ pub fn reconstruct(
         &options,
         &mut progress,
     )
-    .map_err(|err| match err {
-        StageError::Input { code, message } => anyhow::anyhow!("{}: {message}", code.as_str()),
-        other => anyhow::anyhow!(other),
-    })?;
+    .map_err(stage_error)?;
     let _ = std::fs::remove_dir(out.join("checkpoint"));
     println!(
         "reconstruct ({}): {} steps of {} rays, psnr {:.1}, {} masks, mesh {} vertices / {} faces; train {:.1} s, extract {:.1} s",
@@ -383,4 +369,13 @@ pub fn reconstruct(
         report.extract_seconds
     );
     Ok(())
+}
+
+/// A stage's error for the command line: an input error as `code: message`, any other with
+/// its sources.
+fn stage_error(err: StageError) -> anyhow::Error {
+    match err {
+        StageError::Input { code, message } => anyhow::anyhow!("{}: {message}", code.as_str()),
+        other => anyhow::Error::new(other),
+    }
 }

@@ -10,7 +10,8 @@ use autorecon_decompose::{
 };
 use autorecon_features::PointFeatures;
 use autorecon_geometry::{BoxFile, CamerasFile, Plane, ply};
-use autorecon_pipeline::decompose::{decompose_with_features, point_features};
+use autorecon_pipeline::decompose::decompose_with_features;
+use autorecon_pipeline::features::point_features;
 use autorecon_segmenter::{TrainConfig, TrainingSample};
 
 use crate::science::{TerminalProgress, sfm};

@@ -2,25 +2,7 @@
 
 use axum::Json;
 use utoipa::openapi::security::{HttpAuthScheme, HttpBuilder, SecurityScheme};
-use utoipa::{Modify, OpenApi, ToSchema};
-
-/// Body of `POST /v1/jobs`: one file part and optional options.
-#[derive(ToSchema)]
-#[allow(dead_code)]
-pub struct UploadForm {
-    /// A video in a container ffmpeg reads (mp4, mov, mkv, webm, avi).
-    #[schema(value_type = Option<String>, format = Binary)]
-    video: Option<Vec<u8>>,
-    /// A zip of JPEG or PNG frames, instead of a video.
-    #[schema(value_type = Option<String>, format = Binary)]
-    images: Option<Vec<u8>>,
-    /// JSON of `JobOptions`.
-    options: Option<autorecon_api::JobOptions>,
-    /// Optional `cameras.json` with known intrinsics and poses of the video's frames: points
-    /// are then triangulated with them instead of estimating poses.
-    #[schema(value_type = Option<String>, format = Binary)]
-    cameras: Option<Vec<u8>>,
-}
+use utoipa::{Modify, OpenApi};
 
 struct BearerAuth;
 
@@ -58,7 +40,7 @@ impl Modify for BearerAuth {
         autorecon_api::WebhookEvent,
         autorecon_api::EventType,
         autorecon_api::Health,
-        UploadForm,
+        crate::upload::UploadForm,
     )),
     modifiers(&BearerAuth),
     tags((name = "jobs", description = "reconstruction jobs"), (name = "service", description = "health"))

@@ -9,6 +9,7 @@ use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use tokio::io::AsyncWriteExt;
+use utoipa::ToSchema;
 
 use autorecon_api::{InputKind, Job, JobOptions};
 use autorecon_geometry::CamerasFile;
@@ -23,6 +24,24 @@ const MAX_OPTIONS_BYTES: usize = 64 * 1024;
 const MAX_CAMERAS_BYTES: usize = 16 * 1024 * 1024;
 const MAX_IDEMPOTENCY_KEY: usize = 255;
 
+/// Body of `POST /v1/jobs`: one file part and optional options.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct UploadForm {
+    /// A video in a container ffmpeg reads (mp4, mov, mkv, webm, avi).
+    #[schema(value_type = Option<String>, format = Binary)]
+    video: Option<Vec<u8>>,
+    /// A zip of JPEG or PNG frames, instead of a video.
+    #[schema(value_type = Option<String>, format = Binary)]
+    images: Option<Vec<u8>>,
+    /// JSON of `JobOptions`.
+    options: Option<autorecon_api::JobOptions>,
+    /// Optional `cameras.json` with known intrinsics and poses of the video's frames: points
+    /// are then triangulated with them instead of estimating poses.
+    #[schema(value_type = Option<String>, format = Binary)]
+    cameras: Option<Vec<u8>>,
+}
+
 /// The file part of an upload, spooled to local disk; the file is removed on drop.
 struct Spooled {
     kind: InputKind,
@@ -34,7 +53,7 @@ struct Spooled {
     post,
     path = "/v1/jobs",
     tag = "jobs",
-    request_body(content = crate::openapi::UploadForm, content_type = "multipart/form-data"),
+    request_body(content = UploadForm, content_type = "multipart/form-data"),
     params(("Idempotency-Key" = Option<String>, Header, description = "a retried upload with the same key returns the first job")),
     responses(
         (status = 201, description = "job queued", body = Job),

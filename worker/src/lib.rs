@@ -122,7 +122,7 @@ impl StageProgress for Progress {
             let key = format!("{}/{name}", self.checkpoints);
             self.runtime
                 .block_on(self.artifacts.put_file(&key, file))
-                .map_err(|e| StageError::Internal(format!("storing the checkpoint {key}: {e}")))?;
+                .map_err(|e| StageError::internal(format!("storing the checkpoint {key}"), e))?;
         }
         self.checkpointed.store(true, Ordering::Relaxed);
         tracing::debug!(
@@ -419,7 +419,8 @@ impl Worker {
                     message: err.to_string(),
                 });
             }
-            Ok(Err(StageError::Internal(message))) => {
+            Ok(Err(err @ StageError::Internal { .. })) => {
+                let message = err.chain();
                 tracing::error!(job_id = %job.id, stage = stage.as_str(), error = %message, "stage failed");
                 return Err(Ended::Failed {
                     code: ErrorCode::Internal,

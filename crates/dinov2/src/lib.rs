@@ -2,7 +2,7 @@
 //! the `dinov2` feature backend ([`Dinov2Backend`]), whose descriptors are the last
 //! block's attention keys (6 heads × 64) and whose global prototype is the CLS token's key.
 //!
-//! [`select_backend`] builds any backend by name, `dinov2` included; it lives here rather
+//! [`select_backend`] builds the backend a job asks for, `dinov2` included; it lives here rather
 //! than in `autorecon-features` because this crate depends on that one.
 
 mod backend;
@@ -13,6 +13,7 @@ mod posembed;
 
 use std::path::Path;
 
+use autorecon_api::FeatureBackend as BackendChoice;
 use autorecon_features::{ColorBackend, FeatureBackend, FeatureError};
 
 pub use backend::{Dinov2Backend, Dinov2Options, InputLayout, default_device};
@@ -20,26 +21,26 @@ pub use error::Dinov2Error;
 pub use import::{WEIGHTS_URL, check_weights, default_weights_path, import_weights};
 pub use model::{Activation, Dinov2, Dinov2Config, Dinov2Output, PosEmbedResize};
 
-/// The backend for a configuration name, with default [`Dinov2Options`]:
+/// The backend a choice names, with default [`Dinov2Options`]:
 /// `color`; `dinov2`, which needs the weights at [`default_weights_path`]; or `auto`,
 /// which is `dinov2` when those weights exist and pass [`check_weights`], else `color`.
 pub fn select_backend(
-    name: &str,
+    choice: BackendChoice,
     models_dir: &Path,
 ) -> Result<Box<dyn FeatureBackend>, FeatureError> {
-    select_backend_with(name, models_dir, &Dinov2Options::default())
+    select_backend_with(choice, models_dir, &Dinov2Options::default())
 }
 
 /// [`select_backend`] with explicit options for the `dinov2` backend.
 pub fn select_backend_with(
-    name: &str,
+    choice: BackendChoice,
     models_dir: &Path,
     options: &Dinov2Options,
 ) -> Result<Box<dyn FeatureBackend>, FeatureError> {
     let path = default_weights_path(models_dir);
-    match name {
-        "color" => Ok(Box::new(ColorBackend)),
-        "auto" => {
+    match choice {
+        BackendChoice::Color => Ok(Box::new(ColorBackend)),
+        BackendChoice::Auto => {
             if !path.is_file() {
                 return Ok(Box::new(ColorBackend));
             }
@@ -55,7 +56,7 @@ pub fn select_backend_with(
                 }
             }
         }
-        "dinov2" => {
+        BackendChoice::Dinov2 => {
             if !path.is_file() {
                 return Err(FeatureError::Unavailable(format!(
                     "the dinov2 backend needs weights at {}: run `autorecon models fetch` to \
@@ -73,8 +74,5 @@ pub fn select_backend_with(
             }
             Ok(Box::new(Dinov2Backend::load(&path, options.clone())?))
         }
-        other => Err(FeatureError::Unavailable(format!(
-            "unknown feature backend {other:?}: expected auto, color or dinov2"
-        ))),
     }
 }

@@ -5,6 +5,7 @@
 use std::collections::HashMap;
 use std::path::Path;
 
+use autorecon_api::FeatureBackend as BackendChoice;
 use autorecon_dinov2::import::{self, Naming, check_weights_for, import_weights_for};
 use autorecon_dinov2::{
     Activation, Dinov2, Dinov2Backend, Dinov2Config, Dinov2Error, Dinov2Options, PosEmbedResize,
@@ -410,8 +411,11 @@ fn hugging_face_import_gives_the_same_model() {
         assert_eq!(rel_diff(&out.keys, &reference.keys), 0.0);
     }
     // With the weights in place, auto and dinov2 pick the network.
-    assert_eq!(select_backend("auto", &models).unwrap().name(), "dinov2");
-    let b = select_backend("dinov2", &models).unwrap();
+    assert_eq!(
+        select_backend(BackendChoice::Auto, &models).unwrap().name(),
+        "dinov2"
+    );
+    let b = select_backend(BackendChoice::Dinov2, &models).unwrap();
     let map = b.extract(&random_image(480, 360, 7)).unwrap();
     assert_eq!((map.grid_width, map.grid_height, map.dim()), (35, 26, 384));
 }
@@ -473,9 +477,21 @@ fn import_and_check_reject_bad_files() {
 #[test]
 fn select_backend_falls_back_to_color_and_explains_missing_weights() {
     let dir = tempfile::tempdir().unwrap();
-    assert_eq!(select_backend("auto", dir.path()).unwrap().name(), "color");
-    assert_eq!(select_backend("color", dir.path()).unwrap().name(), "color");
-    let e = select_backend("dinov2", dir.path()).err().unwrap();
+    assert_eq!(
+        select_backend(BackendChoice::Auto, dir.path())
+            .unwrap()
+            .name(),
+        "color"
+    );
+    assert_eq!(
+        select_backend(BackendChoice::Color, dir.path())
+            .unwrap()
+            .name(),
+        "color"
+    );
+    let e = select_backend(BackendChoice::Dinov2, dir.path())
+        .err()
+        .unwrap();
     let msg = e.to_string();
     let path = default_weights_path(dir.path());
     assert!(matches!(e, FeatureError::Unavailable(_)));
@@ -485,8 +501,13 @@ fn select_backend_falls_back_to_color_and_explains_missing_weights() {
 
     // A broken file: auto still works, dinov2 says why.
     std::fs::write(&path, b"not a safetensors file").unwrap();
-    assert_eq!(select_backend("auto", dir.path()).unwrap().name(), "color");
-    let msg = select_backend("dinov2", dir.path())
+    assert_eq!(
+        select_backend(BackendChoice::Auto, dir.path())
+            .unwrap()
+            .name(),
+        "color"
+    );
+    let msg = select_backend(BackendChoice::Dinov2, dir.path())
         .err()
         .unwrap()
         .to_string();
@@ -494,10 +515,4 @@ fn select_backend_falls_back_to_color_and_explains_missing_weights() {
         msg.contains("unusable") && msg.contains("autorecon models fetch"),
         "{msg}"
     );
-
-    let msg = select_backend("dino", dir.path())
-        .err()
-        .unwrap()
-        .to_string();
-    assert!(msg.contains("unknown feature backend"), "{msg}");
 }

@@ -18,7 +18,7 @@ pub use points::{PointFeatures, aggregate};
 
 /// A dense 2D feature extractor.
 pub trait FeatureBackend: Send + Sync {
-    /// Short name, as accepted by `autorecon_dinov2::select_backend`.
+    /// Short name (`color`, `dinov2`), as reports name the backend that ran.
     fn name(&self) -> &'static str;
     /// Number of descriptor heads.
     fn heads(&self) -> usize;

@@ -21,26 +21,26 @@
 use std::path::Path;
 use std::time::Instant;
 
-use autorecon_api::ErrorCode;
+use autorecon_api::{ErrorCode, FeatureBackend};
 use autorecon_decompose::{
     DecomposeError, DecomposeParams, LABEL_FILTERED, LABEL_FOREGROUND, Method, decompose_points,
     join_adjacent, object_frame, object_points, refit_box,
 };
-use autorecon_features::{FeatureError, PointFeatures, aggregate};
+use autorecon_features::PointFeatures;
 use autorecon_geometry::{BoxFile, CamerasFile, FrameEntry, OrientedBox, PointCloud, Sim3, ply};
 use serde::{Deserialize, Serialize};
 
 use crate::ingest::INGEST_FILE;
 use autorecon_api::Stage;
 
+use crate::features::{feature_error, point_features};
+use crate::files::{REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report};
 use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 
 /// The tight box, in the object frame.
 pub const BOX_FILE: &str = "box.json";
 /// The enlarged NeuS region, in the object frame.
 pub const REGION_FILE: &str = "region.json";
-/// The sfm folder's `report.json`, carried forward.
-pub const SFM_REPORT_FILE: &str = "sfm-report.json";
 
 /// Seconds spent in one step.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -107,18 +107,8 @@ impl From<&Sim3> for ObjectFrame {
 
 const LABELS_DOC: &str = "label: 1 object (foreground, or inside the region with features closer to the foreground's than to the background's, or within two median spacings of such points), 0 otherwise; state: 0 filtered, 1 background, 2 foreground";
 
-fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
-    StageError::Internal(format!("{what}: {err}"))
-}
-
-pub(crate) fn feature_error(err: FeatureError) -> StageError {
-    match err {
-        FeatureError::Unavailable(message) => StageError::Input {
-            code: ErrorCode::InvalidInput,
-            message,
-        },
-        other => StageError::Internal(other.to_string()),
-    }
+fn internal(what: &str, err: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> StageError {
+    StageError::internal(what, err)
 }
 
 fn decompose_error(err: DecomposeError) -> StageError {
@@ -129,15 +119,15 @@ fn decompose_error(err: DecomposeError) -> StageError {
                 "{err}: film the object so that it fills a good part of the frames, from all sides"
             ),
         },
-        DecomposeError::InvalidInput(m) => StageError::Internal(format!("decompose: {m}")),
-        DecomposeError::Transformer(e) => StageError::Internal(format!("decompose: {e}")),
+        DecomposeError::InvalidInput(m) => StageError::unexpected(format!("decompose: {m}")),
+        DecomposeError::Transformer(e) => StageError::internal("decompose", e),
     }
 }
 
 fn scalar<'a>(cloud: &'a PointCloud, name: &str, path: &Path) -> Result<&'a [f64], StageError> {
     cloud
         .scalar(name)
-        .ok_or_else(|| StageError::Internal(format!("{} has no {name} scalar", path.display())))
+        .ok_or_else(|| StageError::unexpected(format!("{} has no {name} scalar", path.display())))
 }
 
 fn map_box(frame: &Sim3, b: &OrientedBox) -> OrientedBox {
@@ -177,26 +167,6 @@ fn canonical(b: &OrientedBox) -> OrientedBox {
         center: b.center,
         rotation: autorecon_geometry::Matrix3::from_columns(&cols),
         half_extents: autorecon_geometry::Vector3::new(h[0], h[1], h[2]),
-    }
-}
-
-/// Hard-links `from` to `to` (replacing it), copying where linking fails.
-pub fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
-    if to.exists() {
-        std::fs::remove_file(to)?;
-    }
-    if std::fs::hard_link(from, to).is_err() {
-        std::fs::copy(from, to)?;
-    }
-    Ok(())
-}
-
-/// Name of the feature backend a job's options ask for.
-pub fn backend_name(backend: autorecon_api::FeatureBackend) -> &'static str {
-    match backend {
-        autorecon_api::FeatureBackend::Auto => "auto",
-        autorecon_api::FeatureBackend::Dinov2 => "dinov2",
-        autorecon_api::FeatureBackend::Color => "color",
     }
 }
 
@@ -281,8 +251,7 @@ impl std::str::FromStr for MethodChoice {
 /// What [`run_decompose`] runs with.
 #[derive(Debug, Clone)]
 pub struct DecomposeOptions {
-    /// Feature backend: `auto`, `color` or `dinov2`.
-    pub backend: String,
+    pub backend: FeatureBackend,
     pub method: MethodChoice,
     /// Where model weights live (`dinov2_vits14.safetensors`, `segmenter-<backend>.safetensors`).
     pub models_dir: std::path::PathBuf,
@@ -292,7 +261,7 @@ pub struct DecomposeOptions {
 impl Default for DecomposeOptions {
     fn default() -> Self {
         Self {
-            backend: "auto".into(),
+            backend: FeatureBackend::Auto,
             method: MethodChoice::Auto,
             models_dir: std::path::PathBuf::from("models"),
             params: DecomposeParams::default(),
@@ -363,7 +332,7 @@ pub fn run_decompose(
 ) -> Result<DecomposeReport, StageError> {
     let started = Instant::now();
     let t = Instant::now();
-    let backend = autorecon_dinov2::select_backend(&options.backend, &options.models_dir)
+    let backend = autorecon_dinov2::select_backend(options.backend, &options.models_dir)
         .map_err(feature_error)?;
     let features = point_features(sfm_dir, backend.as_ref(), progress)?;
     let features_s = t.elapsed().as_secs_f64();
@@ -396,39 +365,6 @@ pub fn run_decompose(
     report.seconds = started.elapsed().as_secs_f64();
     write_report(out_dir, &report)?;
     Ok(report)
-}
-
-/// Writes a stage's `report.json`.
-pub(crate) fn write_report(out_dir: &Path, report: &impl Serialize) -> Result<(), StageError> {
-    let json = serde_json::to_vec_pretty(report).map_err(|e| internal("report.json", e))?;
-    std::fs::write(out_dir.join(crate::REPORT_FILE), json)?;
-    Ok(())
-}
-
-/// Point features of an sfm folder (progress 0–0.6).
-pub fn point_features(
-    sfm_dir: &Path,
-    backend: &dyn autorecon_features::FeatureBackend,
-    progress: &mut dyn StageProgress,
-) -> Result<PointFeatures, StageError> {
-    progress.report(0.0, &format!("features: {} backend", backend.name()));
-    let mut stopped = false;
-    let features = {
-        let mut cb = |done: usize, total: usize| {
-            let f = if total == 0 {
-                0.0
-            } else {
-                done as f64 / total as f64
-            };
-            progress.report(0.6 * f, &format!("features: {done}/{total} images"));
-            stopped |= progress.should_stop();
-        };
-        aggregate(sfm_dir, backend, &mut cb).map_err(feature_error)?
-    };
-    if stopped || progress.should_stop() {
-        return Err(StageError::Stopped);
-    }
-    Ok(features)
 }
 
 /// The decomposition from precomputed point features (progress 0.6–1); writes the
@@ -475,7 +411,7 @@ pub fn decompose_with_features(
         }
     }
     if matched != n || features.len() != n {
-        return Err(StageError::Internal(format!(
+        return Err(StageError::unexpected(format!(
             "points.ply has {n} points, the sparse model {}, and {matched} ids match",
             features.len()
         )));
@@ -577,7 +513,7 @@ pub fn decompose_with_features(
     let sfm_report = if carried.is_file() {
         carried
     } else {
-        sfm_dir.join(crate::REPORT_FILE)
+        sfm_dir.join(REPORT_FILE)
     };
     if sfm_report.is_file() {
         std::fs::copy(&sfm_report, out_dir.join(SFM_REPORT_FILE))?;

@@ -11,12 +11,12 @@ use std::collections::HashMap;
 use std::path::Path;
 use std::time::Instant;
 
-use autorecon_api::Stage;
-use autorecon_features::PointFeatures;
+use autorecon_api::{ErrorCode, FeatureBackend, Stage};
+use autorecon_features::{FeatureError, PointFeatures, aggregate};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::decompose::{SFM_REPORT_FILE, backend_name, link_or_copy, point_features, write_report};
+use crate::files::{REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report};
 use crate::{StageContext, StageError, StageOutput, StageProgress};
 
 /// The aggregated point features.
@@ -35,8 +35,44 @@ pub struct FeaturesReport {
     pub seconds: f64,
 }
 
-fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
-    StageError::Internal(format!("{what}: {err}"))
+fn internal(what: &str, err: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> StageError {
+    StageError::internal(what, err)
+}
+
+pub(crate) fn feature_error(err: FeatureError) -> StageError {
+    match err {
+        FeatureError::Unavailable(message) => StageError::Input {
+            code: ErrorCode::InvalidInput,
+            message,
+        },
+        other => StageError::internal("features", other),
+    }
+}
+
+/// Point features of an sfm folder (progress 0–0.6).
+pub fn point_features(
+    sfm_dir: &Path,
+    backend: &dyn autorecon_features::FeatureBackend,
+    progress: &mut dyn StageProgress,
+) -> Result<PointFeatures, StageError> {
+    progress.report(0.0, &format!("features: {} backend", backend.name()));
+    let mut stopped = false;
+    let features = {
+        let mut cb = |done: usize, total: usize| {
+            let f = if total == 0 {
+                0.0
+            } else {
+                done as f64 / total as f64
+            };
+            progress.report(0.6 * f, &format!("features: {done}/{total} images"));
+            stopped |= progress.should_stop();
+        };
+        aggregate(sfm_dir, backend, &mut cb).map_err(feature_error)?
+    };
+    if stopped || progress.should_stop() {
+        return Err(StageError::Stopped);
+    }
+    Ok(features)
 }
 
 /// Hard-links every file under `from` into `to`, keeping the tree; `rename` maps top-level
@@ -63,18 +99,17 @@ pub(crate) fn link_tree(
     Ok(())
 }
 
-/// Computes the point features of the sfm folder `sfm_dir` with `backend` (`auto`, `color`,
-/// `dinov2`) and writes the features folder `out_dir`.
+/// Computes the point features of the sfm folder `sfm_dir` with `backend` and writes the
+/// features folder `out_dir`.
 pub fn run_features(
     sfm_dir: &Path,
     out_dir: &Path,
-    backend: &str,
+    backend: FeatureBackend,
     models_dir: &Path,
     progress: &mut dyn StageProgress,
 ) -> Result<FeaturesReport, StageError> {
     let started = Instant::now();
-    let backend = autorecon_dinov2::select_backend(backend, models_dir)
-        .map_err(crate::decompose::feature_error)?;
+    let backend = autorecon_dinov2::select_backend(backend, models_dir).map_err(feature_error)?;
     let mut scaled = crate::Rescaled {
         inner: progress,
         from: 0.0,
@@ -82,7 +117,7 @@ pub fn run_features(
     };
     let features = point_features(sfm_dir, backend.as_ref(), &mut scaled)?;
     link_tree(sfm_dir, out_dir, &|name| match name {
-        crate::REPORT_FILE => Some(SFM_REPORT_FILE.to_string()),
+        REPORT_FILE => Some(SFM_REPORT_FILE.to_string()),
         FEATURES_FILE => None,
         other => Some(other.to_string()),
     })?;
@@ -150,7 +185,7 @@ pub fn write_features(
 /// Reads point features written by [`write_features`], with the backend's name.
 pub fn read_features(path: &Path) -> Result<(PointFeatures, String), StageError> {
     let bytes = std::fs::read(path).map_err(|e| internal(&path.display().to_string(), e))?;
-    let bad = |what: &str| StageError::Internal(format!("{}: {what}", path.display()));
+    let bad = |what: &str| StageError::unexpected(format!("{}: {what}", path.display()));
     let tensors = SafeTensors::deserialize(&bytes).map_err(|e| internal("point features", e))?;
     let (_, meta) =
         SafeTensors::read_metadata(&bytes).map_err(|e| internal("point features", e))?;
@@ -213,7 +248,7 @@ pub(crate) fn run(
     let report = run_features(
         &ctx.stage_dir(Stage::Sfm),
         dir,
-        backend_name(ctx.options.features),
+        ctx.options.features,
         ctx.models_dir,
         progress,
     )?;

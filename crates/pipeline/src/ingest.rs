@@ -90,6 +90,6 @@ fn stage_error(err: MediaError) -> StageError {
             ),
         },
         MediaError::Canceled => StageError::Stopped,
-        other => StageError::Internal(other.to_string()),
+        other => StageError::internal("ingest", other),
     }
 }

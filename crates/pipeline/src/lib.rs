@@ -9,6 +9,7 @@
 
 pub mod decompose;
 pub mod features;
+pub mod files;
 pub mod ingest;
 pub mod models;
 mod package;
@@ -21,8 +22,8 @@ use std::time::Duration;
 use autorecon_api::{ErrorCode, InputKind, JobOptions, Stage};
 use serde::{Deserialize, Serialize};
 
-pub use decompose::link_or_copy;
-pub use package::{MASKS_ZIP, PREVIEW_FILE, REPORT_FILE, StageTiming};
+pub use files::{REPORT_FILE, link_or_copy};
+pub use package::{MASKS_ZIP, PREVIEW_FILE, StageTiming};
 
 /// The stages of a job, in order.
 pub const STAGES: &[Stage] = &[
@@ -111,22 +112,62 @@ pub enum StageError {
     Input { code: ErrorCode, message: String },
     #[error("stage stopped before it finished")]
     Stopped,
-    #[error("{0}")]
-    Internal(String),
+    /// A fault of ours or of the machine, not of the input.
+    #[error("{context}")]
+    Internal {
+        context: String,
+        #[source]
+        source: Option<Box<dyn std::error::Error + Send + Sync>>,
+    },
 }
 
 impl StageError {
     pub fn code(&self) -> ErrorCode {
         match self {
             StageError::Input { code, .. } => *code,
-            StageError::Stopped | StageError::Internal(_) => ErrorCode::Internal,
+            StageError::Stopped | StageError::Internal { .. } => ErrorCode::Internal,
         }
+    }
+
+    /// An internal error: `context` says what was being done, `source` what went wrong.
+    pub fn internal(
+        context: impl Into<String>,
+        source: impl Into<Box<dyn std::error::Error + Send + Sync>>,
+    ) -> Self {
+        StageError::Internal {
+            context: context.into(),
+            source: Some(source.into()),
+        }
+    }
+
+    /// An internal error with no underlying error.
+    pub fn unexpected(context: impl Into<String>) -> Self {
+        StageError::Internal {
+            context: context.into(),
+            source: None,
+        }
+    }
+
+    /// The message with every source after it (`context: source: ...`); a source whose
+    /// message its parent's already ends with is not repeated.
+    pub fn chain(&self) -> String {
+        let mut text = self.to_string();
+        let mut source = std::error::Error::source(self);
+        while let Some(err) = source {
+            let message = err.to_string();
+            if !text.ends_with(&message) {
+                text.push_str(": ");
+                text.push_str(&message);
+            }
+            source = err.source();
+        }
+        text
     }
 }
 
 impl From<std::io::Error> for StageError {
     fn from(err: std::io::Error) -> Self {
-        StageError::Internal(format!("i/o error: {err}"))
+        StageError::internal("i/o error", err)
     }
 }
 
@@ -274,5 +315,20 @@ mod tests {
         assert_eq!(previous_stage(Stage::Reconstruct), Some(Stage::Decompose));
         assert_eq!(previous_stage(Stage::Extract), Some(Stage::Reconstruct));
         assert_eq!(previous_stage(Stage::Package), Some(Stage::Extract));
+    }
+
+    #[test]
+    fn an_internal_error_keeps_its_source_and_says_it_once() {
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let err = StageError::internal("reading cameras.json", io);
+        assert_eq!(err.code(), ErrorCode::Internal);
+        assert_eq!(err.to_string(), "reading cameras.json");
+        let source = std::error::Error::source(&err).expect("a source");
+        assert_eq!(source.to_string(), "no such file");
+        assert_eq!(err.chain(), "reading cameras.json: no such file");
+        assert_eq!(
+            StageError::unexpected("no stage before it").chain(),
+            "no stage before it"
+        );
     }
 }

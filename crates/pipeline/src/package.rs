@@ -10,11 +10,11 @@ use autorecon_api::Stage;
 use autorecon_geometry::{BoxFile, CamerasFile, ply};
 use serde::{Deserialize, Serialize};
 
-use crate::decompose::{BOX_FILE, link_or_copy};
+use crate::decompose::BOX_FILE;
+use crate::files::{DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy};
 use crate::reconstruct::{MASKS_DIR, MESH_PLY};
 use crate::{Published, STAGES, StageContext, StageError, StageOutput, StageProgress};
 
-pub const REPORT_FILE: &str = "report.json";
 pub const MASKS_ZIP: &str = "masks.zip";
 pub const PREVIEW_FILE: &str = "preview.png";
 
@@ -69,7 +69,7 @@ fn zip_masks(dir: &Path, zip_path: &Path) -> Result<usize, StageError> {
     let mut zip = zip::ZipWriter::new(std::io::BufWriter::new(file));
     let options =
         zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    let zip_error = |e: zip::result::ZipError| StageError::Internal(format!("{MASKS_ZIP}: {e}"));
+    let zip_error = |e: zip::result::ZipError| StageError::internal(MASKS_ZIP, e);
     for name in &names {
         zip.start_file(format!("{MASKS_DIR}/{name}"), options)
             .map_err(zip_error)?;
@@ -111,7 +111,7 @@ pub(crate) fn run(
 ) -> Result<StageOutput, StageError> {
     let previous = crate::previous_stage(Stage::Package)
         .map(|stage| ctx.stage_dir(stage))
-        .ok_or_else(|| StageError::Internal("package has no stage before it".into()))?;
+        .ok_or_else(|| StageError::unexpected("package has no stage before it"))?;
     let read = |name: &str| {
         std::fs::read(previous.join(name))
             .ok()
@@ -157,8 +157,8 @@ pub(crate) fn run(
         }
     };
     let ingest = read(crate::ingest::INGEST_FILE);
-    let sfm = read(crate::decompose::SFM_REPORT_FILE);
-    let decompose = read(crate::reconstruct::DECOMPOSE_REPORT_FILE);
+    let sfm = read(SFM_REPORT_FILE);
+    let decompose = read(DECOMPOSE_REPORT_FILE);
     let reconstruct = read(REPORT_FILE);
     if ingest.is_none() {
         warnings.push("ingest.json is missing from the stage before package".to_string());
@@ -187,7 +187,7 @@ pub(crate) fn run(
         warnings,
     };
     let json = serde_json::to_vec_pretty(&report)
-        .map_err(|e| StageError::Internal(format!("cannot encode the report: {e}")))?;
+        .map_err(|e| StageError::internal("cannot encode the report", e))?;
     std::fs::write(dir.join(REPORT_FILE), json)?;
     published.push(publish(REPORT_FILE));
     progress.report(1.0, "package: report written");

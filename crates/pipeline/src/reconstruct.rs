@@ -15,18 +15,21 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use autorecon_api::ErrorCode;
+use autorecon_api::{ErrorCode, Preset};
 use autorecon_geometry::knn::PointIndex;
 use autorecon_geometry::{
     BoxFile, CamerasFile, Plane, PointCloud, Vector3, ply, snap_to_plane, tight_upright_box,
 };
 use autorecon_neus::{
-    Device, Domain, NeusError, PointPrior, Preset, Priors, TrainConfig, Trainer, TrainingImage,
-    View, extract_mesh, load_model, render_mask,
+    Device, Domain, FieldConfig, HashGridConfig, NeusError, PointPrior, Priors, RenderConfig,
+    TrainConfig, Trainer, TrainingImage, View, extract_mesh, load_model, render_mask,
 };
 use serde::{Deserialize, Serialize};
 
-use crate::decompose::{BOX_FILE, REGION_FILE, SFM_REPORT_FILE, link_or_copy, write_report};
+use crate::decompose::{BOX_FILE, REGION_FILE};
+use crate::files::{
+    DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report,
+};
 use crate::ingest::INGEST_FILE;
 use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 use autorecon_api::Stage;
@@ -38,9 +41,6 @@ pub const MESH_OBJ: &str = "mesh.obj";
 pub const MASKS_DIR: &str = "masks";
 /// The decompose stage's box, beside the mesh's own `box.json`.
 pub const COARSE_BOX_FILE: &str = "coarse-box.json";
-
-/// The decompose stage's report, as the reconstruct folder carries it.
-pub const DECOMPOSE_REPORT_FILE: &str = "decompose-report.json";
 
 /// Files of the decompose folder that travel on.
 const CARRIED: &[&str] = &[
@@ -72,7 +72,7 @@ pub struct ReconstructOptions {
 impl Default for ReconstructOptions {
     fn default() -> Self {
         Self {
-            preset: Preset::Preview,
+            preset: Preset::default(),
             iterations: None,
             seed: 0,
             train_config: None,
@@ -87,12 +87,65 @@ impl ReconstructOptions {
         let mut config = self
             .train_config
             .clone()
-            .unwrap_or_else(|| TrainConfig::preset(self.preset));
+            .unwrap_or_else(|| train_config(self.preset));
         if let Some(n) = self.iterations {
             config.iterations = n;
         }
         config.seed = self.seed;
         config
+    }
+}
+
+/// The training settings of a preset.
+pub fn train_config(preset: Preset) -> TrainConfig {
+    let base = TrainConfig::default();
+    match preset {
+        // The surface starts inside the object and grows out: a free inv_s climbs past
+        // 100 in a sixth of preview's steps and the surface stops short of the object's
+        // top, so it is held under a cap that rises to 300 over 60 % of training.
+        Preset::Preview => TrainConfig {
+            field: field_at_finest_1024(17),
+            inv_s_cap_start: 20.0,
+            inv_s_cap_end: 300.0,
+            inv_s_cap_ramp: 0.6,
+            ..base
+        },
+        // Five times preview's rays, sized to stay inside 45 minutes on a 2-core CPU, with
+        // preview's cap on inv_s (free, inv_s passes 10⁴ and the mesh keeps stray surface:
+        // duck's chamfer 0.79 % against 0.56 % capped).
+        Preset::Standard => TrainConfig {
+            iterations: 5000,
+            rays_per_batch: 1024,
+            field: field_at_finest_1024(18),
+            mesh_resolution: 256,
+            inv_s_cap_start: 20.0,
+            inv_s_cap_end: 300.0,
+            inv_s_cap_ramp: 0.6,
+            ..base
+        },
+        Preset::High => TrainConfig {
+            iterations: 20000,
+            rays_per_batch: 2048,
+            render: RenderConfig {
+                foreground_samples: 96,
+                ..RenderConfig::default()
+            },
+            mesh_resolution: 384,
+            ..base
+        },
+    }
+}
+
+/// The default field with a hash grid whose finest level is 1024 cells across, enough for
+/// frames of a few hundred pixels, and a table of `2^log2_table_size` entries per level.
+fn field_at_finest_1024(log2_table_size: u32) -> FieldConfig {
+    FieldConfig {
+        grid: HashGridConfig {
+            log2_table_size,
+            finest_resolution: 1024,
+            ..HashGridConfig::default()
+        },
+        ..FieldConfig::default()
     }
 }
 
@@ -114,8 +167,8 @@ pub struct ReconstructReport {
     pub extract_seconds: f64,
 }
 
-fn internal(what: &str, err: impl std::fmt::Display) -> StageError {
-    StageError::Internal(format!("{what}: {err}"))
+fn internal(what: &str, err: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> StageError {
+    StageError::internal(what, err)
 }
 
 fn neus_error(err: NeusError) -> StageError {
@@ -131,7 +184,7 @@ fn neus_error(err: NeusError) -> StageError {
             message: "no frame sees the object's region: film the object so that it stays in view"
                 .into(),
         },
-        other => StageError::Internal(format!("reconstruct: {other}")),
+        other => StageError::internal("reconstruct", other),
     }
 }
 
@@ -318,7 +371,7 @@ pub fn run_train(
     }
     std::fs::create_dir_all(out_dir)?;
     carry(input, out_dir, &cameras)?;
-    let decompose_report = input.join(crate::REPORT_FILE);
+    let decompose_report = input.join(REPORT_FILE);
     if decompose_report.is_file() && !input.join(DECOMPOSE_REPORT_FILE).is_file() {
         link_or_copy(&decompose_report, &out_dir.join(DECOMPOSE_REPORT_FILE))?;
     }
@@ -422,7 +475,7 @@ pub fn run_extract(
     std::fs::create_dir_all(out_dir)?;
     carry(input, out_dir, &cameras)?;
     let mut report: ReconstructReport =
-        serde_json::from_slice(&std::fs::read(input.join(crate::REPORT_FILE))?)
+        serde_json::from_slice(&std::fs::read(input.join(REPORT_FILE))?)
             .map_err(|e| internal("report.json", e))?;
     let (model, occupancy, meta) =
         load_model(&input.join(MODEL_FILE), &Device::Cpu).map_err(neus_error)?;
@@ -507,21 +560,13 @@ pub fn run_reconstruct(
             MESH_PLY,
             MESH_GLB,
             MESH_OBJ,
-            crate::REPORT_FILE,
+            REPORT_FILE,
         ] {
             let _ = std::fs::remove_file(out_dir.join(name));
         }
         let _ = std::fs::remove_dir_all(out_dir.join(MASKS_DIR));
     }
     result
-}
-
-fn preset_of(preset: autorecon_api::Preset) -> Preset {
-    match preset {
-        autorecon_api::Preset::Preview => Preset::Preview,
-        autorecon_api::Preset::Standard => Preset::Standard,
-        autorecon_api::Preset::High => Preset::High,
-    }
 }
 
 /// The service's `reconstruct` stage: trains on the `decompose` folder. Checkpoints go to
@@ -532,7 +577,7 @@ pub(crate) fn run_train_stage(
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
     let options = ReconstructOptions {
-        preset: preset_of(ctx.options.preset),
+        preset: ctx.options.preset,
         iterations: ctx.options.iterations.map(|n| n as usize),
         checkpoint_dir: Some(ctx.checkpoint_dir()),
         checkpoint_interval: ctx.checkpoint_interval,

@@ -26,9 +26,9 @@ impl sfm::SfmProgress for Adapter<'_> {
 pub fn read_ingest(ingest_dir: &Path) -> Result<IngestReport, StageError> {
     let path = ingest_dir.join(INGEST_FILE);
     let bytes = std::fs::read(&path)
-        .map_err(|e| StageError::Internal(format!("cannot read {}: {e}", path.display())))?;
+        .map_err(|e| StageError::internal(format!("cannot read {}", path.display()), e))?;
     serde_json::from_slice(&bytes)
-        .map_err(|e| StageError::Internal(format!("invalid {}: {e}", path.display())))
+        .map_err(|e| StageError::internal(format!("invalid {}", path.display()), e))
 }
 
 /// Known cameras given for the source video, restricted to the ingested frames and scaled
@@ -163,6 +163,6 @@ fn stage_error(err: SfmError) -> StageError {
             message,
         },
         SfmError::Canceled => StageError::Stopped,
-        other => StageError::Internal(other.to_string()),
+        other => StageError::internal("sfm", other),
     }
 }

@@ -1,0 +1,34 @@
+//! What every stage folder shares: the names of the reports, writing `report.json`, and
+//! linking files from the folder of the stage before.
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::StageError;
+
+/// A stage's own report, in every stage folder.
+pub const REPORT_FILE: &str = "report.json";
+/// The sfm folder's `report.json`, carried forward.
+pub const SFM_REPORT_FILE: &str = "sfm-report.json";
+/// The decompose folder's `report.json`, carried forward.
+pub const DECOMPOSE_REPORT_FILE: &str = "decompose-report.json";
+
+/// Writes a stage's `report.json`.
+pub(crate) fn write_report(out_dir: &Path, report: &impl Serialize) -> Result<(), StageError> {
+    let json =
+        serde_json::to_vec_pretty(report).map_err(|e| StageError::internal(REPORT_FILE, e))?;
+    std::fs::write(out_dir.join(REPORT_FILE), json)?;
+    Ok(())
+}
+
+/// Hard-links `from` to `to` (replacing it), copying where linking fails.
+pub fn link_or_copy(from: &Path, to: &Path) -> std::io::Result<()> {
+    if to.exists() {
+        std::fs::remove_file(to)?;
+    }
+    if std::fs::hard_link(from, to).is_err() {
+        std::fs::copy(from, to)?;
+    }
+    Ok(())
+}
