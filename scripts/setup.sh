@@ -48,6 +48,8 @@ as_root() {
 #   ffmpeg, ffprobe      upload checks and frame extraction
 #   colmap               structure from motion (CPU)
 #   mesa-vulkan-drivers  lavapipe, a Vulkan CPU adapter for wgpu rendering
+#   postgresql           the server scripts/test.sh starts a throwaway cluster of, for the
+#                        tests against PostgreSQL
 #   wrk                  HTTP benchmarks
 #   curl, jq             scripts/demo.sh
 #   pkg-config, build-essential, cmake
@@ -60,6 +62,7 @@ packages=(
     ffmpeg
     colmap
     mesa-vulkan-drivers
+    postgresql
     wrk
     pkg-config
     build-essential
@@ -99,7 +102,7 @@ else
     say "debian packages present"
 fi
 
-# moto_server: an S3-compatible server for the S3 tests (.ci/run starts it).
+# moto_server: an S3-compatible server for the S3 tests (scripts/test.sh starts it).
 if ! command -v moto_server >/dev/null 2>&1; then
     say "installing moto[server] with pip"
     pip_install() { python3 -m pip install --quiet "$@" 'moto[server]'; }

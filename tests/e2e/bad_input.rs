@@ -1,14 +1,12 @@
 //! Bad requests get the right status, a stable code and a message a person can act on,
 //! and leave no rows, objects or spool files behind.
 
-mod common;
-
 use std::io::Write;
 
 use reqwest::StatusCode;
 use serde_json::Value;
 
-use common::{Service, count_rows, files_under, make_video};
+use crate::common::{Service, count_rows, files_under, make_video};
 
 async fn expect_error(
     response: reqwest::Response,
@@ -274,7 +272,7 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
 async fn auth_can_only_be_turned_off_on_loopback() {
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().display().to_string();
-    let output = std::process::Command::new(common::BIN)
+    let output = std::process::Command::new(crate::common::BIN)
         .args([
             "serve",
             "--no-auth",
@@ -289,7 +287,7 @@ async fn auth_can_only_be_turned_off_on_loopback() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("loopback"), "{stderr}");
 
-    let mut process = common::Process::spawn(
+    let mut process = crate::common::Process::spawn(
         "serve",
         &[
             "serve",
@@ -300,7 +298,7 @@ async fn auth_can_only_be_turned_off_on_loopback() {
             &data,
         ],
         dir.path(),
-        &common::fast_env(),
+        &crate::common::fast_env(),
     );
     let base = process.wait_listening();
     let response = reqwest::get(format!("{base}/v1/jobs")).await.unwrap();

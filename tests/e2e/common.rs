@@ -1,6 +1,5 @@
 //! Test harness: the real `autorecon` binary on port 0 with its own data directory,
 //! generated clips, and a webhook receiver on loopback.
-#![allow(dead_code)]
 
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;

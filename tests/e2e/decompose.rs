@@ -2,16 +2,14 @@
 //! from sfm (estimated poses) to the object's box, with NCut and with the built-in
 //! segmentation transformer.
 
-mod common;
-
 use std::path::Path;
 
 use serde_json::Value;
 
-use common::{autorecon, autorecon_ok as run};
+use crate::common::{autorecon, autorecon_ok as run};
 
 fn scores(scene: &Path, result: &Path) -> Value {
-    common::eval_scores(scene, result, &result.with_extension("json"))
+    crate::common::eval_scores(scene, result, &result.with_extension("json"))
 }
 
 fn report(dir: &Path) -> Value {

@@ -1,15 +1,13 @@
 //! A job's life through the real binary: upload, ingest, artifacts, webhooks, cancel,
 //! takeover after a crash, restart, delete and retention.
 
-mod common;
-
 use std::collections::HashSet;
 use std::time::{Duration, Instant};
 
 use reqwest::StatusCode;
 use serde_json::Value;
 
-use common::{
+use crate::common::{
     Receiver, Service, count_rows, files_under, make_blank_video, make_long_video,
     make_scene_video, make_video, verify_signature,
 };
@@ -141,7 +139,7 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     // The listing shows it, another key does not see it.
     let list = service.get_json("/v1/jobs?state=succeeded").await;
     assert_eq!(list["jobs"][0]["id"], id.as_str());
-    let (other, _) = common::create_key(service.data(), &service.env, "other", &[]);
+    let (other, _) = crate::common::create_key(service.data(), &service.env, "other", &[]);
     let foreign = service
         .client
         .get(service.url(&format!("/v1/jobs/{id}")))
@@ -421,7 +419,7 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
     assert!(report["preview_adapter"].is_string(), "{report}");
     assert_eq!(report["warnings"], serde_json::json!([]), "{report}");
 
-    let scores = common::eval_scores(&scene, &result, &service.data().join("scores.json"));
+    let scores = crate::common::eval_scores(&scene, &result, &service.data().join("scores.json"));
     let mask_iou = scores["mask_iou"].as_f64().unwrap();
     let box_iou = scores["box_iou"].as_f64().unwrap();
     println!("mask IoU {mask_iou:.3}, box IoU {box_iou:.3}");
@@ -475,7 +473,7 @@ async fn a_worker_killed_mid_reconstruct_resumes_from_its_checkpoint_on_another_
     // Another machine: its own scratch space, nothing of the first worker's on disk.
     let data = service.data().display().to_string();
     let scratch = service.data().join("other-machine");
-    let _second = common::Process::spawn(
+    let _second = crate::common::Process::spawn(
         "worker-2",
         &[
             "worker",
@@ -626,7 +624,7 @@ async fn idempotency_key_returns_the_first_job() {
 #[tokio::test]
 async fn rate_and_concurrent_job_limits_answer_429() {
     let service = Service::start("server", &[]);
-    let (limited, _) = common::create_key(
+    let (limited, _) = crate::common::create_key(
         service.data(),
         &service.env,
         "limited",

@@ -1,13 +1,11 @@
 //! `autorecon reconstruct` on a generated capture, from its own sfm and decompose folders,
 //! scored against the capture's exact masks and mesh.
 
-mod common;
-
 use std::path::Path;
 
 use serde_json::Value;
 
-use common::{autorecon, autorecon_ok as run};
+use crate::common::{autorecon, autorecon_ok as run};
 
 #[test]
 fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
@@ -74,7 +72,7 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
         "the checkpoint folder is left behind"
     );
 
-    let scores = common::eval_scores(&scene, &out, &dir.path().join("scores.json"));
+    let scores = crate::common::eval_scores(&scene, &out, &dir.path().join("scores.json"));
     let mask_iou = scores["mask_iou"].as_f64().unwrap();
     assert!(mask_iou >= 0.8, "mask IoU {mask_iou}: {scores}");
     let chamfer = scores["chamfer"]["chamfer_l2_pct"].as_f64();
@@ -104,5 +102,5 @@ fn reconstruct_refuses_bad_requests_with_clear_messages() {
     ]);
     assert!(!output.status.success());
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("unknown preset"), "{stderr}");
+    assert!(stderr.contains("--preset"), "{stderr}");
 }

@@ -1,14 +1,12 @@
 //! `autorecon eval --dataset` (and through it `autorecon run`'s pipeline) on a dataset of one
 //! generated scene: every artifact of a job in the result folder, the paper's table and the
-//! single-view baseline's row.
-
-mod common;
+//! single-view baseline's row, which the pipeline beats on mask and boundary IoU.
 
 use std::path::Path;
 
 use serde_json::Value;
 
-use common::{autorecon, autorecon_ok};
+use crate::common::{autorecon, autorecon_ok};
 
 #[test]
 fn eval_dataset_runs_every_scene_and_prints_both_tables() {
@@ -37,7 +35,7 @@ fn eval_dataset_runs_every_scene_and_prints_both_tables() {
         "--preset",
         "preview",
         "--iterations",
-        "60",
+        "300",
         "--features",
         "color",
         "--json",
@@ -75,10 +73,15 @@ fn eval_dataset_runs_every_scene_and_prints_both_tables() {
     let scene = &scores["scenes"][0];
     assert_eq!(scene["scene"], "tiny");
     assert!(scene["scores"]["box_iou"].as_f64().is_some(), "{scene}");
-    let ours = scene["scores"]["mask_iou"].as_f64().unwrap();
-    let single = scene["single_view"]["mask_iou"].as_f64().unwrap();
-    assert!((0.0..=1.0).contains(&single), "{single}");
-    assert!(ours > 0.0, "{ours}");
+    for metric in ["mask_iou", "boundary_iou"] {
+        let ours = scene["scores"][metric].as_f64().unwrap();
+        let single = scene["single_view"][metric].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&single), "{metric} {single}");
+        assert!(
+            ours > single,
+            "the pipeline's {metric} {ours:.3} must beat the single-view baseline's {single:.3}"
+        );
+    }
     assert!(
         scene["single_view"]["box_iou"].is_null(),
         "the baseline has no box"

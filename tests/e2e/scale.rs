@@ -1,29 +1,24 @@
 //! The scale deployment: `autorecon server` and two `autorecon worker` processes on
-//! PostgreSQL and an S3-compatible store. Runs when `AUTORECON_TEST_POSTGRES_URL` and
-//! `AUTORECON_TEST_S3_ENDPOINT` point at servers (CI starts both), and says why it skips
-//! otherwise.
-
-mod common;
+//! PostgreSQL and an S3-compatible store, named by `AUTORECON_TEST_POSTGRES_URL` and
+//! `AUTORECON_TEST_S3_ENDPOINT` (`scripts/test.sh` starts both); fails without them.
 
 use std::time::Duration;
 
 use reqwest::StatusCode;
 
+use crate::common::{Process, Service, make_blank_video, make_scene_video};
 use autorecon_artifacts::{ArtifactStore, S3Settings};
-use common::{Process, Service, make_blank_video, make_scene_video};
 
 #[tokio::test]
 async fn server_and_workers_on_postgres_and_s3() {
-    let Some(database_url) =
-        autorecon_jobs::testing::fresh_postgres_url("server_and_workers_on_postgres_and_s3").await
-    else {
-        return;
-    };
+    let database_url =
+        autorecon_jobs::testing::fresh_postgres_url("server_and_workers_on_postgres_and_s3").await;
     let Ok(endpoint) = std::env::var("AUTORECON_TEST_S3_ENDPOINT") else {
-        eprintln!(
-            "skipping server_and_workers_on_postgres_and_s3: AUTORECON_TEST_S3_ENDPOINT is not set"
+        panic!(
+            "server_and_workers_on_postgres_and_s3 needs an S3-compatible server and \
+             AUTORECON_TEST_S3_ENDPOINT is not set: run the tests with scripts/test.sh, which \
+             starts moto_server, or point the variable at a server"
         );
-        return;
     };
     let bucket = format!("autorecon-e2e-{}", uuid::Uuid::new_v4().simple());
     let created = reqwest::Client::new()
@@ -38,7 +33,7 @@ async fn server_and_workers_on_postgres_and_s3() {
     );
 
     let dir = tempfile::tempdir().unwrap();
-    let mut env = common::fast_env();
+    let mut env = crate::common::fast_env();
     for (k, v) in [
         ("AUTORECON_DATABASE_URL", database_url.clone()),
         ("AUTORECON_STORE_URL", format!("s3://{bucket}/artifacts")),

@@ -1,19 +1,17 @@
 //! `autorecon synth`, `autorecon sfm` and `autorecon eval` on a generated capture: SfM must
 //! recover the ground-truth poses, with and without known cameras.
 
-mod common;
-
 use std::path::Path;
 use std::process::Command;
 
 use serde_json::Value;
 
 fn run(args: &[&str]) -> String {
-    common::autorecon_ok(args)
+    crate::common::autorecon_ok(args)
 }
 
 fn eval(scene: &Path, result: &Path, json: &Path) -> Value {
-    common::eval_scores(scene, result, json)
+    crate::common::eval_scores(scene, result, json)
 }
 
 #[test]
@@ -90,8 +88,8 @@ fn sfm_recovers_the_poses_of_a_generated_capture() {
 #[test]
 fn sfm_refuses_a_capture_it_cannot_reconstruct_with_a_clear_message() {
     let dir = tempfile::tempdir().unwrap();
-    let blank = common::make_blank_video(dir.path());
-    let output = Command::new(common::BIN)
+    let blank = crate::common::make_blank_video(dir.path());
+    let output = Command::new(crate::common::BIN)
         .args(["sfm", blank.to_str().unwrap(), "--out"])
         .arg(dir.path().join("out"))
         .output()

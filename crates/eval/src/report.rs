@@ -517,32 +517,4 @@ mod tests {
         // AP@0.5 and AP@0.7 of a 1/3 IoU are 0.
         assert!(row.contains("0.00"), "{table}");
     }
-
-    /// The benchmark scene against itself; skipped where `/work/shared` is absent.
-    #[test]
-    fn bunny_against_itself() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/scenes/bunny");
-        if !dir.join("cameras.json").is_file() {
-            eprintln!("skipped: {} is missing", dir.display());
-            return;
-        }
-        let result = TempDir::new("bunny");
-        let cams = CamerasFile::read(&dir.join("cameras.json")).unwrap();
-        cams.write(&result.0.join("cameras.json")).unwrap();
-        std::fs::copy(dir.join("box.json"), result.0.join("box.json")).unwrap();
-        std::fs::copy(dir.join("object.ply"), result.0.join("mesh.ply")).unwrap();
-        for f in &cams.frames {
-            if let Some(m) = &f.mask {
-                std::fs::copy(dir.join(m), result.0.join(m)).unwrap();
-            }
-        }
-        let sc = score_result(&dir, &result.0).unwrap();
-        assert_eq!(sc.missing, vec!["points.ply"]);
-        let p = sc.pose.unwrap();
-        assert_eq!(p.frames_registered, p.frames_total);
-        assert!(p.max_rotation_deg < 1e-6 && p.max_translation_pct < 1e-6);
-        assert!((sc.box_iou.unwrap() - 1.0).abs() < 1e-6);
-        assert_eq!((sc.mask_iou, sc.boundary_iou), (Some(1.0), Some(1.0)));
-        assert!(sc.chamfer.unwrap().chamfer_l2_pct < 1e-9);
-    }
 }

@@ -551,28 +551,58 @@ mod tests {
         assert!(tilted.rotation.column(0).x > 0.0);
     }
 
-    #[test]
-    fn reproduces_the_shared_bunny_box_when_present() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/scenes/bunny");
-        if !dir.join("box.json").exists() || !dir.join("object.ply").exists() {
-            eprintln!("skipping: {} not present", dir.display());
-            return;
+    /// Points filling a box of known yaw, corners included, in a scrambled order.
+    fn points_in(b: &OrientedBox, count: usize) -> Vec<Vector3<f64>> {
+        let mut state = 0x2545_f491_4f6c_dd1d_u64;
+        let mut unit = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
+        };
+        let mut points: Vec<Vector3<f64>> = b.corners().to_vec();
+        for _ in 0..count {
+            let local = Vector3::new(unit(), unit(), unit()).component_mul(&b.half_extents);
+            points.push(b.center + b.rotation * local);
         }
-        let mesh = crate::ply::read_mesh(&dir.join("object.ply")).unwrap();
-        let truth = crate::format::BoxFile::read(&dir.join("box.json"))
-            .unwrap()
-            .to_box();
-        let b = tight_upright_box(&mesh.vertices, &Plane::z_up());
-        assert!(
-            (b.center - truth.center).norm() < 1e-4,
-            "{} vs {}",
-            b.center,
-            truth.center
-        );
-        assert!((b.half_extents - truth.half_extents).norm() < 1e-4);
-        assert!((b.rotation - truth.rotation).norm() < 1e-4);
-        let snapped = snap_to_plane(&b, &Plane::z_up());
-        assert!(snapped.center.z - snapped.half_extents.z < 1e-12);
+        points.rotate_left(count / 3);
+        points
+    }
+
+    #[test]
+    fn the_tight_box_of_points_filling_a_box_is_that_box_in_canonical_form() {
+        for (yaw, canonical_yaw) in [
+            (0.4_f64, 0.4_f64),
+            (-1.2, -1.2),
+            (2.0, 2.0 - std::f64::consts::PI),
+            (-2.5, -2.5 + std::f64::consts::PI),
+        ] {
+            let rotation = |a: f64| {
+                Matrix3::from_columns(&[
+                    Vector3::new(a.cos(), a.sin(), 0.0),
+                    Vector3::new(-a.sin(), a.cos(), 0.0),
+                    Vector3::z(),
+                ])
+            };
+            let truth = OrientedBox {
+                center: Vector3::new(0.3, -0.2, 0.45),
+                rotation: rotation(yaw),
+                half_extents: Vector3::new(0.5, 0.3, 0.4),
+            };
+            let b = tight_upright_box(&points_in(&truth, 600), &Plane::z_up());
+            assert!((b.center - truth.center).norm() < 1e-9, "{}", b.center);
+            assert!(
+                (b.half_extents - truth.half_extents).norm() < 1e-9,
+                "{}",
+                b.half_extents
+            );
+            assert!(
+                (b.rotation - rotation(canonical_yaw)).norm() < 1e-9,
+                "yaw {yaw}: {}",
+                b.rotation
+            );
+            let snapped = snap_to_plane(&b, &Plane::z_up());
+            assert!(snapped.center.z - snapped.half_extents.z < 1e-12);
+        }
     }
 }

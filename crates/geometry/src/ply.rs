@@ -814,16 +814,64 @@ property list ushort int vertex_indices\r\nelement extra 1\r\nproperty int q\r\n
         assert_eq!(sel.scalar("track_length"), Some(&[7.0][..]));
     }
 
+    /// A scanned-mesh layout (float positions, `list uchar int vertex_indices`, no colours)
+    /// at a real scan's size, written here byte by byte rather than by our writer.
     #[test]
-    fn reads_the_shared_bunny_when_present() {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/data/scenes/bunny/object.ply");
-        if !path.exists() {
-            eprintln!("skipping: {} not present", path.display());
-            return;
+    fn reads_a_large_little_endian_scan() {
+        let (rings, segments) = (190_u32, 200_u32);
+        let mut vertices = Vec::new();
+        for r in 0..rings {
+            let theta = std::f32::consts::PI * (r as f32 + 0.5) / rings as f32;
+            for k in 0..segments {
+                let phi = std::f32::consts::TAU * k as f32 / segments as f32;
+                vertices.push([
+                    theta.sin() * phi.cos(),
+                    theta.sin() * phi.sin(),
+                    theta.cos(),
+                ]);
+            }
         }
+        let mut faces = Vec::new();
+        for r in 0..rings - 1 {
+            for k in 0..segments {
+                let a = (r * segments + k) as i32;
+                let b = (r * segments + (k + 1) % segments) as i32;
+                let (c, d) = (a + segments as i32, b + segments as i32);
+                faces.push([a, c, b]);
+                faces.push([b, c, d]);
+            }
+        }
+        let mut bytes = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\n\
+             property float y\nproperty float z\nelement face {}\n\
+             property list uchar int vertex_indices\nend_header\n",
+            vertices.len(),
+            faces.len()
+        )
+        .into_bytes();
+        for v in &vertices {
+            for c in v {
+                bytes.extend(c.to_le_bytes());
+            }
+        }
+        for f in &faces {
+            bytes.push(3);
+            for i in f {
+                bytes.extend(i.to_le_bytes());
+            }
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("scan.ply");
+        std::fs::write(&path, bytes).unwrap();
+
         let m = read_mesh(&path).unwrap();
-        assert_eq!(m.vertices.len(), 37706);
-        assert_eq!(m.faces.len(), 75408);
+        assert_eq!(m.vertices.len(), 38_000);
+        assert_eq!(m.faces.len(), 75_600);
+        assert!(m.colors.is_none());
+        for i in [0, 12_345, 37_999] {
+            let want = vertices[i].map(f64::from);
+            assert_eq!(m.vertices[i], Vector3::new(want[0], want[1], want[2]));
+        }
+        assert_eq!(m.faces[75_599], faces[75_599].map(|i| i as u32));
     }
 }

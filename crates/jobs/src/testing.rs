@@ -7,11 +7,16 @@ use sqlx::any::AnyPoolOptions;
 pub const POSTGRES_URL_VAR: &str = "AUTORECON_TEST_POSTGRES_URL";
 
 /// Creates an empty database on the server named by `AUTORECON_TEST_POSTGRES_URL` and returns
-/// its URL, or None (after saying so on stderr) when the variable is unset.
-pub async fn fresh_postgres_url(test: &str) -> Option<String> {
+/// its URL. Panics when the variable is unset: a test that needs PostgreSQL never passes
+/// without it (`scripts/test.sh` starts a server, or leaves these tests out with
+/// `--without postgres`).
+pub async fn fresh_postgres_url(test: &str) -> String {
     let Ok(base) = std::env::var(POSTGRES_URL_VAR) else {
-        eprintln!("skipping {test}: {POSTGRES_URL_VAR} is not set");
-        return None;
+        panic!(
+            "{test} needs PostgreSQL and {POSTGRES_URL_VAR} is not set: run the tests with \
+             scripts/test.sh, which starts a throwaway server, or point the variable at one \
+             (postgres://USER@HOST:PORT/DATABASE)"
+        );
     };
     sqlx::any::install_default_drivers();
     let name = format!("autorecon_test_{}", uuid::Uuid::new_v4().simple());
@@ -28,7 +33,7 @@ pub async fn fresh_postgres_url(test: &str) -> Option<String> {
     let (prefix, _) = base
         .rsplit_once('/')
         .unwrap_or_else(|| panic!("{POSTGRES_URL_VAR} must end with /DATABASE"));
-    Some(format!("{prefix}/{name}"))
+    format!("{prefix}/{name}")
 }
 
 /// A SQLite database file inside `dir`.

@@ -33,7 +33,7 @@ fn new_job(key_id: &str, webhook: Option<&str>) -> NewJob {
 
 const LEASE: Duration = Duration::from_secs(30);
 
-/// Runs a test body on SQLite and, when `AUTORECON_TEST_POSTGRES_URL` is set, on PostgreSQL.
+/// Runs a test body on SQLite and on PostgreSQL (`AUTORECON_TEST_POSTGRES_URL`).
 macro_rules! on_both_backends {
     ($($name:ident),* $(,)?) => {$(
         mod $name {
@@ -45,9 +45,7 @@ macro_rules! on_both_backends {
 
             #[tokio::test]
             async fn postgres() {
-                let Some(url) = autorecon_jobs::testing::fresh_postgres_url(concat!(stringify!($name), "::postgres")).await else {
-                    return;
-                };
+                let url = autorecon_jobs::testing::fresh_postgres_url(concat!(stringify!($name), "::postgres")).await;
                 let store = autorecon_jobs::JobStore::connect(&url).await.unwrap();
                 super::$name(store).await;
             }
@@ -407,10 +405,7 @@ async fn delivery_attempts_are_recorded_and_rescheduled(store: JobStore) {
 
 #[tokio::test]
 async fn postgres_four_workers_claim_each_of_200_jobs_once() {
-    let Some(url) = fresh_postgres_url("postgres_four_workers_claim_each_of_200_jobs_once").await
-    else {
-        return;
-    };
+    let url = fresh_postgres_url("postgres_four_workers_claim_each_of_200_jobs_once").await;
     let store = JobStore::connect(&url).await.unwrap();
     let key = store
         .create_key("k", KeyLimits::default())

@@ -1,6 +1,6 @@
 //! Runs real COLMAP on a small ray-traced scene (a noise-textured ground plane with two
 //! boxes, seen from an arc of cameras) and compares the result with the ground truth.
-//! Skips when COLMAP is not installed.
+//! Fails when COLMAP is not installed (scripts/setup.sh installs it).
 
 use std::path::Path;
 use std::time::Instant;
@@ -159,12 +159,12 @@ fn make_scene(dir: &Path) -> Vec<Pose> {
     poses
 }
 
-fn colmap_available() -> bool {
+/// Panics when COLMAP is missing: these tests never pass without it.
+fn require_colmap() {
     match check_colmap() {
-        Ok(()) => true,
+        Ok(()) => {}
         Err(SfmError::ColmapMissing) => {
-            println!("skipping: colmap is not installed");
-            false
+            panic!("colmap is not installed: scripts/setup.sh installs it (debian package colmap)")
         }
         Err(e) => panic!("colmap check failed: {e}"),
     }
@@ -218,9 +218,7 @@ impl SfmProgress for Recorder {
 
 #[test]
 fn reconstructs_a_synthetic_orbit() {
-    if !colmap_available() {
-        return;
-    }
+    require_colmap();
     let tmp = tempfile::tempdir().unwrap();
     let frames = tmp.path().join("frames");
     let gt = make_scene(&frames);
@@ -352,9 +350,7 @@ fn surface_distance(p: &Vector3<f64>) -> f64 {
 
 #[test]
 fn triangulates_with_known_poses() {
-    if !colmap_available() {
-        return;
-    }
+    require_colmap();
     let tmp = tempfile::tempdir().unwrap();
     let frames = tmp.path().join("frames");
     let gt = make_scene(&frames);
@@ -407,9 +403,7 @@ fn triangulates_with_known_poses() {
 
 #[test]
 fn cancel_stops_colmap_early() {
-    if !colmap_available() {
-        return;
-    }
+    require_colmap();
     let tmp = tempfile::tempdir().unwrap();
     let frames = tmp.path().join("frames");
     std::fs::create_dir_all(&frames).unwrap();
@@ -481,9 +475,7 @@ fn cancel_stops_colmap_early() {
 
 #[test]
 fn long_clips_match_sequentially_and_close_the_loop() {
-    if !colmap_available() {
-        return;
-    }
+    require_colmap();
     let tmp = tempfile::tempdir().unwrap();
     let frames = tmp.path().join("frames");
     make_scene(&frames);

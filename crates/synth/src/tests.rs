@@ -248,10 +248,10 @@ fn tool_available(name: &str) -> bool {
 
 #[test]
 fn video_has_every_frame() {
-    if !tool_available("ffmpeg") || !tool_available("ffprobe") {
-        eprintln!("skipping: ffmpeg/ffprobe not installed (debian package ffmpeg)");
-        return;
-    }
+    assert!(
+        tool_available("ffmpeg") && tool_available("ffprobe"),
+        "ffmpeg and ffprobe are needed: scripts/setup.sh installs them (debian package ffmpeg)"
+    );
     let tmp = tempfile::tempdir().unwrap();
     let spec = SceneSpec {
         video: true,
