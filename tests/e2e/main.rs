@@ -11,3 +11,4 @@ mod reconstruct;
 mod run;
 mod scale;
 mod sfm;
+mod workspace;
