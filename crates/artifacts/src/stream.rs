@@ -9,7 +9,7 @@ use std::time::{SystemTime, UNIX_EPOCH};
 use bytes::{Bytes, BytesMut};
 use futures::stream::{self, BoxStream, StreamExt, TryStreamExt};
 use object_store::{
-    GetOptions, GetRange, GetResultPayload, ObjectStore, ObjectStoreExt, PutPayload, WriteMultipart,
+    GetOptions, GetRange, GetResultPayload, ObjectStore, ObjectStoreExt, WriteMultipart,
 };
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWriteExt};
 
@@ -62,12 +62,7 @@ impl ArtifactStore {
         let head = read_up_to(&mut file, MULTIPART_THRESHOLD as usize + 1).await?;
         if head.len() as u64 <= MULTIPART_THRESHOLD {
             let size = head.len() as u64;
-            self.inner
-                .store
-                .put(&location, PutPayload::from(head))
-                .await
-                .map_err(|e| store_error(key, e))?;
-            tracing::debug!(key, size, "artifact stored");
+            self.put_bytes(key, head).await?;
             return Ok((size, UploadKind::Single));
         }
 
