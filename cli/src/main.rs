@@ -249,8 +249,22 @@ enum Command {
         #[arg(long, default_value = "320x240")]
         size: String,
         /// Use this PLY or OBJ mesh as the salient object instead of a procedural one.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "shape")]
         mesh: Option<PathBuf>,
+        /// The procedural object's kind (blob, bottle, stack, knot, legged, biped, pedestal,
+        /// handled); a random compact one by default.
+        #[arg(long)]
+        shape: Option<autorecon_synth::ShapeKind>,
+        /// Make the object's lower third dark and nearly untextured.
+        #[arg(long)]
+        dark_base: bool,
+        /// Bring a quarter of the orbit so close that the object crosses the frame's edge.
+        #[arg(long)]
+        edge_views: bool,
+        /// Write the fixed set of hard scenes (legs, a stem, a handle, a dark base, edge
+        /// views) as folders of --out instead of one scene; the other scene flags are ignored.
+        #[arg(long)]
+        hard_set: bool,
         /// Skip encoding video.mp4.
         #[arg(long)]
         no_video: bool,
@@ -513,10 +527,34 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             frames,
             size,
             mesh,
+            shape,
+            dark_base,
+            edge_views,
+            hard_set,
             no_video,
         } => {
             tokio::task::spawn_blocking(move || {
-                science::synth(&out, seed, frames, &size, mesh, !no_video)
+                if hard_set {
+                    return science::synth_hard_set(&out, !no_video);
+                }
+                let object = match (mesh, shape) {
+                    (Some(path), _) => autorecon_synth::ObjectSource::Mesh(path),
+                    (None, Some(kind)) => autorecon_synth::ObjectSource::Shape(kind),
+                    (None, None) => autorecon_synth::ObjectSource::Procedural,
+                };
+                let (width, height) = science::parse_size(&size)?;
+                let spec = autorecon_synth::SceneSpec {
+                    seed,
+                    frames,
+                    width,
+                    height,
+                    object,
+                    dark_base,
+                    edge_views,
+                    video: !no_video,
+                    ..Default::default()
+                };
+                science::synth(&out, &spec)
             })
             .await?
         }

@@ -240,37 +240,30 @@ pub fn parse_size(size: &str) -> anyhow::Result<(u32, u32)> {
         .with_context(|| format!("--size must be WIDTHxHEIGHT, got {size:?}"))
 }
 
-/// `autorecon synth --out DIR [--seed N] [--frames N] [--size WxH] [--mesh FILE]`.
-pub fn synth(
-    out: &Path,
-    seed: u64,
-    frames: usize,
-    size: &str,
-    mesh: Option<PathBuf>,
-    video: bool,
-) -> anyhow::Result<()> {
-    let (width, height) = parse_size(size)?;
-    let spec = autorecon_synth::SceneSpec {
-        seed,
-        frames,
-        width,
-        height,
-        object: match mesh {
-            Some(path) => autorecon_synth::ObjectSource::Mesh(path),
-            None => autorecon_synth::ObjectSource::Procedural,
-        },
-        video,
-        ..Default::default()
-    };
+/// `autorecon synth --out DIR [--seed N] [--frames N] [--size WxH] [--mesh FILE | --shape KIND]
+/// [--dark-base] [--edge-views]`.
+pub fn synth(out: &Path, spec: &autorecon_synth::SceneSpec) -> anyhow::Result<()> {
     let started = Instant::now();
-    let summary = autorecon_synth::generate(&spec, out)?;
+    let summary = autorecon_synth::generate(spec, out)?;
     println!(
-        "wrote {} frames of {width}x{height} to {} in {:.1} s ({} object triangles)",
+        "wrote {} frames of {}x{} to {} in {:.1} s ({} object triangles)",
         summary.frames,
+        spec.width,
+        spec.height,
         out.display(),
         started.elapsed().as_secs_f64(),
         summary.object_triangles
     );
+    Ok(())
+}
+
+/// `autorecon synth --hard-set --out DIR`: every scene of [`autorecon_synth::hard_scenes`] in
+/// a folder of `out` named after it.
+pub fn synth_hard_set(out: &Path, video: bool) -> anyhow::Result<()> {
+    for (name, spec) in autorecon_synth::hard_scenes() {
+        let spec = autorecon_synth::SceneSpec { video, ..spec };
+        synth(&out.join(name), &spec).with_context(|| format!("cannot generate scene {name}"))?;
+    }
     Ok(())
 }
 

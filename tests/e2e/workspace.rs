@@ -41,6 +41,69 @@ fn every_package_a_profile_names_is_in_the_lock_file() {
     );
 }
 
+/// Families of crates whose kernels do the numeric work; a dependency change that adds or renames
+/// one of them must give it an entry, or it silently builds at the dev profile's level.
+const KERNEL_FAMILIES: [&str; 5] = ["gemm", "nano-gemm", "private-gemm", "faer", "pulp"];
+
+/// Build-time helpers in those families: they run in the compiler, not in a test.
+fn is_build_helper(package: &str) -> bool {
+    ["-codegen", "-macros", "-flag"]
+        .iter()
+        .any(|suffix| package.ends_with(suffix))
+}
+
+/// The packages `[profile.dev.package.<package>]` builds at `opt-level = 3`.
+fn dev_packages_at_opt_level_3(manifest: &str) -> HashSet<String> {
+    let mut fast = HashSet::new();
+    let mut current: Option<String> = None;
+    for line in manifest.lines().map(str::trim) {
+        if line.starts_with('[') {
+            current = line
+                .strip_prefix("[profile.dev.package.")
+                .and_then(|rest| rest.strip_suffix(']'))
+                .map(|package| package.trim_matches('"').to_owned());
+        } else if let Some(package) = &current {
+            if line.replace(' ', "") == "opt-level=3" {
+                fast.insert(package.clone());
+            }
+        }
+    }
+    fast
+}
+
+#[test]
+fn every_numeric_kernel_crate_in_the_lock_file_is_built_optimised() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    let lock = std::fs::read_to_string(root.join("Cargo.lock")).unwrap();
+    let fast = dev_packages_at_opt_level_3(&manifest);
+    let mut kernels: Vec<String> = locked_packages(&lock)
+        .into_iter()
+        .filter(|p| KERNEL_FAMILIES.iter().any(|family| p.starts_with(family)))
+        .filter(|p| !is_build_helper(p))
+        .collect();
+    kernels.sort();
+    assert!(kernels.len() > 10, "{kernels:?}");
+    let slow: Vec<&String> = kernels.iter().filter(|p| !fast.contains(*p)).collect();
+    assert!(
+        slow.is_empty(),
+        "these numeric crates build at the dev profile's opt-level 1, which makes the training \
+         tests several times slower: {slow:?}; give each a [profile.dev.package.NAME] block \
+         with opt-level = 3 in Cargo.toml"
+    );
+}
+
+#[test]
+fn the_opt_level_scan_reads_only_dev_package_blocks() {
+    let manifest = "[profile.dev]\nopt-level = 1\n[profile.dev.package.gemm]\nopt-level = 3\n\
+                    [profile.dev.package.\"faer\"]\nopt-level=3\n[profile.dev.package.pulp]\n\
+                    opt-level = 1\n[profile.release.package.rayon]\nopt-level = 3\n";
+    let fast = dev_packages_at_opt_level_3(manifest);
+    assert!(fast.contains("gemm") && fast.contains("faer"), "{fast:?}");
+    assert!(!fast.contains("pulp") && !fast.contains("rayon"), "{fast:?}");
+    assert!(is_build_helper("nano-gemm-codegen") && !is_build_helper("nano-gemm-f32"));
+}
+
 #[test]
 fn the_profile_scan_reads_quoted_and_bare_names() {
     let manifest = "[profile.dev]\nopt-level = 1\n[profile.dev.package.\"*\"]\n\

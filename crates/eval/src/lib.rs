@@ -20,7 +20,7 @@ pub(crate) mod sampling;
 
 pub use boxes::{average_precision, box_iou};
 pub use labels::{LabelScores, label_scores};
-pub use masks::{Mask, boundary_iou, mask_iou, read_png};
+pub use masks::{Mask, boundary_iou, gap_iou, mask_iou, read_png, windowed_iou};
 pub use mesh::{ChamferResult, chamfer};
 pub use pose::{Alignment, PoseErrors, align_cameras, pose_errors};
 pub use report::{SceneScores, format_table, score_result};

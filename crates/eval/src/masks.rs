@@ -2,6 +2,8 @@
 
 use std::path::Path;
 
+use autorecon_geometry::{Vector2, convex_hull_2d};
+
 use crate::EvalError;
 
 /// A binary mask, row-major, `data[y * width + x]`.
@@ -199,9 +201,121 @@ pub fn boundary_iou(gt: &Mask, pred: &Mask, dilation_ratio: f64) -> f64 {
     iou_of(&gt.boundary(d).data, &pred.boundary(d).data)
 }
 
+/// The pixels whose centres lie in the convex polygon `hull` (counter-clockwise, pixel
+/// coordinates with pixel centres at +0.5).
+pub fn polygon_mask(width: usize, height: usize, hull: &[Vector2<f64>]) -> Mask {
+    if hull.len() < 3 {
+        return Mask::new(width, height);
+    }
+    Mask::from_fn(width, height, |x, y| {
+        let p = Vector2::new(x as f64 + 0.5, y as f64 + 0.5);
+        (0..hull.len()).all(|i| {
+            let (a, b) = (hull[i], hull[(i + 1) % hull.len()]);
+            let (e, d) = (b - a, p - a);
+            e.x * d.y - e.y * d.x >= 0.0
+        })
+    })
+}
+
+/// The convex hull of a mask's pixels (of their corners, so that a one-pixel mask keeps its
+/// pixel).
+pub fn convex_hull_mask(mask: &Mask) -> Mask {
+    let mut corners = Vec::new();
+    for y in 0..mask.height {
+        let row = &mask.data[y * mask.width..(y + 1) * mask.width];
+        let (Some(first), Some(last)) = (row.iter().position(|&v| v), row.iter().rposition(|&v| v))
+        else {
+            continue;
+        };
+        for x in [first, last + 1] {
+            corners.push(Vector2::new(x as f64, y as f64));
+            corners.push(Vector2::new(x as f64, (y + 1) as f64));
+        }
+    }
+    polygon_mask(mask.width, mask.height, &convex_hull_2d(&corners))
+}
+
+/// IoU of the two masks' foregrounds counted inside `window` only; None when neither has a
+/// foreground pixel there.
+///
+/// # Panics
+/// When the masks differ in size.
+pub fn windowed_iou(gt: &Mask, pred: &Mask, window: &Mask) -> Option<f64> {
+    check_sizes(gt, pred);
+    check_sizes(gt, window);
+    let (mut inter, mut union) = (0usize, 0usize);
+    for ((&g, &p), &w) in gt.data.iter().zip(&pred.data).zip(&window.data) {
+        if w {
+            inter += usize::from(g && p);
+            union += usize::from(g || p);
+        }
+    }
+    (union > 0).then(|| inter as f64 / union as f64)
+}
+
+/// The smallest share of the silhouette's convex hull that gaps must cover for [`gap_iou`] to
+/// score a frame: below it the "gaps" are the outline's rasterisation.
+pub const MIN_GAP_SHARE: f64 = 0.02;
+
+/// How well `pred` keeps the gaps of the ground-truth silhouette open: the IoU of the
+/// background inside the convex hull of `gt` (holes, and space between legs or between an arm
+/// and the body) with the background of `pred` there. None when the gaps cover less than
+/// [`MIN_GAP_SHARE`] of the hull.
+///
+/// # Panics
+/// When the masks differ in size.
+pub fn gap_iou(gt: &Mask, pred: &Mask) -> Option<f64> {
+    check_sizes(gt, pred);
+    let hull = convex_hull_mask(gt);
+    let hull_pixels = hull.count();
+    let gt_gaps = Mask {
+        data: hull.data.iter().zip(&gt.data).map(|(&h, &g)| h && !g).collect(),
+        ..hull.clone()
+    };
+    if hull_pixels == 0 || (gt_gaps.count() as f64) < MIN_GAP_SHARE * hull_pixels as f64 {
+        return None;
+    }
+    let pred_gaps = Mask {
+        data: hull.data.iter().zip(&pred.data).map(|(&h, &p)| h && !p).collect(),
+        ..hull
+    };
+    Some(iou_of(&gt_gaps.data, &pred_gaps.data))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn gaps_between_legs_are_scored_and_a_filled_gap_scores_zero() {
+        // A table seen from the side: a top over two legs, 40 × 40.
+        let table = Mask::from_fn(40, 40, |x, y| {
+            (y < 10 && (5..35).contains(&x)) || (y >= 10 && ((5..9).contains(&x) || (31..35).contains(&x)))
+        });
+        assert_eq!(gap_iou(&table, &table), Some(1.0));
+        let filled = Mask::from_fn(40, 40, |x, _| (5..35).contains(&x));
+        assert_eq!(gap_iou(&table, &filled), Some(0.0));
+        let half = Mask::from_fn(40, 40, |x, y| table.get(x, y) || (y >= 25 && (5..35).contains(&x)));
+        let score = gap_iou(&table, &half).unwrap();
+        assert!((score - 15.0 / 30.0).abs() < 0.02, "{score}");
+        // A convex silhouette has no gaps to score.
+        assert_eq!(gap_iou(&square(40, 5, 5, 20), &square(40, 5, 5, 20)), None);
+    }
+
+    #[test]
+    fn windowed_iou_counts_only_the_window() {
+        let gt = square(20, 0, 0, 10);
+        let pred = square(20, 0, 0, 5);
+        let window = Mask::from_fn(20, 20, |_, y| y < 5);
+        assert_eq!(windowed_iou(&gt, &pred, &window), Some(0.5));
+        assert_eq!(windowed_iou(&gt, &pred, &Mask::new(20, 20)), None);
+        let hull = polygon_mask(
+            10,
+            10,
+            &[Vector2::new(0.0, 0.0), Vector2::new(10.0, 0.0), Vector2::new(10.0, 10.0), Vector2::new(0.0, 10.0)],
+        );
+        assert_eq!(hull.count(), 100);
+    }
 
     fn square(n: usize, x0: usize, y0: usize, side: usize) -> Mask {
         Mask::from_fn(n, n, |x, y| {

@@ -9,7 +9,7 @@ use serde::Serialize;
 use crate::EvalError;
 use crate::boxes::{average_precision, box_iou};
 use crate::labels::{LabelScores, label_scores};
-use crate::masks::{Mask, boundary_iou, mask_iou, read_png};
+use crate::masks::{Mask, boundary_iou, gap_iou, mask_iou, polygon_mask, read_png, windowed_iou};
 use crate::mesh::{ChamferResult, chamfer};
 use crate::pose::{Alignment, PoseErrors, align_cameras, errors_with};
 
@@ -32,6 +32,13 @@ pub struct SceneScores {
     pub mask_iou: Option<f64>,
     /// Mean over the result's masks.
     pub boundary_iou: Option<f64>,
+    /// Mask IoU inside the image of the ground-truth box's lower half (legs, stems, feet
+    /// and the space between them), mean over the masks.
+    pub lower_mask_iou: Option<f64>,
+    /// IoU of the gaps of the ground-truth silhouettes (background inside their convex hull)
+    /// with the result's background there ([`crate::masks::gap_iou`]), mean over the frames
+    /// that have gaps; None when none has.
+    pub gap_iou: Option<f64>,
     pub chamfer: Option<ChamferResult>,
     pub labels: Option<LabelScores>,
     /// Result files that were absent (or unusable), so their scores are `None`.
@@ -70,13 +77,20 @@ fn stem_number(file: &str) -> Option<u64> {
     Path::new(file).file_stem()?.to_str()?.parse().ok()
 }
 
+/// A scene mask, the result's mask of the same frame, and the scene frame's index.
+struct MaskPair {
+    scene: PathBuf,
+    result: PathBuf,
+    index: u64,
+}
+
 /// Pairs of (scene mask, result mask) paths that both exist.
 fn mask_pairs(
     scene_dir: &Path,
     scene_cams: &CamerasFile,
     result_dir: &Path,
     result_cams: Option<&CamerasFile>,
-) -> Vec<(PathBuf, PathBuf)> {
+) -> Vec<MaskPair> {
     // Scene frame index → scene mask path; a scene's frame i is images/NNN.png, NNN = i.
     let scene_mask = |index: u64| -> PathBuf {
         let entry = scene_cams
@@ -104,7 +118,11 @@ fn mask_pairs(
             let r = result_dir.join(rel);
             let s = scene_mask(index);
             if r.is_file() && s.is_file() && seen.insert(index) {
-                pairs.push((s, r));
+                pairs.push(MaskPair {
+                    scene: s,
+                    result: r,
+                    index,
+                });
             }
         }
     }
@@ -120,23 +138,90 @@ fn mask_pairs(
             };
             let s = scene_mask(index);
             if r.extension().is_some_and(|e| e == "png") && s.is_file() && seen.insert(index) {
-                pairs.push((s, r));
+                pairs.push(MaskPair {
+                    scene: s,
+                    result: r,
+                    index,
+                });
             }
         }
     }
     pairs
 }
 
-fn score_masks(pairs: &[(PathBuf, PathBuf)]) -> Result<(f64, f64), EvalError> {
+/// Mean mask scores over the pairs.
+struct MaskScores {
+    iou: f64,
+    boundary_iou: f64,
+    lower_iou: Option<f64>,
+    gap_iou: Option<f64>,
+}
+
+/// The pixels of a `width × height` image of scene frame `index` where the lower half of
+/// `gt_box` projects (its hull); None when the frame is unknown or a corner is behind it.
+fn lower_half_window(
+    scene_cams: &CamerasFile,
+    index: u64,
+    gt_box: &OrientedBox,
+    width: usize,
+    height: usize,
+) -> Option<Mask> {
+    let frame = scene_cams
+        .frames
+        .iter()
+        .enumerate()
+        .find(|(i, f)| f.source_index.unwrap_or(*i as u64) == index)?
+        .1;
+    let k = scene_cams.intrinsics().scaled(width as u32, height as u32);
+    let pose = autorecon_geometry::Pose::from_rows(&frame.world_to_camera);
+    let up = gt_box.rotation.column(2).into_owned();
+    let lower = OrientedBox {
+        center: gt_box.center - up * (gt_box.half_extents.z / 2.0),
+        half_extents: Vector3::new(
+            gt_box.half_extents.x,
+            gt_box.half_extents.y,
+            gt_box.half_extents.z / 2.0,
+        ),
+        rotation: gt_box.rotation,
+    };
+    let mut corners = Vec::with_capacity(8);
+    for c in lower.corners() {
+        let (u, v) = k.project(&pose.transform(&c))?;
+        corners.push(autorecon_geometry::Vector2::new(u, v));
+    }
+    Some(polygon_mask(
+        width,
+        height,
+        &autorecon_geometry::convex_hull_2d(&corners),
+    ))
+}
+
+fn score_masks(
+    pairs: &[MaskPair],
+    scene_cams: &CamerasFile,
+    gt_box: &OrientedBox,
+) -> Result<MaskScores, EvalError> {
     let (mut iou, mut biou) = (0.0, 0.0);
-    for (s, r) in pairs {
-        let gt: Mask = read_png(s)?;
-        let pred = read_png(r)?.resized(gt.width, gt.height);
+    let (mut lower, mut gaps) = (Vec::new(), Vec::new());
+    for pair in pairs {
+        let gt: Mask = read_png(&pair.scene)?;
+        let pred = read_png(&pair.result)?.resized(gt.width, gt.height);
         iou += mask_iou(&gt, &pred);
         biou += boundary_iou(&gt, &pred, BOUNDARY_DILATION_RATIO);
+        if let Some(window) = lower_half_window(scene_cams, pair.index, gt_box, gt.width, gt.height)
+        {
+            lower.extend(windowed_iou(&gt, &pred, &window));
+        }
+        gaps.extend(gap_iou(&gt, &pred));
     }
     let n = pairs.len() as f64;
-    Ok((iou / n, biou / n))
+    let average = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    Ok(MaskScores {
+        iou: iou / n,
+        boundary_iou: biou / n,
+        lower_iou: average(&lower),
+        gap_iou: average(&gaps),
+    })
 }
 
 /// Scores whatever `result_dir` holds against the scene in `scene_dir` (`data/FORMAT.md`):
@@ -168,6 +253,8 @@ pub fn score_result(scene_dir: &Path, result_dir: &Path) -> Result<SceneScores, 
         box_iou: None,
         mask_iou: None,
         boundary_iou: None,
+        lower_mask_iou: None,
+        gap_iou: None,
         chamfer: None,
         labels: None,
         missing: Vec::new(),
@@ -202,9 +289,11 @@ pub fn score_result(scene_dir: &Path, result_dir: &Path) -> Result<SceneScores, 
     if pairs.is_empty() {
         out.missing.push("masks".into());
     } else {
-        let (iou, biou) = score_masks(&pairs)?;
-        out.mask_iou = Some(iou);
-        out.boundary_iou = Some(biou);
+        let scores = score_masks(&pairs, &scene_cams, &gt_box)?;
+        out.mask_iou = Some(scores.iou);
+        out.boundary_iou = Some(scores.boundary_iou);
+        out.lower_mask_iou = scores.lower_iou;
+        out.gap_iou = scores.gap_iou;
     }
 
     let mesh_path = result_dir.join("mesh.ply");
@@ -263,12 +352,14 @@ pub fn format_table(rows: &[SceneScores]) -> String {
         "AP@0.7",
         "mask IoU",
         "boundary IoU",
+        "lower IoU",
+        "gap IoU",
         "chamfer %",
         "F@1%",
         "label IoU",
     ];
     let ap = |iou: Option<f64>, t: f64| iou.map(|v| average_precision(&[v], t));
-    let values = |r: &SceneScores| -> [Option<f64>; 10] {
+    let values = |r: &SceneScores| -> [Option<f64>; 12] {
         [
             r.pose.as_ref().map(|p| p.median_rotation_deg),
             r.pose.as_ref().map(|p| p.median_translation_pct),
@@ -277,13 +368,15 @@ pub fn format_table(rows: &[SceneScores]) -> String {
             ap(r.box_iou, 0.7),
             r.mask_iou,
             r.boundary_iou,
+            r.lower_mask_iou,
+            r.gap_iou,
             r.chamfer.as_ref().map(|c| c.chamfer_l2_pct),
             r.chamfer.as_ref().map(|c| c.fscore_1pct),
             r.labels.as_ref().map(|l| l.iou),
         ]
     };
-    const DECIMALS: [usize; 10] = [2, 2, 3, 2, 2, 3, 3, 3, 3, 3];
-    let format_values = |v: [Option<f64>; 10]| -> Vec<String> {
+    const DECIMALS: [usize; 12] = [2, 2, 3, 2, 2, 3, 3, 3, 3, 3, 3, 3];
+    let format_values = |v: [Option<f64>; 12]| -> Vec<String> {
         v.iter().zip(DECIMALS).map(|(&x, d)| cell(x, d)).collect()
     };
     let mut table: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
@@ -299,8 +392,8 @@ pub fn format_table(rows: &[SceneScores]) -> String {
         table.push(line);
     }
     if !rows.is_empty() {
-        let all: Vec<[Option<f64>; 10]> = rows.iter().map(values).collect();
-        let means: [Option<f64>; 10] = std::array::from_fn(|k| mean(all.iter().map(|v| v[k])));
+        let all: Vec<[Option<f64>; 12]> = rows.iter().map(values).collect();
+        let means: [Option<f64>; 12] = std::array::from_fn(|k| mean(all.iter().map(|v| v[k])));
         let reg: Vec<&PoseErrors> = rows.iter().filter_map(|r| r.pose.as_ref()).collect();
         let frames = if reg.is_empty() {
             "-".to_string()

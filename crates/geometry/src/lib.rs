@@ -27,8 +27,9 @@ pub use knn::{PointIndex, euclidean_clusters, mean_knn_distances, statistical_ou
 pub use mcubes::{largest_component, marching_cubes};
 pub use mesh::TriMesh;
 pub use obb::{
-    OrientedBox, box_intersection_volume, box_iou, convex_hull_2d, min_area_rect, snap_to_plane,
-    tight_upright_box,
+    EnclosingRect, OrientedBox, YawCandidate, box_intersection_volume, box_iou, convex_hull_2d,
+    enclosing_rects, min_area_rect, rect_angle_distance, snap_to_plane, tight_upright_box,
+    tight_upright_box_near,
 };
 pub use obj::write_obj;
 pub use pca::{principal_axes, principal_axes_2d};

@@ -249,18 +249,38 @@ fn half_turn_angle(mut a: f64) -> f64 {
     a
 }
 
-/// Minimum-area enclosing rectangle of 2D points: the best of the rectangles with a side
-/// along each convex-hull edge (the rotating-calipers candidates). Returns the centre, the
-/// angle of the long side in (−π/2, π/2] (radians from +x) and the half extents along the
-/// long and short side (x ≥ y). Empty input gives zeros.
-pub fn min_area_rect(points: &[Vector2<f64>]) -> (Vector2<f64>, f64, Vector2<f64>) {
+/// One enclosing rectangle of a point set with a side along a convex-hull edge.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnclosingRect {
+    pub center: Vector2<f64>,
+    /// Angle of the long side in (−π/2, π/2], radians from +x.
+    pub angle: f64,
+    /// Half extents along the long and the short side (x ≥ y).
+    pub half: Vector2<f64>,
+}
+
+impl EnclosingRect {
+    pub fn area(&self) -> f64 {
+        4.0 * self.half.x * self.half.y
+    }
+}
+
+/// The enclosing rectangles with a side along each convex-hull edge (the rotating-calipers
+/// candidates, one of which has the minimum area), in hull order.
+pub fn enclosing_rects(points: &[Vector2<f64>]) -> Vec<EnclosingRect> {
     let hull = convex_hull_2d(points);
     match hull.len() {
-        0 => return (Vector2::zeros(), 0.0, Vector2::zeros()),
-        1 => return (hull[0], 0.0, Vector2::zeros()),
+        0 => return Vec::new(),
+        1 => {
+            return vec![EnclosingRect {
+                center: hull[0],
+                angle: 0.0,
+                half: Vector2::zeros(),
+            }];
+        }
         _ => {}
     }
-    let mut best: Option<(f64, Vector2<f64>, [f64; 4])> = None;
+    let mut rects = Vec::with_capacity(hull.len());
     for i in 0..hull.len() {
         let e = hull[(i + 1) % hull.len()] - hull[i];
         let Some(u) = e.try_normalize(0.0) else {
@@ -277,21 +297,54 @@ pub fn min_area_rect(points: &[Vector2<f64>]) -> (Vector2<f64>, f64, Vector2<f64
             let (a, b) = (p.dot(&u), p.dot(&v));
             r = [r[0].min(a), r[1].max(a), r[2].min(b), r[3].max(b)];
         }
-        let area = (r[1] - r[0]) * (r[3] - r[2]);
-        if best.as_ref().is_none_or(|(ba, _, _)| area < *ba) {
-            best = Some((area, u, r));
-        }
+        let center = u * ((r[0] + r[1]) / 2.0) + v * ((r[2] + r[3]) / 2.0);
+        let (hu, hv) = ((r[1] - r[0]) / 2.0, (r[3] - r[2]) / 2.0);
+        let (axis, half) = if hu >= hv {
+            (u, Vector2::new(hu, hv))
+        } else {
+            (v, Vector2::new(hv, hu))
+        };
+        rects.push(EnclosingRect {
+            center,
+            angle: half_turn_angle(axis.y.atan2(axis.x)),
+            half,
+        });
     }
-    let (_, u, r) = best.expect("a hull of two or more points has an edge");
-    let v = Vector2::new(-u.y, u.x);
-    let center = u * ((r[0] + r[1]) / 2.0) + v * ((r[2] + r[3]) / 2.0);
-    let (hu, hv) = ((r[1] - r[0]) / 2.0, (r[3] - r[2]) / 2.0);
-    let (axis, half) = if hu >= hv {
-        (u, Vector2::new(hu, hv))
-    } else {
-        (v, Vector2::new(hv, hu))
-    };
-    (center, half_turn_angle(axis.y.atan2(axis.x)), half)
+    rects
+}
+
+/// Minimum-area enclosing rectangle of 2D points: the best of [`enclosing_rects`]. Returns
+/// the centre, the angle of the long side in (−π/2, π/2] (radians from +x) and the half
+/// extents along the long and short side (x ≥ y). Empty input gives zeros.
+pub fn min_area_rect(points: &[Vector2<f64>]) -> (Vector2<f64>, f64, Vector2<f64>) {
+    let rects = enclosing_rects(points);
+    let best = rects
+        .iter()
+        .fold(None::<&EnclosingRect>, |best, r| match best {
+            Some(b) if b.area() <= r.area() => Some(b),
+            _ => Some(r),
+        });
+    match best {
+        Some(r) => (r.center, r.angle, r.half),
+        None => (Vector2::zeros(), 0.0, Vector2::zeros()),
+    }
+}
+
+/// How far apart two rectangle orientations are, in radians in [0, π/4]: a rectangle is the
+/// same under a quarter turn (with its sides swapped), so angles count modulo π/2.
+pub fn rect_angle_distance(a: f64, b: f64) -> f64 {
+    let quarter = std::f64::consts::FRAC_PI_2;
+    let d = (a - b).rem_euclid(quarter);
+    d.min(quarter - d)
+}
+
+/// A footprint orientation that fits within the tolerance, for reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct YawCandidate {
+    /// The long side's angle in (−90°, 90°], degrees from the reference axis.
+    pub yaw_deg: f64,
+    /// Its area over the minimum area (1 for the minimum).
+    pub area_ratio: f64,
 }
 
 /// Unit direction in `ground` that the canonical box's x axis is measured from: world +x
@@ -313,6 +366,89 @@ fn ground_reference_axis(up: &Vector3<f64>) -> Vector3<f64> {
 /// projected into the plane, `rotation[:, 1] = z × x`; the bottom is at the lowest point
 /// along the normal and the top at the highest (not snapped, see [`snap_to_plane`]).
 pub fn tight_upright_box(points: &[Vector3<f64>], ground: &Plane) -> OrientedBox {
+    upright_box_with(points, ground, |flat| {
+        let (center, angle, half) = min_area_rect(flat);
+        EnclosingRect {
+            center,
+            angle,
+            half,
+        }
+    })
+}
+
+/// Orientations closer than this belong to one mode of [`tight_upright_box_near`].
+pub const YAW_MODE_WIDTH_DEG: f64 = 10.0;
+
+/// Like [`tight_upright_box`], but stable where several footprint orientations fit almost
+/// equally well (a nearly square footprint): the enclosing rectangles whose area is within
+/// `tolerance` (a fraction, e.g. 0.02) of the minimum are grouped into orientation modes
+/// ([`YAW_MODE_WIDTH_DEG`] wide), each represented by its smallest rectangle, and the mode
+/// nearest `reference`'s orientation wins ([`rect_angle_distance`]). Also returns the modes'
+/// rectangles as candidates, smallest first.
+pub fn tight_upright_box_near(
+    points: &[Vector3<f64>],
+    ground: &Plane,
+    reference: &OrientedBox,
+    tolerance: f64,
+) -> (OrientedBox, Vec<YawCandidate>) {
+    let up = ground.normal.normalize();
+    let e1 = ground_reference_axis(&up);
+    let e2 = up.cross(&e1);
+    let reference_x = reference
+        .rotation
+        .column(0)
+        .into_owned()
+        .try_normalize(1e-12)
+        .unwrap_or(e1);
+    let reference_angle = reference_x.dot(&e2).atan2(reference_x.dot(&e1));
+    let mut candidates = Vec::new();
+    let fitted = upright_box_with(points, ground, |flat| {
+        let mut rects = enclosing_rects(flat);
+        rects.sort_by(|a, b| a.area().total_cmp(&b.area()));
+        let Some(min_area) = rects.first().map(EnclosingRect::area) else {
+            return EnclosingRect {
+                center: Vector2::zeros(),
+                angle: 0.0,
+                half: Vector2::zeros(),
+            };
+        };
+        let limit = min_area * (1.0 + tolerance.max(0.0));
+        // One candidate per orientation mode, the smallest of it (the rectangles come
+        // smallest first), so that a mode's own near-ties cannot pull the box off its best fit.
+        let mut near: Vec<EnclosingRect> = Vec::new();
+        for r in rects.iter().take_while(|r| r.area() <= limit) {
+            if near
+                .iter()
+                .all(|n| rect_angle_distance(n.angle, r.angle) > YAW_MODE_WIDTH_DEG.to_radians())
+            {
+                near.push(*r);
+            }
+        }
+        candidates = near
+            .iter()
+            .map(|r| YawCandidate {
+                yaw_deg: r.angle.to_degrees(),
+                area_ratio: if min_area > 0.0 { r.area() / min_area } else { 1.0 },
+            })
+            .collect();
+        *near
+            .iter()
+            .min_by(|a, b| {
+                rect_angle_distance(a.angle, reference_angle)
+                    .total_cmp(&rect_angle_distance(b.angle, reference_angle))
+            })
+            .expect("the minimum is always a candidate")
+    });
+    (fitted, candidates)
+}
+
+/// The upright box over the rectangle that `footprint` picks for the points projected into
+/// `ground` (coordinates along the reference axis and `up × reference`).
+fn upright_box_with(
+    points: &[Vector3<f64>],
+    ground: &Plane,
+    footprint: impl FnOnce(&[Vector2<f64>]) -> EnclosingRect,
+) -> OrientedBox {
     let up = ground.normal.normalize();
     let e1 = ground_reference_axis(&up);
     let e2 = up.cross(&e1);
@@ -333,14 +469,14 @@ pub fn tight_upright_box(points: &[Vector3<f64>], ground: &Plane) -> OrientedBox
             let h = p.dot(&up);
             (lo.min(h), hi.max(h))
         });
-    let (c2, angle, half) = min_area_rect(&flat);
-    let (s, c) = angle.sin_cos();
+    let rect = footprint(&flat);
+    let (s, c) = rect.angle.sin_cos();
     let x = e1 * c + e2 * s;
     let y = up.cross(&x);
     OrientedBox {
-        center: e1 * c2.x + e2 * c2.y + up * ((lo + hi) / 2.0),
+        center: e1 * rect.center.x + e2 * rect.center.y + up * ((lo + hi) / 2.0),
         rotation: Matrix3::from_columns(&[x, y, up]),
-        half_extents: Vector3::new(half.x, half.y, (hi - lo) / 2.0),
+        half_extents: Vector3::new(rect.half.x, rect.half.y, (hi - lo) / 2.0),
     }
 }
 
@@ -394,6 +530,94 @@ mod tests {
             rotation: Matrix3::identity(),
             half_extents: Vector3::repeat(half),
         }
+    }
+
+    /// A prism 0.3 tall over the octagon where an axis-aligned square of half side `a` meets
+    /// a square of half side `b` turned by 45°, the whole turned by `yaw`, its faces filled
+    /// with points and each point moved by up to `jitter` along every axis.
+    fn octagon_prism(a: f64, b: f64, yaw: f64, jitter: f64, seed: u64) -> Vec<Vector3<f64>> {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let inside = |x: f64, y: f64| {
+            x.abs() <= a && y.abs() <= a && (x + y).abs() <= b * 2f64.sqrt() && (x - y).abs() <= b * 2f64.sqrt()
+        };
+        let turn = rotation_z(yaw);
+        let mut points = Vec::new();
+        while points.len() < 4000 {
+            let (x, y) = (rng.random_range(-a..a), rng.random_range(-a..a));
+            if !inside(x, y) {
+                continue;
+            }
+            let z = rng.random_range(0.0..0.3);
+            let mut p = turn * Vector3::new(x, y, z);
+            for k in 0..3 {
+                p[k] += rng.random_range(-jitter..=jitter);
+            }
+            points.push(p);
+        }
+        // The octagon's corners, so that its edges are exact without jitter.
+        let c = b * 2f64.sqrt() - a;
+        for (x, y) in [(a, c), (c, a), (-c, a), (-a, c), (-a, -c), (-c, -a), (c, -a), (a, -c)] {
+            for z in [0.0, 0.3] {
+                let mut p = turn * Vector3::new(x, y, z);
+                for k in 0..3 {
+                    p[k] += rng.random_range(-jitter..=jitter);
+                }
+                points.push(p);
+            }
+        }
+        points
+    }
+
+    fn yaw_of(b: &OrientedBox) -> f64 {
+        b.rotation[(1, 0)].atan2(b.rotation[(0, 0)])
+    }
+
+    #[test]
+    fn a_nearly_square_footprint_keeps_the_reference_boxs_yaw() {
+        let ground = Plane::z_up();
+        let (a, yaw) = (0.2, 20f64.to_radians());
+        // The turned square's rectangle is 0.3 % larger than the axis-aligned one.
+        let b = a * 1.003f64.sqrt();
+        let points = octagon_prism(a, b, yaw, 0.0, 1);
+        let rects = enclosing_rects(&points.iter().map(|p| p.xy()).collect::<Vec<_>>());
+        let areas: Vec<f64> = rects.iter().map(EnclosingRect::area).collect();
+        let min = areas.iter().copied().fold(f64::INFINITY, f64::min);
+        let max = areas.iter().copied().fold(0.0, f64::max);
+        assert!((max / min - 1.003).abs() < 1e-6, "{min} {max}");
+        // Without a reference the minimum wins: the orientation of the axis-aligned square.
+        let plain = tight_upright_box(&points, &ground);
+        assert!(rect_angle_distance(yaw_of(&plain), yaw) < 1e-6);
+        // The coarse box lies near the other orientation, 2° off it.
+        let other = yaw + FRAC_PI_4;
+        let coarse = OrientedBox {
+            center: Vector3::new(0.0, 0.0, 0.15),
+            rotation: rotation_z(other + 2f64.to_radians()),
+            half_extents: Vector3::new(0.2, 0.2, 0.15),
+        };
+        let (near, candidates) = tight_upright_box_near(&points, &ground, &coarse, 0.02);
+        assert!(
+            rect_angle_distance(yaw_of(&near), other) < 1e-6,
+            "{} vs {}",
+            yaw_of(&near).to_degrees(),
+            other.to_degrees()
+        );
+        assert_eq!(candidates.len(), 2, "{candidates:?}");
+        assert!(candidates[0].area_ratio == 1.0);
+        assert!((candidates[1].area_ratio - 1.003).abs() < 1e-6);
+        // The same surface moved by up to a millimetre keeps that orientation.
+        for seed in 2..6 {
+            let jittered = octagon_prism(a, b, yaw, 1e-3, seed);
+            let (box_j, _) = tight_upright_box_near(&jittered, &ground, &coarse, 0.02);
+            let d = rect_angle_distance(yaw_of(&box_j), other);
+            assert!(d < 1f64.to_radians(), "seed {seed}: {}°", d.to_degrees());
+        }
+        // A tolerance below the difference leaves only the minimum.
+        let (strict, candidates) = tight_upright_box_near(&points, &ground, &coarse, 0.001);
+        assert_eq!(candidates.len(), 1);
+        assert!(rect_angle_distance(yaw_of(&strict), yaw) < 1e-6);
+        // The choice keeps the box tight: same footprint area as that candidate's.
+        let area = 4.0 * near.half_extents.x * near.half_extents.y;
+        assert!((area / (4.0 * plain.half_extents.x * plain.half_extents.y) - 1.003).abs() < 1e-6);
     }
 
     #[test]

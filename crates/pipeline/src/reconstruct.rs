@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 use autorecon_api::{ErrorCode, Preset};
 use autorecon_geometry::knn::PointIndex;
 use autorecon_geometry::{
-    BoxFile, CamerasFile, Plane, PointCloud, Vector3, ply, snap_to_plane, tight_upright_box,
+    BoxFile, CamerasFile, Plane, PointCloud, Vector3, ply, snap_to_plane, tight_upright_box_near,
 };
 use autorecon_neus::{
     Device, Domain, FieldConfig, HashGridConfig, NeusError, PointPrior, Priors, RenderConfig,
@@ -165,7 +165,26 @@ pub struct ReconstructReport {
     pub mesh_vertices: usize,
     pub mesh_faces: usize,
     pub extract_seconds: f64,
+    /// The footprint orientations that fitted the mesh within [`BOX_YAW_TOLERANCE`] of the
+    /// smallest area; `box.json` took the one nearest the coarse box's.
+    #[serde(default)]
+    pub box_yaw_candidates: Vec<BoxYawCandidate>,
 }
+
+/// One footprint orientation of the mesh's box, in `report.json`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct BoxYawCandidate {
+    /// The long side's angle from the object frame's +x, degrees in (−90, 90].
+    pub yaw_deg: f64,
+    /// Footprint area over the smallest one.
+    pub area_ratio: f64,
+    /// Whether `box.json` uses it.
+    pub chosen: bool,
+}
+
+/// How much larger than the smallest footprint a box may be and still be chosen for being
+/// nearer the coarse box's orientation.
+pub const BOX_YAW_TOLERANCE: f64 = 0.02;
 
 fn internal(what: &str, err: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> StageError {
     StageError::internal(what, err)
@@ -453,6 +472,7 @@ pub fn run_train(
         mesh_vertices: 0,
         mesh_faces: 0,
         extract_seconds: 0.0,
+        box_yaw_candidates: Vec::new(),
     };
     write_report(out_dir, &report)?;
     if let Some(path) = &checkpoint {
@@ -528,7 +548,7 @@ pub fn run_extract(
     if mesh.faces.is_empty() {
         return Err(neus_error(NeusError::Diverged("the mesh is empty".into())));
     }
-    write_mesh_box(out_dir, &mesh)?;
+    report.box_yaw_candidates = write_mesh_box(out_dir, &mesh)?;
     ply::write_mesh(&out_dir.join(MESH_PLY), &mesh, true).map_err(|e| internal(MESH_PLY, e))?;
     autorecon_geometry::glb::write_glb(&out_dir.join(MESH_GLB), &mesh)
         .map_err(|e| internal(MESH_GLB, e))?;
@@ -629,12 +649,38 @@ pub(crate) fn run_extract_stage(
 
 /// `box.json` becomes the tight upright box of the mesh (FORMAT.md's definition, on the
 /// ground `z = 0`), a better estimate than the coarse box from the sparse cloud, which is
-/// kept as `coarse-box.json`.
-fn write_mesh_box(out_dir: &Path, mesh: &autorecon_geometry::TriMesh) -> Result<(), StageError> {
+/// kept as `coarse-box.json`. Where footprints of several orientations fit the mesh almost
+/// equally well, the one nearest the coarse box's orientation wins, so that a nearly square
+/// object does not turn by a quarter between the two boxes.
+fn write_mesh_box(
+    out_dir: &Path,
+    mesh: &autorecon_geometry::TriMesh,
+) -> Result<Vec<BoxYawCandidate>, StageError> {
     let ground = Plane::from_coefficients([0.0, 0.0, 1.0, 0.0]).expect("z = 0 is a plane");
-    let fitted = snap_to_plane(&tight_upright_box(&mesh.vertices, &ground), &ground);
     let box_path = out_dir.join(BOX_FILE);
     let coarse_path = out_dir.join(COARSE_BOX_FILE);
+    let coarse_file = if coarse_path.exists() {
+        &coarse_path
+    } else {
+        &box_path
+    };
+    let coarse = BoxFile::read(coarse_file)
+        .map_err(|e| internal(COARSE_BOX_FILE, e))?
+        .to_box();
+    let (fitted, candidates) =
+        tight_upright_box_near(&mesh.vertices, &ground, &coarse, BOX_YAW_TOLERANCE);
+    let fitted = snap_to_plane(&fitted, &ground);
+    let chosen_yaw = fitted.rotation[(1, 0)]
+        .atan2(fitted.rotation[(0, 0)])
+        .to_degrees();
+    let candidates = candidates
+        .into_iter()
+        .map(|c| BoxYawCandidate {
+            yaw_deg: (c.yaw_deg * 1e3).round() / 1e3,
+            area_ratio: (c.area_ratio * 1e5).round() / 1e5,
+            chosen: (c.yaw_deg - chosen_yaw).abs() < 1e-6,
+        })
+        .collect();
     if !coarse_path.exists() {
         std::fs::rename(&box_path, &coarse_path)?;
     } else if box_path.exists() {
@@ -642,7 +688,8 @@ fn write_mesh_box(out_dir: &Path, mesh: &autorecon_geometry::TriMesh) -> Result<
     }
     BoxFile::from_box(&fitted, Some(ground.coefficients()))
         .write(&box_path)
-        .map_err(|e| internal(BOX_FILE, e))
+        .map_err(|e| internal(BOX_FILE, e))?;
+    Ok(candidates)
 }
 
 #[cfg(test)]

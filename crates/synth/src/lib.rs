@@ -41,6 +41,8 @@ use crate::texture::Material;
 pub enum ObjectSource {
     /// A random procedural shape ([`generate_object_mesh`]).
     Procedural,
+    /// A procedural shape of this kind.
+    Shape(ShapeKind),
     /// A PLY or OBJ mesh, +z up; it is yawed randomly, scaled so its longest side is
     /// 0.3–0.6 m, centred on the origin and set on the ground.
     Mesh(PathBuf),
@@ -66,6 +68,10 @@ pub struct SceneSpec {
     /// Range of the floor's hue in turns (`lo < hi`, within 0–1); the default keeps to warm
     /// beiges and browns, `(0.0, 1.0)` allows any.
     pub ground_hues: (f64, f64),
+    /// Whether the object's lower third is dark and nearly untextured.
+    pub dark_base: bool,
+    /// Whether a quarter of the orbit comes so close that the object crosses the frame's edge.
+    pub edge_views: bool,
 }
 
 impl Default for SceneSpec {
@@ -81,6 +87,8 @@ impl Default for SceneSpec {
             video: true,
             supersample: 2,
             ground_hues: (0.05, 0.15),
+            dark_base: false,
+            edge_views: false,
         }
     }
 }
@@ -131,11 +139,46 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
     }
 }
 
+/// The fixed set of hard captures beside the dev scenes: thin legs and stems, a handle, a
+/// dark low-texture base and views where the object leaves the frame; each at the dev
+/// scenes' size (48 frames of 480 × 360), by name.
+pub fn hard_scenes() -> Vec<(&'static str, SceneSpec)> {
+    let spec = |seed: u64, kind: ShapeKind| SceneSpec {
+        seed,
+        frames: 48,
+        width: 480,
+        height: 360,
+        object: ObjectSource::Shape(kind),
+        ..SceneSpec::default()
+    };
+    vec![
+        ("legs-table", spec(101, ShapeKind::Legged)),
+        ("legs-animal", spec(104, ShapeKind::Legged)),
+        ("biped", spec(102, ShapeKind::Biped)),
+        ("pedestal", spec(103, ShapeKind::Pedestal)),
+        ("handle", spec(105, ShapeKind::Handled)),
+        (
+            "dark-base",
+            SceneSpec {
+                dark_base: true,
+                ..spec(106, ShapeKind::Legged)
+            },
+        ),
+        (
+            "edge-views",
+            SceneSpec {
+                edge_views: true,
+                ..spec(107, ShapeKind::Stack)
+            },
+        ),
+    ]
+}
+
 /// A random procedural salient object (see [`ShapeKind`]): 0.3–0.6 m tall (longest side at
 /// most 0.7 m), footprint centred on the origin, resting on z = 0, vertices exactly
 /// representable as f32. The same seed gives the object [`generate`] uses for that seed.
 pub fn generate_object_mesh(seed: u64) -> TriMesh {
-    shapes::procedural_object(seed).0
+    shapes::procedural_object(seed, None).0
 }
 
 /// Reads a PLY (`.ply`) or OBJ (anything else) mesh, dropping unused vertices.
@@ -336,7 +379,11 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
     // The salient object.
     let (object, object_json) = match &spec.object {
         ObjectSource::Procedural => {
-            let (m, info) = shapes::procedural_object(spec.seed);
+            let (m, info) = shapes::procedural_object(spec.seed, None);
+            (m, json!({ "source": "procedural", "shape": info }))
+        }
+        ObjectSource::Shape(kind) => {
+            let (m, info) = shapes::procedural_object(spec.seed, Some(*kind));
             (m, json!({ "source": "procedural", "shape": info }))
         }
         ObjectSource::Mesh(path) => {
@@ -352,7 +399,10 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
         }
     };
     let (lo, hi) = object.bounds().unwrap_or_default();
-    let object_material = Material::rich(&mut rng, (hi - lo).max());
+    let mut object_material = Material::rich(&mut rng, (hi - lo).max());
+    if spec.dark_base {
+        object_material = Material::dark_base(&mut rng, object_material, lo.z + (hi.z - lo.z) / 3.0);
+    }
 
     // Camera and trajectory.
     let fx = f64::from(spec.width) / 2.0 / (spec.hfov_deg.to_radians() / 2.0).tan();
@@ -364,8 +414,16 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
         cx: f64::from(spec.width) / 2.0,
         cy: f64::from(spec.height) / 2.0,
     };
-    let (poses, orbit_info) = orbit::plan(&mut rng, spec.frames, &k, &object);
-    if let Some(i) = poses.iter().position(|p| !orbit::fits(&k, p, &object, 0.0)) {
+    let (mut poses, orbit_info) = orbit::plan(&mut rng, spec.frames, &k, &object);
+    let close = if spec.edge_views {
+        orbit::close_in(&mut rng, &mut poses, &object)
+    } else {
+        0..0
+    };
+    if let Some(i) = (0..poses.len())
+        .filter(|i| !close.contains(i))
+        .find(|&i| !orbit::fits(&k, &poses[i], &object, 0.0))
+    {
         return Err(SynthError::Fit(i));
     }
 
@@ -447,6 +505,7 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
             "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy,
             "n_frames": spec.frames,
             "trajectory": orbit_info,
+            "edge_frames": [close.start, close.end],
         },
         "ground": room.ground,
         "walls": room.walls,

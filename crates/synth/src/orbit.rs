@@ -156,3 +156,30 @@ pub(crate) fn plan(
         adjustments += 1;
     }
 }
+
+/// Brings a quarter of the orbit (a random stretch of consecutive frames) closer to the
+/// object, so that it crosses the frame's edge there, easing in and out; returns those frames.
+pub(crate) fn close_in(
+    rng: &mut impl Rng,
+    poses: &mut [Pose],
+    mesh: &TriMesh,
+) -> std::ops::Range<usize> {
+    let n = poses.len();
+    let len = n / 4;
+    if len < 2 {
+        return 0..0;
+    }
+    let (lo, hi) = mesh
+        .bounds()
+        .unwrap_or((Vector3::zeros(), Vector3::zeros()));
+    let centre = (lo + hi) * 0.5;
+    let start = rng.random_range(0..n - len);
+    let closest = rng.random_range(0.55..0.65);
+    for (j, pose) in poses[start..start + len].iter_mut().enumerate() {
+        let s = (j as f64 + 0.5) / len as f64;
+        let k = 1.0 - (1.0 - closest) * (std::f64::consts::PI * s).sin();
+        let eye = centre + (pose.center() - centre) * k;
+        pose.translation = -(pose.rotation * eye);
+    }
+    start..start + len
+}

@@ -20,6 +20,59 @@ pub enum ShapeKind {
     Stack,
     /// A (p, q) torus knot tube standing upright.
     Knot,
+    /// A table-like or animal-like body on four or more thin legs, with open space under it.
+    Legged,
+    /// A figure (torso and head) on two thin legs.
+    Biped,
+    /// A top (a disc or a blob) on a thin stem over a flat foot.
+    Pedestal,
+    /// A lathed cup with a handle, whose opening shows the background through it.
+    Handled,
+}
+
+impl ShapeKind {
+    pub const ALL: [ShapeKind; 8] = [
+        Self::Blob,
+        Self::Bottle,
+        Self::Stack,
+        Self::Knot,
+        Self::Legged,
+        Self::Biped,
+        Self::Pedestal,
+        Self::Handled,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Blob => "blob",
+            Self::Bottle => "bottle",
+            Self::Stack => "stack",
+            Self::Knot => "knot",
+            Self::Legged => "legged",
+            Self::Biped => "biped",
+            Self::Pedestal => "pedestal",
+            Self::Handled => "handled",
+        }
+    }
+
+    /// The kinds whose difficulty lies near the ground: thin legs, stems or feet.
+    pub fn has_thin_lower_part(self) -> bool {
+        matches!(self, Self::Legged | Self::Biped | Self::Pedestal)
+    }
+}
+
+impl std::str::FromStr for ShapeKind {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|kind| kind.as_str() == name)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|k| k.as_str()).collect();
+                format!("unknown shape {name:?}; one of {}", names.join(", "))
+            })
+    }
 }
 
 /// A closed surface over (u, v) ∈ [0, 1)² × [0, 1] with single pole vertices at v = 0 and
@@ -227,6 +280,212 @@ pub(crate) fn vertex_normals(m: &TriMesh) -> Vec<Vector3<f64>> {
     n
 }
 
+/// A tube of radius `radius` along the open curve `c(t)`, t ∈ [0, 1], closed with a flat cap at
+/// each end; `up_hint` as for [`tube`].
+pub(crate) fn open_tube(
+    n_along: usize,
+    n_around: usize,
+    radius: f64,
+    c: impl Fn(f64) -> Vector3<f64>,
+    up_hint: impl Fn(f64) -> Vector3<f64>,
+) -> TriMesh {
+    let mut m = TriMesh::default();
+    let mut centres = Vec::new();
+    for k in 0..=n_along {
+        let t = k as f64 / n_along as f64;
+        let h = 0.5 / n_along as f64;
+        let tangent = (c((t + h).min(1.0)) - c((t - h).max(0.0))).normalize();
+        let hint = up_hint(t);
+        let n = (hint - tangent * hint.dot(&tangent)).normalize();
+        let b = tangent.cross(&n);
+        let p = c(t);
+        centres.push(p);
+        for i in 0..n_around {
+            let a = TAU * i as f64 / n_around as f64;
+            m.vertices.push(p + (n * a.cos() + b * a.sin()) * radius);
+        }
+    }
+    let idx = |k: usize, i: usize| (k * n_around + i % n_around) as u32;
+    for k in 0..n_along {
+        for i in 0..n_around {
+            let (a, b, c2, d) = (idx(k, i), idx(k + 1, i), idx(k + 1, i + 1), idx(k, i + 1));
+            m.faces.push([a, b, c2]);
+            m.faces.push([a, c2, d]);
+        }
+    }
+    for (end, k) in [(0, 0), (1, n_along)] {
+        let centre = m.vertices.len() as u32;
+        m.vertices.push(centres[k]);
+        for i in 0..n_around {
+            let (a, b) = (idx(k, i), idx(k, i + 1));
+            m.faces.push(if end == 0 {
+                [centre, b, a]
+            } else {
+                [centre, a, b]
+            });
+        }
+    }
+    orient_outward(m)
+}
+
+/// A vertical rod of radius `r` from `z0` to `z1` at `(x, y)`, tapering to `taper · r` at the
+/// bottom.
+fn rod(x: f64, y: f64, r: f64, taper: f64, z0: f64, z1: f64) -> TriMesh {
+    let mut m = lathe(&[(r * taper, z0), (r, z1)], 24, 1.0);
+    for v in &mut m.vertices {
+        v.x += x;
+        v.y += y;
+    }
+    m
+}
+
+/// A boxy superellipsoid of half extents `half` centred at `(0, 0, zc)` (exponent 0.3, so its
+/// bottom is flat over most of its footprint).
+fn rounded_box(half: Vector3<f64>, zc: f64) -> TriMesh {
+    sphere_grid(96, 48, |u, v| {
+        let theta = TAU * u;
+        let phi = PI * v - PI / 2.0;
+        Vector3::new(
+            half.x * spe(phi.cos(), 0.3) * spe(theta.cos(), 0.3),
+            half.y * spe(phi.cos(), 0.3) * spe(theta.sin(), 0.3),
+            half.z * spe(phi.sin(), 0.3) + zc,
+        )
+    })
+}
+
+/// A body on four or six thin legs that take 40–60 % of its height: a table-like slab or a
+/// rounded animal-like block, sometimes with a head.
+fn legged(rng: &mut StdRng) -> TriMesh {
+    let leg_h = rng.random_range(0.4..0.6);
+    let w = rng.random_range(0.45..0.6);
+    let d = w * rng.random_range(0.55..0.9);
+    let slab = rng.random_bool(0.5);
+    let body_half_h = if slab {
+        rng.random_range(0.04..0.07)
+    } else {
+        rng.random_range(0.12..0.2)
+    };
+    let mut m = rounded_box(Vector3::new(w, d, body_half_h), leg_h + body_half_h);
+    let pairs = if !slab && rng.random_bool(0.3) { 3 } else { 2 };
+    let r = rng.random_range(0.02..0.04);
+    let taper = rng.random_range(0.6..1.0);
+    let inset = rng.random_range(0.72..0.85);
+    let top = leg_h + body_half_h * 0.3;
+    for k in 0..pairs {
+        let x = -w * inset + 2.0 * w * inset * k as f64 / (pairs - 1) as f64;
+        for y in [-d * inset, d * inset] {
+            merge(&mut m, rod(x, y, r, taper, 0.0, top));
+        }
+    }
+    if !slab && rng.random_bool(0.6) {
+        let hr = body_half_h * rng.random_range(0.9..1.3);
+        let mut head = sphere_grid(48, 24, |u, v| {
+            let (t, p) = (TAU * u, PI * v - PI / 2.0);
+            Vector3::new(p.cos() * t.cos(), p.cos() * t.sin(), p.sin()) * hr
+        });
+        for v in &mut head.vertices {
+            v.x += w * 0.95 + hr * 0.6;
+            v.z += leg_h + body_half_h * 1.6;
+        }
+        merge(&mut m, head);
+    }
+    m
+}
+
+/// A torso and a head on two thin legs that take about half the figure's height, with small
+/// feet.
+fn biped(rng: &mut StdRng) -> TriMesh {
+    let leg_h = rng.random_range(0.45..0.6);
+    let torso = Vector3::new(
+        rng.random_range(0.16..0.22),
+        rng.random_range(0.1..0.15),
+        rng.random_range(0.2..0.28),
+    );
+    let mut m = blob(rng, torso, 0.05);
+    for v in &mut m.vertices {
+        v.z += leg_h + torso.z * 0.9;
+    }
+    let hr = rng.random_range(0.09..0.13);
+    let mut head = sphere_grid(48, 24, |u, v| {
+        let (t, p) = (TAU * u, PI * v - PI / 2.0);
+        Vector3::new(p.cos() * t.cos(), p.cos() * t.sin(), p.sin()) * hr
+    });
+    for v in &mut head.vertices {
+        v.z += leg_h + torso.z * 1.8 + hr * 0.8;
+    }
+    merge(&mut m, head);
+    let r = rng.random_range(0.028..0.04);
+    let spread = torso.x * rng.random_range(0.45..0.65);
+    for x in [-spread, spread] {
+        merge(&mut m, rod(x, 0.0, r, 0.8, 0.03, leg_h + torso.z * 0.5));
+        let foot = cuboid(
+            Vector3::new(x - r * 1.6, -r * 1.6, 0.0),
+            Vector3::new(x + r * 1.6, r * 3.5, 0.035),
+        );
+        merge(&mut m, foot);
+    }
+    m
+}
+
+/// A top (a disc or a blob) on a thin stem over a flat round foot, like a side table or a lamp.
+fn pedestal(rng: &mut StdRng) -> TriMesh {
+    let stem_h = rng.random_range(0.5..0.7);
+    let foot_r = rng.random_range(0.18..0.26);
+    let mut m = lathe(
+        &[(foot_r, 0.0), (foot_r, 0.02), (foot_r * 0.8, 0.035)],
+        64,
+        1.0,
+    );
+    let stem_r = rng.random_range(0.02..0.035);
+    merge(&mut m, rod(0.0, 0.0, stem_r, 1.0, 0.03, stem_h + 0.01));
+    let top = if rng.random_bool(0.5) {
+        let r = rng.random_range(0.3..0.42);
+        let t = rng.random_range(0.03..0.06);
+        lathe(&[(r * 0.95, 0.0), (r, t * 0.5), (r * 0.97, t)], 96, 1.0)
+    } else {
+        let r = rng.random_range(0.2..0.3);
+        let mut b = blob(rng, Vector3::new(r, r * 0.9, r * 0.8), 0.08);
+        for v in &mut b.vertices {
+            v.z += r * 0.8;
+        }
+        b
+    };
+    let mut top = top;
+    for v in &mut top.vertices {
+        v.z += stem_h;
+    }
+    merge(&mut m, top);
+    m
+}
+
+/// A lathed cup with a D-shaped handle on its side; the handle's ends enter the wall.
+fn handled(rng: &mut StdRng) -> TriMesh {
+    let r = rng.random_range(0.22..0.3);
+    let h = rng.random_range(0.5..0.7);
+    let flare = rng.random_range(1.0..1.15);
+    let mut m = lathe(
+        &[
+            (r * 0.9, 0.0),
+            (r, 0.04),
+            (r * (1.0 + flare) * 0.5, h * 0.5),
+            (r * flare, h),
+        ],
+        96,
+        1.0,
+    );
+    let reach = rng.random_range(0.16..0.24);
+    let (z0, z1) = (h * 0.2, h * 0.8);
+    let tube_r = rng.random_range(0.025..0.04);
+    let wall = move |z: f64| r + (r * flare - r) * (z / h).clamp(0.0, 1.0);
+    let curve = move |t: f64| {
+        let a = PI * t;
+        let z = (z0 + z1) * 0.5 - (z1 - z0) * 0.5 * a.cos();
+        Vector3::new(wall(z) - tube_r * 1.5 + (reach + tube_r * 1.5) * a.sin(), 0.0, z)
+    };
+    merge(&mut m, open_tube(64, 16, tube_r, curve, |_| Vector3::y()));
+    m
+}
+
 fn spe(w: f64, m: f64) -> f64 {
     w.signum() * w.abs().powf(m)
 }
@@ -399,14 +658,16 @@ pub(crate) struct ObjectInfo {
     pub yaw_deg: f64,
 }
 
-pub(crate) fn procedural_object(seed: u64) -> (TriMesh, ObjectInfo) {
+/// The salient object for `seed`: of kind `kind`, or of a random one of the four compact kinds.
+pub(crate) fn procedural_object(seed: u64, kind: Option<ShapeKind>) -> (TriMesh, ObjectInfo) {
     let mut rng = StdRng::seed_from_u64(seed ^ 0x6f62_6a65_6374);
-    let kind = match rng.random_range(0..4) {
+    let random_kind = match rng.random_range(0..4) {
         0 => ShapeKind::Blob,
         1 => ShapeKind::Bottle,
         2 => ShapeKind::Stack,
         _ => ShapeKind::Knot,
     };
+    let kind = kind.unwrap_or(random_kind);
     let mut m = match kind {
         ShapeKind::Blob => {
             let a = Vector3::new(
@@ -420,6 +681,10 @@ pub(crate) fn procedural_object(seed: u64) -> (TriMesh, ObjectInfo) {
         ShapeKind::Bottle => bottle(&mut rng),
         ShapeKind::Stack => stack(&mut rng),
         ShapeKind::Knot => knot(&mut rng),
+        ShapeKind::Legged => legged(&mut rng),
+        ShapeKind::Biped => biped(&mut rng),
+        ShapeKind::Pedestal => pedestal(&mut rng),
+        ShapeKind::Handled => handled(&mut rng),
     };
     let height = rng.random_range(0.3..0.6);
     let yaw = rng.random_range(0.0..360.0f64);
@@ -483,7 +748,7 @@ mod tests {
     fn procedural_objects_rest_on_the_ground_at_the_origin() {
         let mut kinds = std::collections::HashSet::new();
         for seed in 0..16 {
-            let (m, info) = procedural_object(seed);
+            let (m, info) = procedural_object(seed, None);
             kinds.insert(info.kind);
             let (lo, hi) = m.bounds().unwrap();
             assert!(lo.z.abs() < 1e-9, "seed {seed}: bottom at {}", lo.z);
@@ -497,5 +762,81 @@ mod tests {
             }
         }
         assert!(kinds.len() >= 3, "{kinds:?}");
+    }
+
+    /// Separate pieces of the surface below `fraction` of the object's height: points every
+    /// centimetre on every triangle, within 2 cm of each other in one piece.
+    fn pieces_below(m: &TriMesh, fraction: f64) -> usize {
+        let (_, hi) = m.bounds().unwrap();
+        let spacing = 0.01;
+        let mut low = Vec::new();
+        for f in &m.faces {
+            let [a, b, c] = f.map(|i| m.vertices[i as usize]);
+            if a.z.min(b.z).min(c.z) >= fraction * hi.z {
+                continue;
+            }
+            let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
+            let n = (longest / spacing).ceil().max(1.0) as usize;
+            for i in 0..=n {
+                for j in 0..=n - i {
+                    let (u, v) = (i as f64 / n as f64, j as f64 / n as f64);
+                    let p = a + (b - a) * u + (c - a) * v;
+                    if p.z < fraction * hi.z {
+                        low.push(p);
+                    }
+                }
+            }
+        }
+        autorecon_geometry::euclidean_clusters(&low, 2.0 * spacing).len()
+    }
+
+    #[test]
+    fn the_hard_kinds_have_thin_lower_parts_or_a_handle() {
+        for seed in 0..4 {
+            for kind in [
+                ShapeKind::Legged,
+                ShapeKind::Biped,
+                ShapeKind::Pedestal,
+                ShapeKind::Handled,
+            ] {
+                let (m, info) = procedural_object(seed, Some(kind));
+                assert_eq!(info.kind, kind);
+                let (lo, hi) = m.bounds().unwrap();
+                assert!(lo.z.abs() < 1e-9, "{kind:?} seed {seed}: bottom at {}", lo.z);
+                assert!((0.2..0.61).contains(&hi.z), "{kind:?} seed {seed}: {}", hi.z);
+                assert!((hi - lo).max() < 0.7 + 1e-6);
+                let half_side = (hi - lo).xy().max() / 2.0;
+                match kind {
+                    ShapeKind::Legged => {
+                        let legs = pieces_below(&m, 0.3);
+                        assert!(legs >= 4, "{kind:?} seed {seed}: {legs} legs");
+                    }
+                    ShapeKind::Biped => {
+                        let legs = pieces_below(&m, 0.3);
+                        assert_eq!(legs, 2, "{kind:?} seed {seed}");
+                    }
+                    ShapeKind::Pedestal => {
+                        // Between its foot and its top, only the stem.
+                        let stem = m
+                            .vertices
+                            .iter()
+                            .filter(|v| v.z > 0.15 * hi.z && v.z < 0.5 * hi.z)
+                            .map(|v| v.xy().norm())
+                            .fold(0.0, f64::max);
+                        assert!(stem < 0.15 * half_side, "{kind:?} seed {seed}: stem {stem}");
+                    }
+                    _ => {
+                        // The handle makes the footprint longer than the cup is wide.
+                        let flat: Vec<_> = m.vertices.iter().map(|v| v.xy()).collect();
+                        let (_, _, half) = autorecon_geometry::min_area_rect(&flat);
+                        assert!(half.x > 1.1 * half.y, "{kind:?} seed {seed}: {half:?}");
+                    }
+                }
+            }
+        }
+        for kind in ShapeKind::ALL {
+            assert_eq!(kind.as_str().parse::<ShapeKind>(), Ok(kind));
+        }
+        assert!("table".parse::<ShapeKind>().is_err());
     }
 }

@@ -209,6 +209,13 @@ pub(crate) enum Material {
         a: Rgb,
         b: Rgb,
     },
+    /// `above` over a dark, nearly uniform colour below `below_m` (height in the object
+    /// frame), with a short blend, so the lower part offers few features and little contrast.
+    DarkBase {
+        above: Box<Material>,
+        below_m: f64,
+        color: Rgb,
+    },
 }
 
 fn random_axis(rng: &mut impl Rng) -> [f64; 3] {
@@ -374,8 +381,33 @@ impl Material {
     }
 
     /// Colour at world point `p`.
+    /// `above` with a dark, low-texture lower part below `below_m`.
+    pub(crate) fn dark_base(rng: &mut impl Rng, above: Material, below_m: f64) -> Material {
+        let v = rng.random_range(0.06..0.12);
+        Material::DarkBase {
+            above: Box::new(above),
+            below_m: round3(below_m),
+            color: [round3(v), round3(v * 0.95), round3(v * 0.9)],
+        }
+    }
+
     pub(crate) fn albedo(&self, p: [f64; 3]) -> Rgb {
         match self {
+            Material::DarkBase {
+                above,
+                below_m,
+                color,
+            } => {
+                let blend = 0.01;
+                let t = ((p[2] - below_m) / blend + 0.5).clamp(0.0, 1.0);
+                let grain = 1.0 + 0.08 * (value_noise(scale(p, 200.0), 7) - 0.5);
+                let dark = color.map(|c| c * grain);
+                if t >= 1.0 {
+                    return above.albedo(p);
+                }
+                let top = above.albedo(p);
+                std::array::from_fn(|k| dark[k] * (1.0 - t) + top[k] * t)
+            }
             Material::Rich {
                 seed,
                 patch_m,
