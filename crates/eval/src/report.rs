@@ -32,8 +32,9 @@ pub struct SceneScores {
     pub mask_iou: Option<f64>,
     /// Mean over the result's masks.
     pub boundary_iou: Option<f64>,
-    /// Mask IoU inside the image of the ground-truth box's lower half (legs, stems, feet
-    /// and the space between them), mean over the masks.
+    /// Mask IoU where only the ground-truth box's lower half can show (inside its image and
+    /// outside the upper half's: legs, stems, feet and the space between them), mean over
+    /// the masks.
     pub lower_mask_iou: Option<f64>,
     /// IoU of the gaps of the ground-truth silhouettes (background inside their convex hull)
     /// with the result's background there ([`crate::masks::gap_iou`]), mean over the frames
@@ -157,8 +158,10 @@ struct MaskScores {
     gap_iou: Option<f64>,
 }
 
-/// The pixels of a `width × height` image of scene frame `index` where the lower half of
-/// `gt_box` projects (its hull); None when the frame is unknown or a corner is behind it.
+/// The pixels of a `width × height` image of scene frame `index` where only the lower half
+/// of `gt_box` can show: inside the image of the box's lower half and outside that of its
+/// upper half, so that the body above cannot stand in for legs. None when the frame is
+/// unknown or a corner is behind its camera.
 fn lower_half_window(
     scene_cams: &CamerasFile,
     index: u64,
@@ -175,8 +178,8 @@ fn lower_half_window(
     let k = scene_cams.intrinsics().scaled(width as u32, height as u32);
     let pose = autorecon_geometry::Pose::from_rows(&frame.world_to_camera);
     let up = gt_box.rotation.column(2).into_owned();
-    let lower = OrientedBox {
-        center: gt_box.center - up * (gt_box.half_extents.z / 2.0),
+    let half = |sign: f64| OrientedBox {
+        center: gt_box.center + up * (sign * gt_box.half_extents.z / 2.0),
         half_extents: Vector3::new(
             gt_box.half_extents.x,
             gt_box.half_extents.y,
@@ -184,16 +187,24 @@ fn lower_half_window(
         ),
         rotation: gt_box.rotation,
     };
-    let mut corners = Vec::with_capacity(8);
-    for c in lower.corners() {
-        let (u, v) = k.project(&pose.transform(&c))?;
-        corners.push(autorecon_geometry::Vector2::new(u, v));
+    let image_of = |b: OrientedBox| -> Option<Mask> {
+        let mut corners = Vec::with_capacity(8);
+        for c in b.corners() {
+            let (u, v) = k.project(&pose.transform(&c))?;
+            corners.push(autorecon_geometry::Vector2::new(u, v));
+        }
+        Some(polygon_mask(
+            width,
+            height,
+            &autorecon_geometry::convex_hull_2d(&corners),
+        ))
+    };
+    let mut lower = image_of(half(-1.0))?;
+    let upper = image_of(half(1.0))?;
+    for (l, u) in lower.data.iter_mut().zip(&upper.data) {
+        *l &= !u;
     }
-    Some(polygon_mask(
-        width,
-        height,
-        &autorecon_geometry::convex_hull_2d(&corners),
-    ))
+    Some(lower)
 }
 
 fn score_masks(
