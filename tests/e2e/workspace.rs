@@ -100,7 +100,10 @@ fn the_opt_level_scan_reads_only_dev_package_blocks() {
                     opt-level = 1\n[profile.release.package.rayon]\nopt-level = 3\n";
     let fast = dev_packages_at_opt_level_3(manifest);
     assert!(fast.contains("gemm") && fast.contains("faer"), "{fast:?}");
-    assert!(!fast.contains("pulp") && !fast.contains("rayon"), "{fast:?}");
+    assert!(
+        !fast.contains("pulp") && !fast.contains("rayon"),
+        "{fast:?}"
+    );
     assert!(is_build_helper("nano-gemm-codegen") && !is_build_helper("nano-gemm-f32"));
 }
 

@@ -269,14 +269,24 @@ pub fn gap_iou(gt: &Mask, pred: &Mask) -> Option<f64> {
     let hull = convex_hull_mask(gt);
     let hull_pixels = hull.count();
     let gt_gaps = Mask {
-        data: hull.data.iter().zip(&gt.data).map(|(&h, &g)| h && !g).collect(),
+        data: hull
+            .data
+            .iter()
+            .zip(&gt.data)
+            .map(|(&h, &g)| h && !g)
+            .collect(),
         ..hull.clone()
     };
     if hull_pixels == 0 || (gt_gaps.count() as f64) < MIN_GAP_SHARE * hull_pixels as f64 {
         return None;
     }
     let pred_gaps = Mask {
-        data: hull.data.iter().zip(&pred.data).map(|(&h, &p)| h && !p).collect(),
+        data: hull
+            .data
+            .iter()
+            .zip(&pred.data)
+            .map(|(&h, &p)| h && !p)
+            .collect(),
         ..hull
     };
     Some(iou_of(&gt_gaps.data, &pred_gaps.data))
@@ -290,12 +300,15 @@ mod tests {
     fn gaps_between_legs_are_scored_and_a_filled_gap_scores_zero() {
         // A table seen from the side: a top over two legs, 40 × 40.
         let table = Mask::from_fn(40, 40, |x, y| {
-            (y < 10 && (5..35).contains(&x)) || (y >= 10 && ((5..9).contains(&x) || (31..35).contains(&x)))
+            (y < 10 && (5..35).contains(&x))
+                || (y >= 10 && ((5..9).contains(&x) || (31..35).contains(&x)))
         });
         assert_eq!(gap_iou(&table, &table), Some(1.0));
         let filled = Mask::from_fn(40, 40, |x, _| (5..35).contains(&x));
         assert_eq!(gap_iou(&table, &filled), Some(0.0));
-        let half = Mask::from_fn(40, 40, |x, y| table.get(x, y) || (y >= 25 && (5..35).contains(&x)));
+        let half = Mask::from_fn(40, 40, |x, y| {
+            table.get(x, y) || (y >= 25 && (5..35).contains(&x))
+        });
         let score = gap_iou(&table, &half).unwrap();
         assert!((score - 15.0 / 30.0).abs() < 0.02, "{score}");
         // A convex silhouette has no gaps to score.
@@ -312,7 +325,12 @@ mod tests {
         let hull = polygon_mask(
             10,
             10,
-            &[Vector2::new(0.0, 0.0), Vector2::new(10.0, 0.0), Vector2::new(10.0, 10.0), Vector2::new(0.0, 10.0)],
+            &[
+                Vector2::new(0.0, 0.0),
+                Vector2::new(10.0, 0.0),
+                Vector2::new(10.0, 10.0),
+                Vector2::new(0.0, 10.0),
+            ],
         );
         assert_eq!(hull.count(), 100);
     }

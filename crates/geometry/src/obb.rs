@@ -428,7 +428,11 @@ pub fn tight_upright_box_near(
             .iter()
             .map(|r| YawCandidate {
                 yaw_deg: r.angle.to_degrees(),
-                area_ratio: if min_area > 0.0 { r.area() / min_area } else { 1.0 },
+                area_ratio: if min_area > 0.0 {
+                    r.area() / min_area
+                } else {
+                    1.0
+                },
             })
             .collect();
         *near
@@ -538,7 +542,10 @@ mod tests {
     fn octagon_prism(a: f64, b: f64, yaw: f64, jitter: f64, seed: u64) -> Vec<Vector3<f64>> {
         let mut rng = StdRng::seed_from_u64(seed);
         let inside = |x: f64, y: f64| {
-            x.abs() <= a && y.abs() <= a && (x + y).abs() <= b * 2f64.sqrt() && (x - y).abs() <= b * 2f64.sqrt()
+            x.abs() <= a
+                && y.abs() <= a
+                && (x + y).abs() <= b * 2f64.sqrt()
+                && (x - y).abs() <= b * 2f64.sqrt()
         };
         let turn = rotation_z(yaw);
         let mut points = Vec::new();
@@ -556,7 +563,16 @@ mod tests {
         }
         // The octagon's corners, so that its edges are exact without jitter.
         let c = b * 2f64.sqrt() - a;
-        for (x, y) in [(a, c), (c, a), (-c, a), (-a, c), (-a, -c), (-c, -a), (c, -a), (a, -c)] {
+        for (x, y) in [
+            (a, c),
+            (c, a),
+            (-c, a),
+            (-a, c),
+            (-a, -c),
+            (-c, -a),
+            (c, -a),
+            (a, -c),
+        ] {
             for z in [0.0, 0.3] {
                 let mut p = turn * Vector3::new(x, y, z);
                 for k in 0..3 {

@@ -401,7 +401,8 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
     let (lo, hi) = object.bounds().unwrap_or_default();
     let mut object_material = Material::rich(&mut rng, (hi - lo).max());
     if spec.dark_base {
-        object_material = Material::dark_base(&mut rng, object_material, lo.z + (hi.z - lo.z) / 3.0);
+        object_material =
+            Material::dark_base(&mut rng, object_material, lo.z + (hi.z - lo.z) / 3.0);
     }
 
     // Camera and trajectory.

@@ -480,7 +480,11 @@ fn handled(rng: &mut StdRng) -> TriMesh {
     let curve = move |t: f64| {
         let a = PI * t;
         let z = (z0 + z1) * 0.5 - (z1 - z0) * 0.5 * a.cos();
-        Vector3::new(wall(z) - tube_r * 1.5 + (reach + tube_r * 1.5) * a.sin(), 0.0, z)
+        Vector3::new(
+            wall(z) - tube_r * 1.5 + (reach + tube_r * 1.5) * a.sin(),
+            0.0,
+            z,
+        )
     };
     merge(&mut m, open_tube(64, 16, tube_r, curve, |_| Vector3::y()));
     m
@@ -802,8 +806,16 @@ mod tests {
                 let (m, info) = procedural_object(seed, Some(kind));
                 assert_eq!(info.kind, kind);
                 let (lo, hi) = m.bounds().unwrap();
-                assert!(lo.z.abs() < 1e-9, "{kind:?} seed {seed}: bottom at {}", lo.z);
-                assert!((0.2..0.61).contains(&hi.z), "{kind:?} seed {seed}: {}", hi.z);
+                assert!(
+                    lo.z.abs() < 1e-9,
+                    "{kind:?} seed {seed}: bottom at {}",
+                    lo.z
+                );
+                assert!(
+                    (0.2..0.61).contains(&hi.z),
+                    "{kind:?} seed {seed}: {}",
+                    hi.z
+                );
                 assert!((hi - lo).max() < 0.7 + 1e-6);
                 let half_side = (hi - lo).xy().max() / 2.0;
                 match kind {
