@@ -53,9 +53,22 @@ fn decompose_finds_the_object_of_a_generated_capture() {
             "region.json",
             "cameras.json",
             "points.ply",
+            "visibility.json",
             "report.json",
         ] {
             assert!(out.join(file).is_file(), "{method}: {file} is missing");
+        }
+        // Every point is seen by the frames of its track, at least two of them.
+        let visibility: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("visibility.json")).unwrap()).unwrap();
+        let frames = visibility["frames"].as_array().unwrap();
+        let count = report(&out)["points_total"].as_u64().unwrap() as usize;
+        assert_eq!(frames.len(), count, "{method}: one entry per point");
+        let n_frames = std::fs::read_dir(out.join("images")).unwrap().count() as u64;
+        for seen in frames {
+            let seen = seen.as_array().unwrap();
+            assert!(seen.len() >= 2, "{method}: a point seen by {seen:?}");
+            assert!(seen.iter().all(|f| f.as_u64().unwrap() < n_frames));
         }
         let report = report(&out);
         assert_eq!(report["method"], method);

@@ -109,6 +109,7 @@ pub fn priors(domain: &Domain) -> Priors {
     Priors {
         foreground: fg,
         ground,
+        free_space: Vec::new(),
     }
 }
 

@@ -31,7 +31,10 @@
 //! central differences (an optional curvature term, the mean absolute Laplacian, reuses the
 //! same samples), the point priors of eqs. 5–6 ([`Priors`]) and a beta prior on foreground
 //! opacity; besides them, the ground field's opacity at foreground points is penalised so
-//! that it cannot take the object's lower part. The SDF's encoding can be switched on coarse
+//! that it cannot take the object's lower part, and optionally `L_free`, which holds the
+//! SDF outside the object along lines of sight ([`FreeSegment`]: a camera sees a point
+//! across empty space, whatever the point's label, so gaps between legs and holes seen
+//! through have samples that say so). The SDF's encoding can be switched on coarse
 //! to fine, and its inverse deviation can be held under a cap that rises over part of
 //! training, as the pipeline's `preview` and `standard` presets do, so that the surface keeps
 //! feeling rays that pass near it while it settles. A step evaluates the SDF at its
@@ -80,7 +83,9 @@ pub use field::FieldConfig;
 pub use hashgrid::{HashGrid, HashGridConfig};
 pub use model::{RayBatch, RenderConfig, SceneModel};
 pub use scene::{Domain, OccupancyGrid, View};
-pub use train::{PointPrior, Priors, StepSeconds, StepStats, TrainConfig, Trainer, TrainingImage};
+pub use train::{
+    FreeSegment, PointPrior, Priors, StepSeconds, StepStats, TrainConfig, Trainer, TrainingImage,
+};
 
 #[cfg(test)]
 mod tests;

@@ -283,3 +283,37 @@ fn a_capped_inverse_deviation_follows_its_ramp_and_is_free_after_it() {
         );
     }
 }
+
+#[test]
+fn a_line_of_sight_through_the_object_is_carved_and_one_beside_it_costs_nothing() {
+    let size = (32, 24);
+    let domain = domain();
+    let segment = |offset: f64| {
+        let side = Vector3::new(0.0, offset, 0.0);
+        FreeSegment {
+            from: domain.to_normalized(&(center() + side - Vector3::x() * RADIUS)),
+            to: domain.to_normalized(&(center() + side + Vector3::x() * RADIUS)),
+        }
+    };
+    let trainer_with = |segments: Vec<FreeSegment>| {
+        let mut priors = priors(&domain);
+        priors.free_space = segments;
+        let config = TrainConfig {
+            free_space_weight: 1.0,
+            free_space_margin: 0.01,
+            ..tiny_config(40)
+        };
+        Trainer::new(images(2, size), domain, priors, config, &Device::Cpu).unwrap()
+    };
+    let mut beside = trainer_with(vec![segment(3.0 * RADIUS)]);
+    assert_eq!(beside.train_step().unwrap().free_space, 0.0);
+
+    let mut through = trainer_with(vec![segment(0.0)]);
+    let first = through.train_step().unwrap().free_space;
+    assert!(first > 0.0, "the initial surface holds the ball's centre");
+    let mut last = first;
+    for _ in 0..30 {
+        last = through.train_step().unwrap().free_space;
+    }
+    assert!(last < 0.5 * first, "L_free {first} -> {last}");
+}

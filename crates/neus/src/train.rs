@@ -35,10 +35,20 @@ pub struct PointPrior {
     pub threshold: f32,
 }
 
+/// A stretch of a camera's ray in front of a point it sees, in normalised coordinates: empty
+/// space, since the point is visible along it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FreeSegment {
+    pub from: [f32; 3],
+    pub to: [f32; 3],
+}
+
 #[derive(Debug, Clone, Default)]
 pub struct Priors {
     pub foreground: Vec<PointPrior>,
     pub ground: Vec<PointPrior>,
+    /// Where the SDF must be outside the object (`L_free`).
+    pub free_space: Vec<FreeSegment>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -72,6 +82,13 @@ pub struct TrainConfig {
     /// field off the object's lower part (not annealed).
     #[serde(default)]
     pub ground_keep_out_weight: f64,
+    /// Weight of `L_free`, by how much the SDF falls short of `free_space_margin` (normalised
+    /// units) at `prior_points` random points of the free segments a step (not annealed;
+    /// 0: off).
+    #[serde(default)]
+    pub free_space_weight: f64,
+    #[serde(default)]
+    pub free_space_margin: f64,
     /// Sharpness schedule: NeuS's inverse standard deviation is held below a cap that grows
     /// geometrically from `inv_s_cap_start` to `inv_s_cap_end` over `inv_s_cap_ramp` of
     /// training and is free afterwards, so that the surface still feels rays that pass near
@@ -110,6 +127,8 @@ impl Default for TrainConfig {
             prior_points: 1024,
             opacity_weight: 0.01,
             ground_keep_out_weight: 0.1,
+            free_space_weight: 0.0,
+            free_space_margin: 0.0,
             inv_s_cap_start: 0.0,
             inv_s_cap_end: 0.0,
             inv_s_cap_ramp: 0.0,
@@ -140,6 +159,8 @@ pub struct StepStats {
     pub ground_prior: f32,
     /// The ground field's mean opacity at foreground points.
     pub ground_keep_out: f32,
+    /// `L_free` before its weight.
+    pub free_space: f32,
     pub inv_s: f32,
     /// Wall time of the step's parts: occupancy update, sampling and rendering (forward),
     /// regularisers (forward), backward, optimiser.
@@ -359,6 +380,22 @@ impl Trainer {
             .collect()
     }
 
+    /// `prior_points` random points of random free segments, `(n, 3)`.
+    fn free_space_batch(&mut self) -> Option<Tensor> {
+        let segments = &self.priors.free_space;
+        if segments.is_empty() {
+            return None;
+        }
+        let n = self.config.prior_points;
+        let mut positions = Vec::with_capacity(n * 3);
+        for _ in 0..n {
+            let s = segments[self.rng.random_range(0..segments.len())];
+            let t: f32 = self.rng.random();
+            positions.extend((0..3).map(|k| s.from[k] + t * (s.to[k] - s.from[k])));
+        }
+        Tensor::from_vec(positions, (n, 3), &self.model.device).ok()
+    }
+
     fn prior_batch(&mut self, ground: bool) -> Option<(Tensor, Tensor)> {
         let list = if ground {
             &self.priors.ground
@@ -423,6 +460,13 @@ impl Trainer {
                 }
             }
         }
+        let mut free_points = 0;
+        if c.free_space_weight > 0.0
+            && let Some(points) = self.free_space_batch()
+        {
+            free_points = points.dim(0)?;
+            extra.push(points);
+        }
         let extra = Tensor::cat(&extra, 0)?;
         let mut jitter = StdRng::seed_from_u64(self.rng.random());
         let rendered = self
@@ -478,6 +522,13 @@ impl Trainer {
             }
             loss = (loss + (term * prior_w)?)?;
         }
+        let mut free_space = 0f32;
+        if free_points > 0 {
+            let sdf = extra_sdf.narrow(0, next, free_points)?;
+            let term = (c.free_space_margin - sdf)?.relu()?.mean_all()?;
+            free_space = term.to_scalar()?;
+            loss = (loss + (term * c.free_space_weight)?)?;
+        }
         let mut ground_keep_out = 0f32;
         if c.ground_keep_out_weight > 0.0 && self.model.ground.is_some() {
             let points = self.foreground_prior_positions(c.prior_points);
@@ -524,6 +575,7 @@ impl Trainer {
             foreground_prior: fg_prior,
             ground_prior,
             ground_keep_out,
+            free_space,
             inv_s: self.model.foreground.inv_s()?.to_vec1::<f32>()?[0],
             seconds,
         })

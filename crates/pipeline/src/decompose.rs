@@ -14,6 +14,7 @@
 //!   and the points there among them, `join_adjacent`) and `state` (0 filtered, 1 background, 2 foreground; the PLY writer stores it as a float);
 //! - `box.json`: the tight box of the `label > 0` points before `join_adjacent` (what is scored), ground plane
 //!   `[0, 0, 1, 0]`;
+//! - `visibility.json`: the frames that observe each point of `points.ply`;
 //! - `region.json`: the enlarged box NeuS models as foreground, same format;
 //! - `ingest.json` and `sfm-report.json` (the sfm folder's report), when the sfm folder has
 //!   them, and `report.json`.
@@ -35,6 +36,7 @@ use autorecon_api::Stage;
 
 use crate::features::{feature_error, point_features};
 use crate::files::{REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report};
+use crate::visibility::{VISIBILITY_FILE, Visibility};
 use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 
 /// The tight box, in the object frame.
@@ -497,6 +499,8 @@ pub fn decompose_with_features(
         .with_scalar("state", labels.iter().map(|&l| f64::from(l)).collect());
     ply::write_points(&out_dir.join("points.ply"), &out_cloud, true)
         .map_err(|e| internal("cannot write points.ply", e))?;
+    Visibility::from_model(&sfm_dir.join("sparse"), ids, &cameras)?
+        .write(&out_dir.join(VISIBILITY_FILE))?;
 
     let ground = Some([0.0, 0.0, 1.0, 0.0]);
     BoxFile::from_box(&tight, ground)

@@ -15,6 +15,7 @@ pub mod models;
 mod package;
 pub mod reconstruct;
 pub mod sfm;
+pub mod visibility;
 
 use std::path::{Path, PathBuf};
 use std::time::Duration;

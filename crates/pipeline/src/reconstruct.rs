@@ -18,11 +18,12 @@ use std::time::{Duration, Instant};
 use autorecon_api::{ErrorCode, Preset};
 use autorecon_geometry::knn::PointIndex;
 use autorecon_geometry::{
-    BoxFile, CamerasFile, Plane, PointCloud, Vector3, ply, snap_to_plane, tight_upright_box_near,
+    BoxFile, CamerasFile, Plane, PointCloud, Pose, Vector3, ply, snap_to_plane,
+    tight_upright_box_near,
 };
 use autorecon_neus::{
-    Device, Domain, FieldConfig, HashGridConfig, NeusError, PointPrior, Priors, RenderConfig,
-    TrainConfig, Trainer, TrainingImage, View, extract_mesh, load_model, render_mask,
+    Device, Domain, FieldConfig, FreeSegment, HashGridConfig, NeusError, PointPrior, Priors,
+    RenderConfig, TrainConfig, Trainer, TrainingImage, View, extract_mesh, load_model, render_mask,
 };
 use serde::{Deserialize, Serialize};
 
@@ -31,6 +32,7 @@ use crate::files::{
     DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report,
 };
 use crate::ingest::INGEST_FILE;
+use crate::visibility::Visibility;
 use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 use autorecon_api::Stage;
 
@@ -307,7 +309,7 @@ fn neighbour_thresholds(points: &[Vector3<f64>], k: usize, lambda: f64) -> Vec<f
 /// point within that object point's own threshold τ (indistinguishable from the object's
 /// surface, as at its base) is left out. Sparse ground has θ of a tenth of the object's height,
 /// which would otherwise carve the bottom off the object.
-fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
+fn priors_of(dir: &Path, domain: &Domain, cameras: &CamerasFile) -> Result<Priors, StageError> {
     let path = dir.join("points.ply");
     let cloud: PointCloud = ply::read_points(&path).map_err(|e| internal("points.ply", e))?;
     let labels = cloud
@@ -329,6 +331,10 @@ fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
             ground.push(*p);
         }
     }
+    let free_space = match Visibility::read(dir)? {
+        Some(visibility) => free_segments(&cloud, &visibility, cameras, domain),
+        None => Vec::new(),
+    };
     let fg_thresholds = neighbour_thresholds(&fg, 8, 1.0);
     let ground_thresholds = ground_clearances(&ground, &fg, &fg_thresholds);
     let to_prior = |p: &Vector3<f64>, t: f64| PointPrior {
@@ -346,7 +352,62 @@ fn priors_of(dir: &Path, domain: &Domain) -> Result<Priors, StageError> {
             .zip(ground_thresholds)
             .filter_map(|(p, t)| t.map(|t| to_prior(p, t)))
             .collect(),
+        free_space,
     })
+}
+
+/// Points seen by fewer frames, or reprojected worse (pixels), say nothing about free space.
+const FREE_SPACE_MIN_TRACK: usize = 3;
+const FREE_SPACE_MAX_ERROR: f64 = 2.0;
+/// How far short of its point (normalised units) a line of sight stops.
+const FREE_SPACE_STANDOFF: f32 = 0.05;
+
+/// The lines of sight inside the domain from each frame to each point it observes, stopped
+/// short of the point: whatever the point's label, nothing stands between a camera and a
+/// point it sees.
+fn free_segments(
+    cloud: &PointCloud,
+    visibility: &Visibility,
+    cameras: &CamerasFile,
+    domain: &Domain,
+) -> Vec<FreeSegment> {
+    let centers: Vec<[f32; 3]> = cameras
+        .frames
+        .iter()
+        .map(|f| domain.to_normalized(&Pose::from_rows(&f.world_to_camera).center()))
+        .collect();
+    let errors = cloud.scalar("reprojection_error");
+    let mut segments = Vec::new();
+    for (i, (p, frames)) in cloud.positions.iter().zip(&visibility.frames).enumerate() {
+        let error = errors.map_or(0.0, |e| e[i]);
+        if frames.len() < FREE_SPACE_MIN_TRACK || error > FREE_SPACE_MAX_ERROR {
+            continue;
+        }
+        let p = domain.to_normalized(p);
+        for &f in frames {
+            let Some(&c) = centers.get(f as usize) else {
+                continue;
+            };
+            let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+            let length = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            if length <= FREE_SPACE_STANDOFF {
+                continue;
+            }
+            let d = d.map(|v| v / length);
+            let Some((enter, leave)) = domain.intersect(c, d) else {
+                continue;
+            };
+            let leave = leave.min(length - FREE_SPACE_STANDOFF);
+            if leave > enter {
+                let at = |t: f32| [c[0] + t * d[0], c[1] + t * d[1], c[2] + t * d[2]];
+                segments.push(FreeSegment {
+                    from: at(enter),
+                    to: at(leave),
+                });
+            }
+        }
+    }
+    segments
 }
 
 /// Each ground point's threshold θ (8 neighbours, λ = 1) capped at half its distance to the
@@ -395,7 +456,7 @@ pub fn run_train(
         link_or_copy(&decompose_report, &out_dir.join(DECOMPOSE_REPORT_FILE))?;
     }
     let domain = domain_of(input)?;
-    let priors = priors_of(input, &domain)?;
+    let priors = priors_of(input, &domain, &cameras)?;
     progress.report(0.0, "reconstruct: loading frames");
     let images = load_images(input, &cameras)?;
     let config = options.train_config();
@@ -694,6 +755,8 @@ fn write_mesh_box(
 
 #[cfg(test)]
 mod tests {
+    use autorecon_geometry::FrameEntry;
+
     use super::*;
 
     #[test]
@@ -719,5 +782,51 @@ mod tests {
             (far - free[99]).abs() < 1e-12,
             "far points keep their threshold"
         );
+    }
+
+    #[test]
+    fn lines_of_sight_stay_in_the_domain_and_stop_short_of_their_point() {
+        let domain =
+            Domain::from_bounds(Vector3::new(-1.0, -1.0, 0.0), Vector3::new(1.0, 1.0, 2.0));
+        let eye = Vector3::new(0.0, -5.0, 1.0);
+        let pose = Pose::look_at(&eye, &Vector3::new(0.0, 0.0, 1.0), &Vector3::z());
+        let k = autorecon_geometry::Intrinsics {
+            width: 100,
+            height: 100,
+            fx: 100.0,
+            fy: 100.0,
+            cx: 50.0,
+            cy: 50.0,
+        };
+        let frame = |file: &str| FrameEntry {
+            file: file.into(),
+            mask: None,
+            world_to_camera: pose.to_rows(),
+            source_index: None,
+        };
+        let cameras = CamerasFile::new(&k, vec![frame("a.png"), frame("b.png"), frame("c.png")]);
+        let points = vec![
+            Vector3::new(0.0, 0.5, 1.0),
+            Vector3::new(0.0, 0.0, 1.0),
+            Vector3::new(0.0, 9.0, 1.0),
+        ];
+        let cloud = PointCloud::new(points).with_scalar("reprojection_error", vec![0.5, 0.5, 9.0]);
+        let visibility = Visibility {
+            frames: vec![vec![0, 1, 2], vec![0, 1], vec![0, 1, 2]],
+        };
+        let segments = free_segments(&cloud, &visibility, &cameras, &domain);
+        assert_eq!(segments.len(), 3, "one point, seen three times, qualifies");
+        let end = domain.to_normalized(&Vector3::new(0.0, 0.5, 1.0));
+        for s in &segments {
+            assert!(
+                (s.from[1] - -1.0).abs() < 1e-5,
+                "enters at the domain's face: {s:?}"
+            );
+            assert!(
+                (end[1] - s.to[1] - FREE_SPACE_STANDOFF).abs() < 1e-5,
+                "{s:?}"
+            );
+            assert!(s.from[0].abs() < 1e-5 && s.to[2].abs() < 1e-5);
+        }
     }
 }
