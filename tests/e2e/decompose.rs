@@ -59,7 +59,7 @@ fn decompose_finds_the_object_of_a_generated_capture() {
             assert!(out.join(file).is_file(), "{method}: {file} is missing");
         }
         // Every point is seen by the frames of its track, at least two of them.
-        let visibility: serde_json::Value =
+        let visibility: Value =
             serde_json::from_slice(&std::fs::read(out.join("visibility.json")).unwrap()).unwrap();
         let frames = visibility["frames"].as_array().unwrap();
         let count = report(&out)["points_total"].as_u64().unwrap() as usize;
