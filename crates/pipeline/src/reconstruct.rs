@@ -160,6 +160,9 @@ pub struct ReconstructReport {
     pub frames: usize,
     pub foreground_priors: usize,
     pub ground_priors: usize,
+    /// Lines of sight from `visibility.json` (used when the free-space term has a weight).
+    #[serde(default)]
+    pub free_space_segments: usize,
     pub final_psnr: f32,
     pub final_inv_s: f32,
     pub train_seconds: f64,
@@ -526,6 +529,7 @@ pub fn run_train(
         frames: cameras.frames.len(),
         foreground_priors: priors.foreground.len(),
         ground_priors: priors.ground.len(),
+        free_space_segments: priors.free_space.len(),
         final_psnr: last.psnr,
         final_inv_s: last.inv_s,
         train_seconds: started.elapsed().as_secs_f64(),
