@@ -105,15 +105,19 @@ impl Mask {
 
     /// The inner boundary band of width `d`: the mask minus its erosion by `d`.
     pub fn boundary(&self, d: usize) -> Mask {
-        let eroded = self.eroded(d);
+        self.minus(&self.eroded(d))
+    }
+
+    /// The pixels of this mask that are not in `other` (the same size).
+    pub fn minus(&self, other: &Mask) -> Mask {
         Mask {
             width: self.width,
             height: self.height,
             data: self
                 .data
                 .iter()
-                .zip(&eroded.data)
-                .map(|(&m, &e)| m && !e)
+                .zip(&other.data)
+                .map(|(&a, &b)| a && !b)
                 .collect(),
         }
     }
@@ -268,27 +272,11 @@ pub fn gap_iou(gt: &Mask, pred: &Mask) -> Option<f64> {
     check_sizes(gt, pred);
     let hull = convex_hull_mask(gt);
     let hull_pixels = hull.count();
-    let gt_gaps = Mask {
-        data: hull
-            .data
-            .iter()
-            .zip(&gt.data)
-            .map(|(&h, &g)| h && !g)
-            .collect(),
-        ..hull.clone()
-    };
+    let gt_gaps = hull.minus(gt);
     if hull_pixels == 0 || (gt_gaps.count() as f64) < MIN_GAP_SHARE * hull_pixels as f64 {
         return None;
     }
-    let pred_gaps = Mask {
-        data: hull
-            .data
-            .iter()
-            .zip(&pred.data)
-            .map(|(&h, &p)| h && !p)
-            .collect(),
-        ..hull
-    };
+    let pred_gaps = hull.minus(pred);
     Some(iou_of(&gt_gaps.data, &pred_gaps.data))
 }
 

@@ -199,12 +199,7 @@ fn lower_half_window(
             &autorecon_geometry::convex_hull_2d(&corners),
         ))
     };
-    let mut lower = image_of(half(-1.0))?;
-    let upper = image_of(half(1.0))?;
-    for (l, u) in lower.data.iter_mut().zip(&upper.data) {
-        *l &= !u;
-    }
-    Some(lower)
+    Some(image_of(half(-1.0))?.minus(&image_of(half(1.0))?))
 }
 
 fn score_masks(
