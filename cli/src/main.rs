@@ -207,9 +207,10 @@ enum Command {
         scene: Option<PathBuf>,
         #[arg(long, conflicts_with = "dataset", requires = "scene")]
         result: Option<PathBuf>,
-        /// A folder of scene folders (data/FORMAT.md), each run through the pipeline.
+        /// A folder of scene folders (data/FORMAT.md), each run through the pipeline; give it
+        /// more than once to put several side by side (scene names must differ).
         #[arg(long, required_unless_present = "scene")]
-        dataset: Option<PathBuf>,
+        dataset: Vec<PathBuf>,
         /// Where the dataset's results go, one folder per scene.
         #[arg(long, default_value = "data/eval")]
         out: PathBuf,
@@ -266,8 +267,14 @@ enum Command {
         #[arg(long)]
         hard_set: bool,
         /// Skip encoding video.mp4.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "phone")]
         no_video: bool,
+        /// Film it as a phone does: --frames video frames at 30 fps with motion blur, sensor
+        /// noise, auto-exposure and white-balance drift, H.264 at 16 Mbit/s; writes video.mp4
+        /// and a mask per video frame, no images/ (1080p and 900 frames make the 30 s clip of
+        /// the hard set).
+        #[arg(long)]
+        phone: bool,
     },
 }
 
@@ -490,17 +497,15 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
         } => {
             init_cli_logging();
             tokio::task::spawn_blocking(move || match (dataset, scene, result) {
-                (Some(dataset), _, _) => run::eval_dataset(
-                    &dataset,
+                (datasets, _, _) if !datasets.is_empty() => run::eval_dataset(
+                    &datasets,
                     &out,
                     &pipeline.options()?,
                     &pipeline.models_dir,
                     reuse,
                     json.as_deref(),
                 ),
-                (None, Some(scene), Some(result)) => {
-                    science::eval(&scene, &result, json.as_deref())
-                }
+                (_, Some(scene), Some(result)) => science::eval(&scene, &result, json.as_deref()),
                 _ => bail!("eval needs --dataset, or --scene and --result"),
             })
             .await?
@@ -532,6 +537,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             edge_views,
             hard_set,
             no_video,
+            phone,
         } => {
             tokio::task::spawn_blocking(move || {
                 if hard_set {
@@ -543,6 +549,11 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                     (None, None) => autorecon_synth::ObjectSource::Procedural,
                 };
                 let (width, height) = science::parse_size(&size)?;
+                let base = if phone {
+                    autorecon_synth::phone_capture(seed)
+                } else {
+                    autorecon_synth::SceneSpec::default()
+                };
                 let spec = autorecon_synth::SceneSpec {
                     seed,
                     frames,
@@ -552,7 +563,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                     dark_base,
                     edge_views,
                     video: !no_video,
-                    ..Default::default()
+                    ..base
                 };
                 science::synth(&out, &spec)
             })

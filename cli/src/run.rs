@@ -377,29 +377,18 @@ struct DatasetScene {
     run: Option<RunSummary>,
 }
 
-/// `autorecon eval --dataset DIR`: every scene folder of `dataset` through the pipeline (from
-/// its `video.mp4`, else its `images/`), scored against its ground truth, beside the
-/// single-view baseline.
+/// `autorecon eval --dataset DIR...`: every scene folder of the datasets through the
+/// pipeline (from its `video.mp4`, else its `images/`), scored against its ground truth,
+/// beside the single-view baseline.
 pub fn eval_dataset(
-    dataset: &Path,
+    datasets: &[PathBuf],
     out: &Path,
     options: &JobOptions,
     models_dir: &Path,
     reuse: bool,
     json: Option<&Path>,
 ) -> anyhow::Result<()> {
-    let mut scenes: Vec<PathBuf> = std::fs::read_dir(dataset)
-        .with_context(|| format!("cannot read {}", dataset.display()))?
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.join("cameras.json").is_file() && p.join("box.json").is_file())
-        .collect();
-    scenes.sort();
-    if scenes.is_empty() {
-        bail!(
-            "{} holds no scene folders (each needs cameras.json, box.json and video.mp4 or images/)",
-            dataset.display()
-        );
-    }
+    let scenes = dataset_scenes(datasets)?;
     let backend = autorecon_dinov2::select_backend(options.features, models_dir)?;
     let mut rows = Vec::new();
     for scene in &scenes {
@@ -474,6 +463,39 @@ pub fn eval_dataset(
             .with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
+}
+
+/// The scene folders of `datasets` (each needs cameras.json and box.json), sorted by name
+/// within each dataset, datasets in the order given; scene names must differ, since each
+/// names its result folder.
+fn dataset_scenes(datasets: &[PathBuf]) -> anyhow::Result<Vec<PathBuf>> {
+    let mut all: Vec<PathBuf> = Vec::new();
+    for dataset in datasets {
+        let mut scenes: Vec<PathBuf> = std::fs::read_dir(dataset)
+            .with_context(|| format!("cannot read {}", dataset.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.join("cameras.json").is_file() && p.join("box.json").is_file())
+            .collect();
+        scenes.sort();
+        if scenes.is_empty() {
+            bail!(
+                "{} holds no scene folders (each needs cameras.json, box.json and video.mp4 or images/)",
+                dataset.display()
+            );
+        }
+        for scene in scenes {
+            if let Some(same) = all.iter().find(|s| s.file_name() == scene.file_name()) {
+                bail!(
+                    "two scenes are named {:?} ({} and {}): rename one, since the name is its result folder",
+                    scene.file_name().unwrap_or_default(),
+                    same.display(),
+                    scene.display()
+                );
+            }
+            all.push(scene);
+        }
+    }
+    Ok(all)
 }
 
 /// `autorecon bench`: a generated capture through every stage, per-stage wall time and

@@ -6,7 +6,7 @@ use std::path::Path;
 
 use serde_json::Value;
 
-use crate::common::{autorecon, autorecon_ok};
+use crate::common::{autorecon, autorecon_ok, eval_scores};
 
 #[test]
 fn eval_dataset_runs_every_scene_and_prints_both_tables() {
@@ -136,4 +136,64 @@ fn run_refuses_what_it_cannot_read() {
         !out.join("mesh.ply").exists() && !out.join(".work").exists(),
         "nothing is left behind"
     );
+}
+
+/// A capture filmed as a phone films it (motion blur, noise, exposure and white-balance drift,
+/// H.264) goes through ingest's frame selection and the whole pipeline, and its masks and box
+/// still score.
+#[test]
+fn a_phone_capture_goes_through_frame_selection_and_the_whole_pipeline() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("phone");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    autorecon_ok(&[
+        "synth",
+        "--phone",
+        "--out",
+        &s(&scene),
+        "--seed",
+        "11",
+        "--frames",
+        "150",
+        "--size",
+        "320x180",
+    ]);
+    assert!(!scene.join("images").exists());
+    let result = dir.path().join("result");
+    autorecon_ok(&[
+        "run",
+        &s(&scene.join("video.mp4")),
+        "--out",
+        &s(&result),
+        "--preset",
+        "preview",
+        "--iterations",
+        "300",
+        "--max-frames",
+        "24",
+        "--features",
+        "color",
+    ]);
+    let cameras: Value =
+        serde_json::from_slice(&std::fs::read(result.join("cameras.json")).unwrap()).unwrap();
+    let sources: Vec<u64> = cameras["frames"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["source_index"].as_u64().unwrap())
+        .collect();
+    assert_eq!(
+        sources.len(),
+        24,
+        "one frame of each of 24 bins: {sources:?}"
+    );
+    assert!(
+        sources.windows(2).all(|w| w[0] < w[1]) && sources[0] < 10 && sources[23] > 140,
+        "the kept frames span the clip in order: {sources:?}"
+    );
+    let scores = eval_scores(&scene, &result, &dir.path().join("scores.json"));
+    let mask = scores["mask_iou"].as_f64().unwrap();
+    let boxed = scores["box_iou"].as_f64().unwrap();
+    assert!(mask > 0.75, "mask IoU {mask:.3} on the phone capture");
+    assert!(boxed > 0.5, "box IoU {boxed:.3} on the phone capture");
 }

@@ -9,6 +9,7 @@
 
 mod obj;
 mod orbit;
+mod phone;
 mod raster;
 mod render;
 mod shapes;
@@ -29,6 +30,7 @@ use serde::Serialize;
 use serde_json::json;
 
 pub use obj::parse_obj;
+pub use phone::PhoneCamera;
 pub use raster::silhouette;
 pub use shapes::ShapeKind;
 
@@ -72,6 +74,10 @@ pub struct SceneSpec {
     pub dark_base: bool,
     /// Whether a quarter of the orbit comes so close that the object crosses the frame's edge.
     pub edge_views: bool,
+    /// Record the orbit as this phone camera would, `frames` frames at its frame rate: then
+    /// only `video.mp4` and the masks are written, no `images/` (frame i of cameras.json is
+    /// the video's frame i), and `supersample` is replaced by the shutter's blur samples.
+    pub phone: Option<PhoneCamera>,
 }
 
 impl Default for SceneSpec {
@@ -89,6 +95,7 @@ impl Default for SceneSpec {
             ground_hues: (0.05, 0.15),
             dark_base: false,
             edge_views: false,
+            phone: None,
         }
     }
 }
@@ -139,9 +146,9 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
     }
 }
 
-/// The fixed set of hard captures beside the dev scenes: thin legs and stems, a handle, a
-/// dark low-texture base and views where the object leaves the frame; each at the dev
-/// scenes' size (48 frames of 480 × 360), by name.
+/// The fixed set of hard captures beside the dev scenes, by name: thin legs and stems, a
+/// handle, a dark low-texture base and views where the object leaves the frame, each at the
+/// dev scenes' size (48 frames of 480 × 360), and a phone's capture ([`phone_capture`]).
 pub fn hard_scenes() -> Vec<(&'static str, SceneSpec)> {
     let spec = |seed: u64, kind: ShapeKind| SceneSpec {
         seed,
@@ -171,7 +178,22 @@ pub fn hard_scenes() -> Vec<(&'static str, SceneSpec)> {
                 ..spec(107, ShapeKind::Stack)
             },
         ),
+        ("phone", phone_capture(108)),
     ]
+}
+
+/// A capture as a phone films it: 30 s of 1080p at 30 fps around a random procedural object,
+/// with motion blur, sensor noise, exposure and white-balance drift, H.264 at 16 Mbit/s.
+pub fn phone_capture(seed: u64) -> SceneSpec {
+    SceneSpec {
+        seed,
+        frames: 900,
+        width: 1920,
+        height: 1080,
+        hfov_deg: 65.0,
+        phone: Some(PhoneCamera::default()),
+        ..SceneSpec::default()
+    }
 }
 
 /// A random procedural salient object (see [`ShapeKind`]): 0.3–0.6 m tall (longest side at
@@ -366,6 +388,12 @@ fn validate(spec: &SceneSpec) -> Result<(), SynthError> {
     if !(0.0 <= lo && lo < hi && hi <= 1.0) {
         return bad("ground_hues must be a range within 0 to 1");
     }
+    if let Some(phone) = &spec.phone {
+        phone.validate()?;
+        if spec.edge_views {
+            return bad("edge views are not recorded as a phone capture");
+        }
+    }
     Ok(())
 }
 
@@ -415,7 +443,8 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
         cx: f64::from(spec.width) / 2.0,
         cy: f64::from(spec.height) / 2.0,
     };
-    let (mut poses, orbit_info) = orbit::plan(&mut rng, spec.frames, &k, &object);
+    let (orbit, orbit_info) = orbit::plan(&mut rng, spec.frames, &k, &object);
+    let mut poses = orbit.poses(spec.frames);
     let close = if spec.edge_views {
         orbit::close_in(&mut rng, &mut poses, &object)
     } else {
@@ -439,22 +468,23 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
     let light = render::Light::random(&mut rng);
 
     // Frames.
-    for dir in ["images", "masks"] {
-        let d = out.join(dir);
-        std::fs::create_dir_all(&d).map_err(io_err(&d))?;
-    }
-    let mask_pixels = poses
-        .par_iter()
-        .enumerate()
-        .map(|(i, pose)| {
-            let frame = render::render_frame(&world, &light, &k, pose, spec.supersample);
-            let img = out.join(format!("images/{i:03}.png"));
-            render::write_png(&img, &frame.rgb, spec.width, spec.height, true)?;
-            let mpath = out.join(format!("masks/{i:03}.png"));
-            render::write_png(&mpath, &frame.mask, spec.width, spec.height, false)?;
-            Ok(frame.mask.iter().filter(|&&m| m != 0).count() as u64)
-        })
-        .collect::<Result<Vec<u64>, SynthError>>()?;
+    let recording = match &spec.phone {
+        Some(camera) => Some(phone::record(
+            &world,
+            &light,
+            &k,
+            &orbit,
+            spec.frames,
+            camera,
+            spec.seed,
+            out,
+        )?),
+        None => None,
+    };
+    let mask_pixels = match &recording {
+        Some(recording) => recording.mask_pixels.clone(),
+        None => render_frames(&world, &light, &k, &poses, spec, out)?,
+    };
 
     // Ground truth files.
     let frames = poses
@@ -517,10 +547,11 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
             "mask_pass": "1 sample at each pixel centre, visible silhouette (clutter occludes)",
         },
         "mask_pixels": mask_pixels,
+        "phone": recording,
     });
     autorecon_geometry::format::write_json(&out.join("scene.json"), &scene)?;
 
-    if spec.video {
+    if spec.video && recording.is_none() {
         encode_video(out, spec.width, spec.height)?;
     }
     Ok(SceneSummary {
@@ -528,6 +559,34 @@ pub fn generate(spec: &SceneSpec, out: &Path) -> Result<SceneSummary, SynthError
         object_triangles: object.faces.len(),
         mask_pixels,
     })
+}
+
+/// Renders and writes `images/NNN.png` and `masks/NNN.png` of every pose; the mask pixels of
+/// each frame.
+fn render_frames(
+    world: &World,
+    light: &render::Light,
+    k: &Intrinsics,
+    poses: &[Pose],
+    spec: &SceneSpec,
+    out: &Path,
+) -> Result<Vec<u64>, SynthError> {
+    for dir in ["images", "masks"] {
+        let d = out.join(dir);
+        std::fs::create_dir_all(&d).map_err(io_err(&d))?;
+    }
+    poses
+        .par_iter()
+        .enumerate()
+        .map(|(i, pose)| {
+            let frame = render::render_frame(world, light, k, pose, spec.supersample);
+            let img = out.join(format!("images/{i:03}.png"));
+            render::write_png(&img, &frame.rgb, spec.width, spec.height, true)?;
+            let mpath = out.join(format!("masks/{i:03}.png"));
+            render::write_png(&mpath, &frame.mask, spec.width, spec.height, false)?;
+            Ok(frame.mask.iter().filter(|&&m| m != 0).count() as u64)
+        })
+        .collect::<Result<Vec<u64>, SynthError>>()
 }
 
 /// `video.mp4` from `images/%03d.png` at 10 fps (H.264, yuv420p, padded to even size).

@@ -69,13 +69,76 @@ pub(crate) fn fits(k: &Intrinsics, pose: &Pose, mesh: &TriMesh, margin: f64) -> 
     })
 }
 
-/// Plans `n` camera poses around `mesh` (which rests on z = 0 around the origin).
+/// A hand-held orbit as a function of the capture's progress `s` in `[0, 1)`: one turn
+/// around the object with wobbling radius, elevation, roll and aim.
+#[derive(Debug, Clone)]
+pub(crate) struct Orbit {
+    centre: Vector3<f64>,
+    az0: f64,
+    dir: f64,
+    /// Frames of the capture it was fitted for (the azimuth's wobble shrinks with it).
+    n: usize,
+    el_mean: f64,
+    el_amp: f64,
+    radius_mean: f64,
+    /// How far the fit moved the camera out, a factor of `radius_mean`.
+    scale: f64,
+    roll_amp: f64,
+    aim_jitter: f64,
+    w_el: Wobble,
+    w_r: Wobble,
+    w_az: Wobble,
+    w_roll: Wobble,
+    w_aim: [Wobble; 3],
+}
+
+impl Orbit {
+    /// The camera at progress `s`, with its radius, elevation and roll in degrees.
+    fn sample(&self, s: f64) -> (Pose, f64, f64, f64) {
+        let n = self.n.max(1) as f64;
+        let az = self.az0 + self.dir * TAU * (s + 0.15 / n * self.w_az.at(s));
+        let el = (self.el_mean + self.el_amp * self.w_el.at(s)).clamp(20.0, 45.0);
+        let r = self.radius_mean * self.scale * (1.0 + 0.07 * self.w_r.at(s));
+        let roll = self.roll_amp * self.w_roll.at(s);
+        let aim = self.centre
+            + Vector3::new(
+                self.w_aim[0].at(s),
+                self.w_aim[1].at(s),
+                self.w_aim[2].at(s),
+            ) * self.aim_jitter;
+        let (se, ce) = el.to_radians().sin_cos();
+        let eye = aim + Vector3::new(ce * az.cos(), ce * az.sin(), se) * r;
+        let look = Pose::look_at(&eye, &aim, &Vector3::z());
+        let (sr, cr) = roll.to_radians().sin_cos();
+        let rz = Matrix3::new(cr, -sr, 0.0, sr, cr, 0.0, 0.0, 0.0, 1.0);
+        let pose = Pose {
+            rotation: rz * look.rotation,
+            translation: rz * look.translation,
+        };
+        (pose, r, el, roll)
+    }
+
+    /// The camera at progress `s` in `[0, 1)`.
+    pub(crate) fn pose(&self, s: f64) -> Pose {
+        self.sample(s).0
+    }
+
+    /// The cameras of `n` frames evenly spread over the turn.
+    pub(crate) fn poses(&self, n: usize) -> Vec<Pose> {
+        (0..n)
+            .map(|i| self.pose(i as f64 / n.max(1) as f64))
+            .collect()
+    }
+}
+
+/// Plans an orbit of `n` frames that keeps `mesh` in view of every frame with a margin,
+/// moving the camera out until it does (at most 60 times), and describes it.
 pub(crate) fn plan(
     rng: &mut impl Rng,
     n: usize,
     k: &Intrinsics,
     mesh: &TriMesh,
-) -> (Vec<Pose>, OrbitInfo) {
+) -> (Orbit, OrbitInfo) {
     let (lo, hi) = mesh
         .bounds()
         .unwrap_or((Vector3::zeros(), Vector3::zeros()));
@@ -89,7 +152,6 @@ pub(crate) fn plan(
     let half_fov = (f64::from(k.width) / (2.0 * k.fx))
         .atan()
         .min((f64::from(k.height) / (2.0 * k.fy)).atan());
-    // Distance at which the bounding sphere just fills the narrower field of view.
     let fill = bound_r / half_fov.sin();
     let radius_mean = fill * rng.random_range(1.2..1.5);
     let az0 = rng.random_range(0.0..TAU);
@@ -109,50 +171,52 @@ pub(crate) fn plan(
     let aim_jitter = (0.06 * bound_r).min(0.03);
     let margin = 6.0 * f64::from(k.width) / 320.0;
 
-    let mut scale = 1.0;
+    let mut orbit = Orbit {
+        centre,
+        az0,
+        dir,
+        n,
+        el_mean,
+        el_amp,
+        radius_mean,
+        scale: 1.0,
+        roll_amp,
+        aim_jitter,
+        w_el,
+        w_r,
+        w_az,
+        w_roll,
+        w_aim,
+    };
     let mut adjustments = 0;
     loop {
-        let mut poses = Vec::with_capacity(n);
-        let mut r_range = [f64::INFINITY, f64::NEG_INFINITY];
-        let mut el_range = [f64::INFINITY, f64::NEG_INFINITY];
-        let mut roll_range = [f64::INFINITY, f64::NEG_INFINITY];
-        for i in 0..n {
-            let s = i as f64 / n.max(1) as f64;
-            let az = az0 + dir * TAU * (s + 0.15 / n.max(1) as f64 * w_az.at(s));
-            let el = (el_mean + el_amp * w_el.at(s)).clamp(20.0, 45.0);
-            let r = radius_mean * scale * (1.0 + 0.07 * w_r.at(s));
-            let roll = roll_amp * w_roll.at(s);
-            let aim =
-                centre + Vector3::new(w_aim[0].at(s), w_aim[1].at(s), w_aim[2].at(s)) * aim_jitter;
-            let (se, ce) = el.to_radians().sin_cos();
-            let eye = aim + Vector3::new(ce * az.cos(), ce * az.sin(), se) * r;
-            let look = Pose::look_at(&eye, &aim, &Vector3::z());
-            let (sr, cr) = roll.to_radians().sin_cos();
-            let rz = Matrix3::new(cr, -sr, 0.0, sr, cr, 0.0, 0.0, 0.0, 1.0);
-            poses.push(Pose {
-                rotation: rz * look.rotation,
-                translation: rz * look.translation,
-            });
-            r_range = [r_range[0].min(r), r_range[1].max(r)];
-            el_range = [el_range[0].min(el), el_range[1].max(el)];
-            roll_range = [roll_range[0].min(roll), roll_range[1].max(roll)];
-        }
-        if adjustments >= 60 || poses.iter().all(|p| fits(k, p, mesh, margin)) {
+        let samples: Vec<(Pose, f64, f64, f64)> = (0..n)
+            .map(|i| orbit.sample(i as f64 / n.max(1) as f64))
+            .collect();
+        if adjustments >= 60 || samples.iter().all(|(p, ..)| fits(k, p, mesh, margin)) {
             let r4 = |x: f64| (x * 1e4).round() / 1e4;
+            let range = |f: fn(&(Pose, f64, f64, f64)) -> f64| {
+                samples
+                    .iter()
+                    .map(f)
+                    .fold([f64::INFINITY, f64::NEG_INFINITY], |[lo, hi], x| {
+                        [lo.min(x), hi.max(x)]
+                    })
+            };
             let info = OrbitInfo {
                 azimuth_start_deg: r4(az0.to_degrees()),
                 direction: dir as i32,
-                radius_mean: r4(radius_mean * scale),
-                radius_range: r_range.map(r4),
-                elevation_range_deg: el_range.map(r4),
-                roll_range_deg: roll_range.map(r4),
+                radius_mean: r4(orbit.radius_mean * orbit.scale),
+                radius_range: range(|s| s.1).map(r4),
+                elevation_range_deg: range(|s| s.2).map(r4),
+                roll_range_deg: range(|s| s.3).map(r4),
                 aim_jitter_m: r4(aim_jitter),
                 fit_adjustments: adjustments,
                 margin_px: margin,
             };
-            return (poses, info);
+            return (orbit, info);
         }
-        scale *= 1.04;
+        orbit.scale *= 1.04;
         adjustments += 1;
     }
 }

@@ -233,12 +233,44 @@ pub(crate) fn render_frame(
     pose: &Pose,
     ss: u32,
 ) -> Frame {
-    let x = Xform::new(pose);
-    let cam = to_camera(&x, &world.verts);
-    let (w, h) = (k.width as usize, k.height as usize);
-    let mut base = Target::new(w, h);
+    let cam = to_camera(&Xform::new(pose), &world.verts);
+    let mut base = Target::new(k.width as usize, k.height as usize);
     base.draw(k, &cam, &world.tris, 0);
-    let mask: Vec<u8> = base
+    let mask = object_mask(world, &base);
+    let colour = if ss == 1 {
+        shade_target(world, light, k, pose, &base, 1)
+    } else {
+        let ks = k.scaled(k.width * ss, k.height * ss);
+        let mut target = Target::new(ks.width as usize, ks.height as usize);
+        target.draw(&ks, &cam, &world.tris, 0);
+        shade_target(world, light, k, pose, &target, ss)
+    };
+    let rgb = colour
+        .iter()
+        .map(|&c| (c * 255.0).round().clamp(0.0, 255.0) as u8)
+        .collect();
+    Frame { rgb, mask }
+}
+
+/// The object's visible silhouette at pixel centres: 255 where the first hit is the object.
+pub(crate) fn render_mask(world: &World, k: &Intrinsics, pose: &Pose) -> Vec<u8> {
+    let cam = to_camera(&Xform::new(pose), &world.verts);
+    let mut base = Target::new(k.width as usize, k.height as usize);
+    base.draw(k, &cam, &world.tris, 0);
+    object_mask(world, &base)
+}
+
+/// Colour at pixel centres, one sample per pixel, `width × height × 3` values in `[0, 1]`
+/// (brighter where the light allows), unquantised.
+pub(crate) fn render_colour(world: &World, light: &Light, k: &Intrinsics, pose: &Pose) -> Vec<f64> {
+    let cam = to_camera(&Xform::new(pose), &world.verts);
+    let mut base = Target::new(k.width as usize, k.height as usize);
+    base.draw(k, &cam, &world.tris, 0);
+    shade_target(world, light, k, pose, &base, 1)
+}
+
+fn object_mask(world: &World, target: &Target) -> Vec<u8> {
+    target
         .id
         .iter()
         .map(|&id| {
@@ -248,23 +280,27 @@ pub(crate) fn render_frame(
                 0
             }
         })
-        .collect();
+        .collect()
+}
 
+/// The mean colour of each pixel of `k`'s image over the `ss × ss` samples of `target` (drawn
+/// with `k` scaled by `ss`), `width × height × 3` values.
+fn shade_target(
+    world: &World,
+    light: &Light,
+    k: &Intrinsics,
+    pose: &Pose,
+    target: &Target,
+    ss: u32,
+) -> Vec<f64> {
+    let x = Xform::new(pose);
     let ks = k.scaled(k.width * ss, k.height * ss);
-    let sampled;
-    let target = if ss == 1 {
-        &base
-    } else {
-        let mut t = Target::new(w * ss as usize, h * ss as usize);
-        t.draw(&ks, &cam, &world.tris, 0);
-        sampled = t;
-        &sampled
-    };
+    let (w, h) = (k.width as usize, k.height as usize);
     let c = arr(&pose.center());
     let ss = ss as usize;
     let ws = w * ss;
     let norm = 1.0 / (ss * ss) as f64;
-    let mut rgb = vec![0u8; w * h * 3];
+    let mut colour = vec![0.0f64; w * h * 3];
     let mut row_acc = vec![[0.0f64; 3]; w];
     for j in 0..h {
         row_acc.iter_mut().for_each(|a| *a = [0.0; 3]);
@@ -291,12 +327,11 @@ pub(crate) fn render_frame(
         }
         for (i, acc) in row_acc.iter().enumerate() {
             for ch in 0..3 {
-                rgb[(j * w + i) * 3 + ch] =
-                    (acc[ch] * norm * 255.0).round().clamp(0.0, 255.0) as u8;
+                colour[(j * w + i) * 3 + ch] = acc[ch] * norm;
             }
         }
     }
-    Frame { rgb, mask }
+    colour
 }
 
 /// Writes an 8-bit RGB (`color`) or grey PNG.

@@ -331,3 +331,89 @@ fn the_floor_takes_its_hue_from_the_spec() {
         }
     }
 }
+
+#[test]
+fn a_phone_capture_is_a_video_at_its_frame_rate_with_a_mask_per_frame_and_no_images() {
+    assert!(
+        tool_available("ffmpeg") && tool_available("ffprobe"),
+        "ffmpeg and ffprobe are needed: scripts/setup.sh installs them (debian package ffmpeg)"
+    );
+    let tmp = tempfile::tempdir().unwrap();
+    let spec = SceneSpec {
+        frames: 24,
+        width: 160,
+        height: 90,
+        ..phone_capture(31)
+    };
+    let summary = generate(&spec, tmp.path()).unwrap();
+    check_scene(tmp.path(), &summary);
+    assert!(
+        !tmp.path().join("images").exists(),
+        "a phone writes no frames"
+    );
+    let out = Command::new("ffprobe")
+        .args([
+            "-v",
+            "error",
+            "-count_frames",
+            "-select_streams",
+            "v:0",
+            "-show_entries",
+            "stream=nb_read_frames,width,height,r_frame_rate,codec_name,profile",
+            "-of",
+            "default=noprint_wrappers=1",
+        ])
+        .arg(tmp.path().join("video.mp4"))
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    for expected in [
+        "nb_read_frames=24",
+        "r_frame_rate=30/1",
+        "width=160",
+        "height=90",
+        "codec_name=h264",
+        "profile=High",
+    ] {
+        assert!(text.contains(expected), "{expected} not in {text}");
+    }
+    let scene: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("scene.json")).unwrap()).unwrap();
+    let gain = &scene["phone"]["gain_range"];
+    assert!(
+        gain[0].as_f64().unwrap() < gain[1].as_f64().unwrap(),
+        "{gain}"
+    );
+    assert_eq!(scene["phone"]["seconds"].as_f64(), Some(0.8));
+}
+
+#[test]
+fn a_phone_capture_refuses_edge_views_and_a_shutter_past_the_frame() {
+    let tmp = tempfile::tempdir().unwrap();
+    let base = SceneSpec {
+        frames: 4,
+        width: 64,
+        height: 48,
+        ..phone_capture(1)
+    };
+    for spec in [
+        SceneSpec {
+            edge_views: true,
+            ..base.clone()
+        },
+        SceneSpec {
+            phone: Some(PhoneCamera {
+                shutter: 1.5,
+                ..PhoneCamera::default()
+            }),
+            ..base.clone()
+        },
+    ] {
+        let err = generate(&spec, tmp.path()).unwrap_err();
+        assert!(matches!(err, SynthError::Spec(_)), "{err}");
+    }
+    assert!(
+        std::fs::read_dir(tmp.path()).unwrap().next().is_none(),
+        "nothing written for a refused spec"
+    );
+}
