@@ -149,6 +149,19 @@ enum Command {
         train_config: Option<PathBuf>,
     },
     /// Model weights: fetch or import the DINOv2 checkpoint, list what is present.
+    /// Masks and meshes again from a reconstruct folder's trained model, into OUT (which may
+    /// be the folder itself), e.g. with another mask refinement.
+    #[cfg(feature = "worker")]
+    Extract {
+        /// A folder written by `autorecon reconstruct`.
+        reconstruct_dir: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Half side in pixels of the window in which a mask's contour follows its frame's
+        /// colour edges (0: the rendered contour); the model's setting by default.
+        #[arg(long)]
+        mask_refine_radius: Option<usize>,
+    },
     #[cfg(feature = "worker")]
     Models {
         #[command(subcommand)]
@@ -429,6 +442,18 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                     seed,
                     train_config.as_deref(),
                 )
+            })
+            .await?
+        }
+        #[cfg(feature = "worker")]
+        Command::Extract {
+            reconstruct_dir,
+            out,
+            mask_refine_radius,
+        } => {
+            init_cli_logging();
+            tokio::task::spawn_blocking(move || {
+                science::extract(&reconstruct_dir, &out, mask_refine_radius)
             })
             .await?
         }

@@ -364,6 +364,39 @@ pub fn reconstruct(
     Ok(())
 }
 
+/// `autorecon extract RECONSTRUCT_DIR --out DIR [--mask-refine-radius N]`.
+pub fn extract(
+    reconstruct_dir: &Path,
+    out: &Path,
+    mask_refine_radius: Option<usize>,
+) -> anyhow::Result<()> {
+    let model = reconstruct_dir.join(autorecon_pipeline::reconstruct::MODEL_FILE);
+    if !model.is_file() {
+        bail!(
+            "{} is not a reconstruct folder (no {}): run `autorecon reconstruct` first",
+            reconstruct_dir.display(),
+            autorecon_pipeline::reconstruct::MODEL_FILE
+        );
+    }
+    let refinement = mask_refine_radius.map(|radius| autorecon_neus::MaskRefinement {
+        radius,
+        ..Default::default()
+    });
+    let mut progress = TerminalProgress::new();
+    let report = autorecon_pipeline::reconstruct::run_extract(
+        reconstruct_dir,
+        out,
+        refinement,
+        &mut progress,
+    )
+    .map_err(stage_error)?;
+    println!(
+        "extract: {} masks, mesh {} vertices / {} faces in {:.1} s",
+        report.masks, report.mesh_vertices, report.mesh_faces, report.extract_seconds
+    );
+    Ok(())
+}
+
 /// A stage's error for the command line: an input error as `code: message`, any other with
 /// its sources.
 fn stage_error(err: StageError) -> anyhow::Error {

@@ -45,14 +45,29 @@ fn opacities(
 }
 
 /// The foreground mask of `view` (accumulated foreground opacity > 0.5), row-major, at the
-/// view's intrinsics' resolution. Rendered coarse to fine: one ray per `block × block` tile
-/// first, then every pixel of the tiles whose neighbourhood does not agree.
+/// view's intrinsics' resolution; see [`render_opacity`].
 pub fn render_mask(
     model: &SceneModel,
     occupancy: &OccupancyGrid,
     view: &View,
     block: usize,
 ) -> candle_core::Result<Vec<bool>> {
+    Ok(render_opacity(model, occupancy, view, block)?
+        .into_iter()
+        .map(|o| o > 0.5)
+        .collect())
+}
+
+/// The foreground opacity of every pixel of `view`, row-major, at the view's intrinsics'
+/// resolution. Rendered coarse to fine: one ray per `block × block` tile first, then every
+/// pixel of the tiles whose neighbourhood does not agree on which side of 0.5 it is; the
+/// other tiles are 0 or 1.
+pub fn render_opacity(
+    model: &SceneModel,
+    occupancy: &OccupancyGrid,
+    view: &View,
+    block: usize,
+) -> candle_core::Result<Vec<f32>> {
     let (w, h) = (
         view.intrinsics.width as usize,
         view.intrinsics.height as usize,
@@ -72,7 +87,7 @@ pub fn render_mask(
         .into_iter()
         .map(|o| o > 0.5)
         .collect();
-    let mut mask = vec![false; w * h];
+    let mut opacity = vec![0f32; w * h];
     let mut refine = Vec::new();
     for by in 0..bh {
         for bx in 0..bw {
@@ -89,7 +104,7 @@ pub fn render_mask(
             for y in by * b..((by + 1) * b).min(h) {
                 for x in bx * b..((bx + 1) * b).min(w) {
                     if uniform {
-                        mask[y * w + x] = v;
+                        opacity[y * w + x] = if v { 1.0 } else { 0.0 };
                     } else {
                         refine.push((x, y));
                     }
@@ -100,9 +115,9 @@ pub fn render_mask(
     let pixels: Vec<(f64, f64)> = refine.iter().map(|&(x, y)| (x as f64, y as f64)).collect();
     let fine = opacities(model, occupancy, view, &pixels)?;
     for (&(x, y), o) in refine.iter().zip(fine) {
-        mask[y * w + x] = o > 0.5;
+        opacity[y * w + x] = o.clamp(0.0, 1.0);
     }
-    Ok(mask)
+    Ok(opacity)
 }
 
 /// The mesh of the SDF's zero level inside the domain, `resolution` cells along its longest

@@ -60,6 +60,7 @@
 //! [`extract`] renders masks coarse to fine and meshes the SDF with `autorecon_geometry`'s
 //! marching cubes; [`checkpoint`] writes and reads checkpoints and trained models. [`ball`] is
 //! a ray-traced scene with exact ground truth for tests and the throughput benchmark.
+//! [`refine`] moves a mask's contour onto its frame's colour edges with a guided filter.
 
 pub mod ball;
 pub mod checkpoint;
@@ -72,16 +73,18 @@ pub mod hashgrid;
 pub mod model;
 pub mod ops;
 pub mod optim;
+pub mod refine;
 pub mod scene;
 pub mod train;
 
 pub use candle_core::Device;
 pub use checkpoint::{ModelMeta, Resume, load_model};
 pub use error::{CheckpointError, NeusError};
-pub use extract::{extract_mesh, render_mask};
+pub use extract::{extract_mesh, render_mask, render_opacity};
 pub use field::FieldConfig;
 pub use hashgrid::{HashGrid, HashGridConfig};
 pub use model::{RayBatch, RenderConfig, SceneModel};
+pub use refine::MaskRefinement;
 pub use scene::{Domain, OccupancyGrid, View};
 pub use train::{
     FreeSegment, PointPrior, Priors, StepSeconds, StepStats, TrainConfig, Trainer, TrainingImage,

@@ -12,6 +12,7 @@ use crate::field::{
 };
 use crate::model::{RayBatch, RenderConfig, SceneModel};
 use crate::optim::Adam;
+use crate::refine::MaskRefinement;
 use crate::scene::{Domain, OccupancyGrid, View};
 
 /// Step of the central differences that give the eikonal term's gradient (normalised units).
@@ -103,6 +104,9 @@ pub struct TrainConfig {
     pub occupancy_every: usize,
     pub occupancy_start: usize,
     pub mesh_resolution: usize,
+    /// How the extracted masks follow their frame's edges.
+    #[serde(default)]
+    pub mask_refinement: MaskRefinement,
     pub seed: u64,
 }
 
@@ -136,6 +140,7 @@ impl Default for TrainConfig {
             occupancy_every: 16,
             occupancy_start: 200,
             mesh_resolution: 192,
+            mask_refinement: MaskRefinement::default(),
             seed: 0,
         }
     }

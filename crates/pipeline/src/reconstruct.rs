@@ -22,8 +22,9 @@ use autorecon_geometry::{
     tight_upright_box_near,
 };
 use autorecon_neus::{
-    Device, Domain, FieldConfig, FreeSegment, HashGridConfig, NeusError, PointPrior, Priors,
-    RenderConfig, TrainConfig, Trainer, TrainingImage, View, extract_mesh, load_model, render_mask,
+    Device, Domain, FieldConfig, FreeSegment, HashGridConfig, MaskRefinement, NeusError,
+    PointPrior, Priors, RenderConfig, TrainConfig, Trainer, TrainingImage, View, extract_mesh,
+    load_model, render_opacity,
 };
 use serde::{Deserialize, Serialize};
 
@@ -548,10 +549,12 @@ pub fn run_train(
     Ok(report)
 }
 
-/// Masks and meshes from a reconstruct folder `input`, into `out_dir` (may be `input`).
+/// Masks and meshes from a reconstruct folder `input`, into `out_dir` (may be `input`), the
+/// masks refined as the model's settings say unless `refinement` says otherwise.
 pub fn run_extract(
     input: &Path,
     out_dir: &Path,
+    refinement: Option<MaskRefinement>,
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
@@ -582,7 +585,14 @@ pub fn run_extract(
             intrinsics: k,
             pose: autorecon_geometry::Pose::from_rows(&frame.world_to_camera),
         };
-        let mask = render_mask(&model, &occupancy, &view, 4).map_err(|e| neus_error(e.into()))?;
+        let opacity =
+            render_opacity(&model, &occupancy, &view, 4).map_err(|e| neus_error(e.into()))?;
+        let refinement = refinement.unwrap_or(meta.config.mask_refinement);
+        let opacity = match guide_colours(input, &frame.file, mask_w, mask_h, &refinement) {
+            Some(rgb) => refinement.apply(&opacity, &rgb, mask_w as usize, mask_h as usize),
+            None => opacity,
+        };
+        let mask: Vec<bool> = opacity.iter().map(|&o| o > 0.5).collect();
         let index = frame.source_index.unwrap_or(i as u64);
         let name = format!("{MASKS_DIR}/{index:03}.png");
         let img = image::GrayImage::from_fn(mask_w, mask_h, |x, y| {
@@ -628,6 +638,41 @@ pub fn run_extract(
     Ok(report)
 }
 
+/// The colours in `[0, 1]` of frame `file` of `dir` at `width × height`, the guide of its
+/// mask's refinement; None when the refinement is off or the frame cannot be read (its mask
+/// is then left as rendered).
+fn guide_colours(
+    dir: &Path,
+    file: &str,
+    width: u32,
+    height: u32,
+    refinement: &MaskRefinement,
+) -> Option<Vec<f32>> {
+    if refinement.radius == 0 {
+        return None;
+    }
+    let path = dir.join(file);
+    let image = match image::open(&path) {
+        Ok(image) => image.to_rgb8(),
+        Err(error) => {
+            tracing::warn!(frame = %path.display(), %error, "mask left unrefined: cannot read its frame");
+            return None;
+        }
+    };
+    let image = if image.dimensions() == (width, height) {
+        image
+    } else {
+        image::imageops::resize(&image, width, height, image::imageops::FilterType::Triangle)
+    };
+    Some(
+        image
+            .into_raw()
+            .into_iter()
+            .map(|v| f32::from(v) / 255.0)
+            .collect(),
+    )
+}
+
 /// Both: `autorecon reconstruct DECOMPOSE_DIR --out DIR`. On failure the outputs written so
 /// far (weights, masks, meshes, report) are removed; checkpoints stay for a rerun.
 pub fn run_reconstruct(
@@ -637,7 +682,7 @@ pub fn run_reconstruct(
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let result = run_train(input, out_dir, options, progress)
-        .and_then(|_| run_extract(out_dir, out_dir, progress));
+        .and_then(|_| run_extract(out_dir, out_dir, None, progress));
     if result.is_err() {
         for name in [
             MODEL_FILE,
@@ -687,7 +732,7 @@ pub(crate) fn run_extract_stage(
     dir: &Path,
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
-    let report = run_extract(&ctx.stage_dir(Stage::Reconstruct), dir, progress)?;
+    let report = run_extract(&ctx.stage_dir(Stage::Reconstruct), dir, None, progress)?;
     let cameras =
         CamerasFile::read(&dir.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
     let publish = |name: &str| Published {
