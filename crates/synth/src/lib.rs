@@ -589,6 +589,22 @@ fn render_frames(
         .collect::<Result<Vec<u64>, SynthError>>()
 }
 
+/// H.264 needs even sides: pads an odd one by a pixel.
+fn pad_to_even(cmd: &mut Command, width: u32, height: u32) {
+    if width % 2 == 1 || height % 2 == 1 {
+        cmd.args(["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"]);
+    }
+}
+
+/// The error of an ffmpeg that could not be started.
+fn ffmpeg_error(e: std::io::Error) -> SynthError {
+    if e.kind() == std::io::ErrorKind::NotFound {
+        SynthError::FfmpegMissing
+    } else {
+        SynthError::Ffmpeg(e.to_string())
+    }
+}
+
 /// `video.mp4` from `images/%03d.png` at 10 fps (H.264, yuv420p, padded to even size).
 fn encode_video(out: &Path, width: u32, height: u32) -> Result<(), SynthError> {
     let mut cmd = Command::new("ffmpeg");
@@ -601,9 +617,7 @@ fn encode_video(out: &Path, width: u32, height: u32) -> Result<(), SynthError> {
         "-i",
         "images/%03d.png",
     ]);
-    if width % 2 == 1 || height % 2 == 1 {
-        cmd.args(["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"]);
-    }
+    pad_to_even(&mut cmd, width, height);
     cmd.args([
         "-c:v",
         "libx264",
@@ -613,13 +627,7 @@ fn encode_video(out: &Path, width: u32, height: u32) -> Result<(), SynthError> {
         "18",
         "video.mp4",
     ]);
-    let output = cmd.output().map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            SynthError::FfmpegMissing
-        } else {
-            SynthError::Ffmpeg(e.to_string())
-        }
-    })?;
+    let output = cmd.output().map_err(ffmpeg_error)?;
     if !output.status.success() {
         return Err(SynthError::Ffmpeg(
             String::from_utf8_lossy(&output.stderr).trim().to_string(),

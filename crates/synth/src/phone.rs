@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use crate::orbit::{Orbit, Wobble};
 use crate::render::{Light, World, render_colour, render_mask, write_png};
-use crate::{SynthError, io_err};
+use crate::{SynthError, ffmpeg_error, io_err, pad_to_even};
 
 /// How the phone's camera records.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -304,9 +304,7 @@ impl Encoder {
         cmd.args(["-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24"])
             .args(["-s", &format!("{width}x{height}")])
             .args(["-framerate", &camera.fps.to_string(), "-i", "-"]);
-        if width % 2 == 1 || height % 2 == 1 {
-            cmd.args(["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"]);
-        }
+        pad_to_even(&mut cmd, width, height);
         cmd.args([
             "-c:v",
             "libx264",
@@ -323,13 +321,7 @@ impl Encoder {
         .stdin(Stdio::piped())
         .stdout(Stdio::null())
         .stderr(Stdio::piped());
-        let mut child = cmd.spawn().map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                SynthError::FfmpegMissing
-            } else {
-                SynthError::Ffmpeg(e.to_string())
-            }
-        })?;
+        let mut child = cmd.spawn().map_err(ffmpeg_error)?;
         let stdin = child.stdin.take();
         Ok(Self { child, stdin })
     }

@@ -246,6 +246,18 @@ fn tool_available(name: &str) -> bool {
     Command::new(name).arg("-version").output().is_ok()
 }
 
+/// ffprobe's `key=value` lines of the first video stream's `entries`, frames counted.
+fn probe_video(video: &Path, entries: &str) -> String {
+    let out = Command::new("ffprobe")
+        .args(["-v", "error", "-count_frames", "-select_streams", "v:0"])
+        .args(["-show_entries", &format!("stream={entries}")])
+        .args(["-of", "default=noprint_wrappers=1"])
+        .arg(video)
+        .output()
+        .unwrap();
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
 #[test]
 fn video_has_every_frame() {
     assert!(
@@ -261,22 +273,7 @@ fn video_has_every_frame() {
     generate(&spec, tmp.path()).unwrap();
     let video = tmp.path().join("video.mp4");
     assert!(video.is_file());
-    let out = Command::new("ffprobe")
-        .args([
-            "-v",
-            "error",
-            "-count_frames",
-            "-select_streams",
-            "v:0",
-            "-show_entries",
-            "stream=nb_read_frames,width,height",
-            "-of",
-            "default=noprint_wrappers=1",
-        ])
-        .arg(&video)
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = probe_video(&video, "nb_read_frames,width,height");
     assert!(text.contains("nb_read_frames=12"), "{text}");
     assert!(
         text.contains("width=160") && text.contains("height=120"),
@@ -351,22 +348,10 @@ fn a_phone_capture_is_a_video_at_its_frame_rate_with_a_mask_per_frame_and_no_ima
         !tmp.path().join("images").exists(),
         "a phone writes no frames"
     );
-    let out = Command::new("ffprobe")
-        .args([
-            "-v",
-            "error",
-            "-count_frames",
-            "-select_streams",
-            "v:0",
-            "-show_entries",
-            "stream=nb_read_frames,width,height,r_frame_rate,codec_name,profile",
-            "-of",
-            "default=noprint_wrappers=1",
-        ])
-        .arg(tmp.path().join("video.mp4"))
-        .output()
-        .unwrap();
-    let text = String::from_utf8_lossy(&out.stdout);
+    let text = probe_video(
+        &tmp.path().join("video.mp4"),
+        "nb_read_frames,width,height,r_frame_rate,codec_name,profile",
+    );
     for expected in [
         "nb_read_frames=24",
         "r_frame_rate=30/1",
