@@ -36,6 +36,13 @@ pub struct Config {
     /// Finished jobs are removed after this many hours.
     pub retention_hours: f64,
     pub key_cache_seconds: f64,
+    /// A connection that sends no whole request head in this long is closed.
+    pub header_timeout_seconds: f64,
+    /// A request body that sends nothing for this long is cut off.
+    pub body_idle_seconds: f64,
+    /// Connections served at once; past it a connection gets a 503. Held under the
+    /// process's descriptor limit, with room left for files and the database.
+    pub max_connections: usize,
     /// Local scratch space of workers; default: the data dir's `work/`.
     pub work_dir: Option<PathBuf>,
     /// Model weights (`dinov2_vits14.safetensors`, segmenter checkpoints); default: the data
@@ -72,6 +79,9 @@ const FIELDS: &[&str] = &[
     "checkpoint_seconds",
     "retention_hours",
     "key_cache_seconds",
+    "header_timeout_seconds",
+    "body_idle_seconds",
+    "max_connections",
     "work_dir",
     "models_dir",
     "workers",
@@ -97,6 +107,9 @@ impl Default for Config {
             checkpoint_seconds: 120.0,
             retention_hours: 24.0 * 30.0,
             key_cache_seconds: 5.0,
+            header_timeout_seconds: 30.0,
+            body_idle_seconds: 30.0,
+            max_connections: 512,
             work_dir: None,
             models_dir: None,
             workers: 1,

@@ -721,7 +721,40 @@ fn server_config(config: &Config) -> anyhow::Result<ServerConfig> {
     server.max_attempts = config.max_attempts;
     server.retention = Config::seconds(config.retention_hours * 3600.0);
     server.key_cache_ttl = Config::seconds(config.key_cache_seconds);
+    server.connections = autorecon_server::ConnectionLimits {
+        header_read_timeout: Config::seconds(config.header_timeout_seconds),
+        max_connections: connection_cap(config.max_connections),
+    };
+    server.body_idle_timeout = Config::seconds(config.body_idle_seconds);
     Ok(server)
+}
+
+/// Descriptors kept for what is not a connection: the database, the store, spool files,
+/// tools' pipes.
+const RESERVED_DESCRIPTORS: u64 = 128;
+
+/// `wanted` connections, fewer where the descriptor limit (raised to its hard maximum first)
+/// leaves less room.
+fn connection_cap(wanted: usize) -> usize {
+    let descriptors = match rlimit::increase_nofile_limit(u64::MAX) {
+        Ok(limit) => limit,
+        Err(err) => {
+            tracing::warn!(error = %err, "cannot read the descriptor limit");
+            return wanted;
+        }
+    };
+    let room = usize::try_from(descriptors.saturating_sub(RESERVED_DESCRIPTORS).max(1))
+        .unwrap_or(usize::MAX);
+    if room < wanted {
+        tracing::warn!(
+            wanted,
+            allowed = room,
+            descriptors,
+            "max_connections lowered to fit the descriptor limit"
+        );
+        return room;
+    }
+    wanted
 }
 
 async fn serve(config: Config, with_worker: bool) -> anyhow::Result<()> {

@@ -106,6 +106,11 @@ pub fn sfm(
     cameras: Option<&Path>,
     max_frames: usize,
 ) -> anyhow::Result<()> {
+    let known = cameras
+        .map(|path| {
+            CamerasFile::read(path).with_context(|| format!("--cameras {}", path.display()))
+        })
+        .transpose()?;
     media::check_tools().context("sfm decodes videos with ffmpeg")?;
     autorecon_sfm::check_colmap()?;
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
@@ -135,11 +140,6 @@ pub fn sfm(
             input.display()
         );
     }
-    let known = cameras
-        .map(|path| {
-            CamerasFile::read(path).with_context(|| format!("--cameras {}", path.display()))
-        })
-        .transpose()?;
     let report = autorecon_pipeline::sfm::run_on_ingest(
         &ingest_dir,
         known.as_ref(),

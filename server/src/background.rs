@@ -1,5 +1,6 @@
 //! Work the server does besides answering requests: delivering webhooks from the outbox,
-//! settling jobs whose worker vanished, and removing deleted and expired jobs.
+//! settling jobs whose worker vanished, removing deleted and expired jobs, and watching that
+//! the database can still be trusted with writes.
 
 use std::sync::Arc;
 use std::time::Duration;
@@ -19,8 +20,37 @@ const CONCURRENT_DELIVERIES: usize = 8;
 pub fn spawn(state: AppState, shutdown: CancellationToken) -> Vec<JoinHandle<()>> {
     vec![
         tokio::spawn(deliver_webhooks(state.clone(), shutdown.clone())),
-        tokio::spawn(maintain(state, shutdown)),
+        tokio::spawn(maintain(state.clone(), shutdown.clone())),
+        tokio::spawn(watch_database(state, shutdown)),
     ]
+}
+
+/// How often the database's health is checked.
+const HEALTH_PERIOD: Duration = Duration::from_secs(1);
+
+/// Keeps [`AppState::database_fault`] current, so that writes are refused while the
+/// database cannot be trusted with them.
+async fn watch_database(state: AppState, shutdown: CancellationToken) {
+    loop {
+        let fault = state
+            .store
+            .check_health()
+            .await
+            .err()
+            .map(|e| e.to_string());
+        let previous = state.set_database_fault(fault.clone());
+        match (&previous, &fault) {
+            (None, Some(fault)) => {
+                tracing::error!(fault = %fault, "database unhealthy: refusing writes")
+            }
+            (Some(_), None) => tracing::info!("database healthy again"),
+            _ => {}
+        }
+        tokio::select! {
+            _ = shutdown.cancelled() => break,
+            _ = tokio::time::sleep(HEALTH_PERIOD) => {}
+        }
+    }
 }
 
 /// Removes a job's objects, then its rows.
@@ -182,5 +212,7 @@ async fn maintain_once(state: &AppState) -> Result<(), ApiError> {
         tracing::info!(job_id = %id, "job removed");
     }
     state.store.purge_deliveries(cutoff).await?;
+    crate::upload::remove_stale_spool_files(&state.config.spool_dir, state.config.stale_spool_age)
+        .await;
     Ok(())
 }

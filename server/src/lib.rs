@@ -8,12 +8,12 @@
 mod auth;
 mod background;
 mod error;
+mod listen;
 mod metrics;
 mod openapi;
 mod routes;
 mod upload;
 
-use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -23,6 +23,7 @@ use axum::extract::DefaultBodyLimit;
 use axum::routing::{get, post};
 use tokio_util::sync::CancellationToken;
 use tower_http::catch_panic::CatchPanicLayer;
+use tower_http::timeout::RequestBodyTimeoutLayer;
 use tower_http::trace::TraceLayer;
 
 use autorecon_artifacts::ArtifactStore;
@@ -31,6 +32,7 @@ use autorecon_webhooks::{Backoff, UrlPolicy};
 
 pub use auth::{KeyCache, RateLimiter};
 pub use error::ApiError;
+pub use listen::ConnectionLimits;
 pub use openapi::openapi_json;
 
 /// Settings of the API server.
@@ -38,6 +40,12 @@ pub use openapi::openapi_json;
 pub struct ServerConfig {
     /// Where uploads are spooled while they are checked.
     pub spool_dir: PathBuf,
+    /// Spool files untouched for this long are removed as stale (at start-up and by the
+    /// maintenance pass).
+    pub stale_spool_age: Duration,
+    pub connections: ConnectionLimits,
+    /// A request body that sends nothing for this long is cut off.
+    pub body_idle_timeout: Duration,
     /// Largest accepted upload body, in bytes.
     pub max_upload_bytes: u64,
     /// When false every request acts as the built-in `anonymous` key.
@@ -64,6 +72,9 @@ impl ServerConfig {
     pub fn new(spool_dir: PathBuf) -> Self {
         Self {
             spool_dir,
+            stale_spool_age: upload::STALE_SPOOL_AGE,
+            connections: ConnectionLimits::default(),
+            body_idle_timeout: Duration::from_secs(30),
             max_upload_bytes: 2 * 1024 * 1024 * 1024,
             auth: true,
             webhook_allow: Vec::new(),
@@ -91,6 +102,8 @@ pub struct AppState {
     pub(crate) key_cache: Arc<KeyCache>,
     pub(crate) rate_limiter: Arc<RateLimiter>,
     pub(crate) metrics: Arc<metrics::Counters>,
+    /// Why the database cannot be trusted with writes now (none: it can).
+    database_fault: Arc<std::sync::RwLock<Option<String>>>,
 }
 
 impl AppState {
@@ -110,6 +123,7 @@ impl AppState {
         tokio::fs::create_dir_all(&config.spool_dir)
             .await
             .with_context(|| format!("cannot create {}", config.spool_dir.display()))?;
+        upload::remove_stale_spool_files(&config.spool_dir, config.stale_spool_age).await;
         Ok(Self {
             store,
             artifacts,
@@ -119,12 +133,30 @@ impl AppState {
             anonymous,
             rate_limiter: Arc::new(RateLimiter::default()),
             metrics: Arc::new(metrics::Counters::default()),
+            database_fault: Arc::default(),
         })
+    }
+
+    /// Records the database's fault (none: healthy) and returns the one before.
+    pub(crate) fn set_database_fault(&self, fault: Option<String>) -> Option<String> {
+        let mut slot = self
+            .database_fault
+            .write()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        std::mem::replace(&mut *slot, fault)
+    }
+
+    pub(crate) fn database_fault(&self) -> Option<String> {
+        self.database_fault
+            .read()
+            .unwrap_or_else(std::sync::PoisonError::into_inner)
+            .clone()
     }
 }
 
 /// The API's routes.
 pub fn router(state: AppState) -> Router {
+    let body_idle = state.config.body_idle_timeout;
     let upload_limit = usize::try_from(state.config.max_upload_bytes)
         .unwrap_or(usize::MAX)
         .saturating_add(1024 * 1024);
@@ -149,6 +181,11 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(routes::readyz))
         .route("/metrics", get(metrics::serve))
         .fallback(routes::not_found)
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            routes::refuse_writes_when_unhealthy,
+        ))
+        .layer(RequestBodyTimeoutLayer::new(body_idle))
         .layer(CatchPanicLayer::custom(routes::panic_response))
         .layer(TraceLayer::new_for_http())
         .with_state(state)
@@ -162,14 +199,9 @@ pub async fn serve(
     shutdown: CancellationToken,
 ) -> anyhow::Result<()> {
     let background = background::spawn(state.clone(), shutdown.clone());
+    let limits = state.config.connections;
     let app = router(state);
-    let stop = shutdown.clone();
-    axum::serve(
-        listener,
-        app.into_make_service_with_connect_info::<SocketAddr>(),
-    )
-    .with_graceful_shutdown(async move { stop.cancelled().await })
-    .await?;
+    listen::serve_connections(listener, app, limits, shutdown.clone()).await;
     shutdown.cancel();
     for task in background {
         let _ = task.await;

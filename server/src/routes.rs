@@ -299,14 +299,48 @@ pub async fn healthz() -> Json<Health> {
     responses((status = 200, body = Health), (status = 503, body = autorecon_api::ErrorBody))
 )]
 pub async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiError> {
+    let health = state.store.check_health().await;
+    state.set_database_fault(health.as_ref().err().map(ToString::to_string));
+    health.map_err(|err| ApiError::unavailable(err.to_string()))?;
     state
-        .store
-        .ping()
+        .artifacts
+        .head(READINESS_PROBE_KEY)
         .await
-        .map_err(|_| ApiError::unavailable("the database does not answer"))?;
+        .map_err(|err| {
+            ApiError::unavailable(format!("the artifact store does not answer: {err}"))
+        })?;
     Ok(Json(Health {
         status: "ready".into(),
     }))
+}
+
+/// A key no artifact has: asking for it shows that the store answers.
+const READINESS_PROBE_KEY: &str = "readiness-probe";
+
+/// Answers 503 to requests that would write while the database cannot be trusted with
+/// writes: its file is not the one opened (checked on each write) or the watch found it
+/// unreadable. Reads go on.
+pub async fn refuse_writes_when_unhealthy(
+    State(state): State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> Response {
+    let reads = matches!(
+        *request.method(),
+        axum::http::Method::GET | axum::http::Method::HEAD | axum::http::Method::OPTIONS
+    );
+    if !reads {
+        let fault = state
+            .store
+            .check_file()
+            .err()
+            .map(|err| err.to_string())
+            .or_else(|| state.database_fault());
+        if let Some(fault) = fault {
+            return ApiError::unavailable(format!("writes are refused: {fault}")).into_response();
+        }
+    }
+    next.run(request).await
 }
 
 pub async fn not_found() -> ApiError {

@@ -366,13 +366,53 @@ async fn parse_cameras(mut field: Field<'_>, limit: u64) -> Result<Vec<u8>, ApiE
             "cameras: at least 3 frames with poses are needed",
         ));
     }
-    let k = cameras.intrinsics();
-    if !(k.fx > 0.0 && k.fy > 0.0 && k.width > 0 && k.height > 0) {
-        return Err(ApiError::unprocessable(
-            "cameras: width, height, fx and fy must be positive",
-        ));
-    }
+    cameras
+        .validate()
+        .map_err(|why| ApiError::unprocessable(format!("cameras: {why}")))?;
     Ok(bytes)
+}
+
+/// A spool file untouched for this long belongs to no upload still running (an upload
+/// writes its file at least every buffer's worth of bytes, 1 MiB).
+pub(crate) const STALE_SPOOL_AGE: std::time::Duration = std::time::Duration::from_secs(3600);
+
+/// Removes the spool files that uploads cut short by a stopped server left behind: those not
+/// modified for `older_than` (at start-up and by the maintenance pass).
+pub(crate) async fn remove_stale_spool_files(
+    dir: &std::path::Path,
+    older_than: std::time::Duration,
+) {
+    let Ok(mut entries) = tokio::fs::read_dir(dir).await else {
+        return;
+    };
+    let mut removed = 0usize;
+    while let Ok(Some(entry)) = entries.next_entry().await {
+        let name = entry.file_name();
+        let name = name.to_string_lossy();
+        if !(name.starts_with("upload-") && name.ends_with(".part")) {
+            continue;
+        }
+        let age = entry
+            .metadata()
+            .await
+            .ok()
+            .and_then(|m| m.modified().ok())
+            .and_then(|t| t.elapsed().ok());
+        if age.is_none_or(|age| age < older_than) {
+            continue;
+        }
+        match tokio::fs::remove_file(entry.path()).await {
+            Ok(()) => removed += 1,
+            Err(err) => tracing::warn!(
+                file = %entry.path().display(),
+                error = %err,
+                "cannot remove a stale spool file"
+            ),
+        }
+    }
+    if removed > 0 {
+        tracing::info!(removed, dir = %dir.display(), "removed stale spool files");
+    }
 }
 
 async fn spool(
@@ -446,4 +486,30 @@ fn video_file_name(container: &str) -> String {
         "bin"
     };
     format!("video.{ext}")
+}
+
+#[cfg(test)]
+mod tests {
+    use std::time::{Duration, SystemTime};
+
+    use super::*;
+
+    #[tokio::test]
+    async fn only_spool_files_left_untouched_past_the_age_are_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let write = |name: &str, age: Duration| {
+            let path = dir.path().join(name);
+            let file = std::fs::File::create(&path).unwrap();
+            file.set_modified(SystemTime::now() - age).unwrap();
+            path
+        };
+        let stale = write("upload-abc.part", Duration::from_secs(7200));
+        let running = write("upload-def.part", Duration::from_secs(5));
+        let other = write("notes.txt", Duration::from_secs(7200));
+        remove_stale_spool_files(dir.path(), STALE_SPOOL_AGE).await;
+        assert!(!stale.exists());
+        assert!(running.exists() && other.exists());
+        remove_stale_spool_files(dir.path(), Duration::ZERO).await;
+        assert!(!running.exists() && other.exists());
+    }
 }

@@ -6,6 +6,7 @@ mod common;
 
 mod bad_input;
 mod decompose;
+mod hostile;
 mod jobs;
 mod reconstruct;
 mod run;

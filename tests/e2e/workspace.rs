@@ -62,10 +62,10 @@ fn dev_packages_at_opt_level_3(manifest: &str) -> HashSet<String> {
                 .strip_prefix("[profile.dev.package.")
                 .and_then(|rest| rest.strip_suffix(']'))
                 .map(|package| package.trim_matches('"').to_owned());
-        } else if let Some(package) = &current {
-            if line.replace(' ', "") == "opt-level=3" {
-                fast.insert(package.clone());
-            }
+        } else if let Some(package) = &current
+            && line.replace(' ', "") == "opt-level=3"
+        {
+            fast.insert(package.clone());
         }
     }
     fast

@@ -149,6 +149,7 @@ impl Worker {
         tokio::fs::create_dir_all(&self.config.work_dir)
             .await
             .with_context(|| format!("cannot create {}", self.config.work_dir.display()))?;
+        self.remove_stale_work_dirs().await;
         tracing::info!(worker = %self.config.id, "worker started");
         while !shutdown.is_cancelled() {
             let claimed = match self.store.claim(&self.config.id, self.config.lease).await {
@@ -170,6 +171,44 @@ impl Worker {
         }
         tracing::info!(worker = %self.config.id, "worker stopped");
         Ok(())
+    }
+
+    /// Removes the scratch folders a worker killed mid-job left behind: those of jobs that
+    /// are gone, no longer running, or whose lease has run out (whoever claims such a job
+    /// next fetches its stages again). A running job with a live lease may belong to another
+    /// worker sharing the folder, so its scratch stays.
+    async fn remove_stale_work_dirs(&self) {
+        let Ok(mut entries) = tokio::fs::read_dir(&self.config.work_dir).await else {
+            return;
+        };
+        let now = autorecon_jobs::now_ms();
+        while let Ok(Some(entry)) = entries.next_entry().await {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if uuid::Uuid::parse_str(&name).is_err() || !entry.path().is_dir() {
+                continue;
+            }
+            let job = match self.store.get_job(&name).await {
+                Ok(job) => job,
+                Err(err) => {
+                    tracing::warn!(job_id = %name, error = %err, "cannot look up a work directory's job");
+                    continue;
+                }
+            };
+            let live = job.is_some_and(|job| {
+                job.state == autorecon_api::JobState::Running
+                    && job.deleted_at.is_none()
+                    && job.lease_expires_at.is_some_and(|t| t > now)
+            });
+            if live {
+                continue;
+            }
+            match tokio::fs::remove_dir_all(entry.path()).await {
+                Ok(()) => tracing::info!(job_id = %name, "removed a stale work directory"),
+                Err(err) => {
+                    tracing::warn!(job_id = %name, error = %err, "cannot remove a stale work directory")
+                }
+            }
+        }
     }
 
     async fn run_job(&self, claimed: ClaimedJob, shutdown: &CancellationToken) {

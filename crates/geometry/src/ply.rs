@@ -347,6 +347,21 @@ struct Element {
     props: Vec<Prop>,
 }
 
+impl Element {
+    /// The fewest bytes one entry takes in the body: its scalars and list counts in binary,
+    /// a digit and a separator per property in ASCII.
+    fn min_bytes(&self, format: Format) -> usize {
+        self.props
+            .iter()
+            .map(|p| match (format, p) {
+                (Format::Ascii, _) => 2,
+                (_, Prop::Scalar(_, ty)) => ty.size(),
+                (_, Prop::List(_, count, _)) => count.size(),
+            })
+            .sum()
+    }
+}
+
 #[derive(Debug)]
 struct Column {
     name: String,
@@ -492,6 +507,25 @@ fn parse_ply(bytes: &[u8]) -> Result<PlyData, String> {
         },
     };
 
+    // Every entry takes some bytes of the body, so no count can claim more entries than the
+    // body holds: what is reserved below stays within a small multiple of the file's size.
+    let mut needed = 0usize;
+    for el in &elements {
+        let each = el.min_bytes(format);
+        needed = needed.saturating_add(el.count.saturating_mul(each));
+        if each == 0 && el.count > 0 {
+            return Err(format!(
+                "element {} has {} entries and no properties",
+                el.name, el.count
+            ));
+        }
+    }
+    if needed > body.len() + 1 {
+        return Err(format!(
+            "the header's element counts need at least {needed} bytes, the body has {}",
+            body.len()
+        ));
+    }
     let mut data = PlyData {
         vertex_count: 0,
         props: Vec::new(),
@@ -781,6 +815,32 @@ property list ushort int vertex_indices\r\nelement extra 1\r\nproperty int q\r\n
             read_mesh(&dir.path().join("missing.ply")),
             Err(PlyError::Read { .. })
         ));
+    }
+
+    #[test]
+    fn counts_the_body_cannot_hold_are_refused_before_anything_is_reserved() {
+        let mut header = String::from("ply\nformat binary_little_endian 1.0\n");
+        header.push_str("element vertex 1000000000000\n");
+        for i in 0..9000 {
+            header.push_str(&format!("property float p{i}\n"));
+        }
+        header.push_str("end_header\n");
+        let mut bytes = header.into_bytes();
+        bytes.extend_from_slice(&[0u8; 64]);
+        let err = parse_ply(&bytes).unwrap_err();
+        assert!(err.contains("need at least"), "{err}");
+        let ascii = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n";
+        assert!(
+            parse_ply(ascii.as_bytes())
+                .unwrap_err()
+                .contains("need at least")
+        );
+        let empty = "ply\nformat ascii 1.0\nelement blob 1000000000000\nend_header\n";
+        assert!(
+            parse_ply(empty.as_bytes())
+                .unwrap_err()
+                .contains("no properties")
+        );
     }
 
     #[test]

@@ -18,11 +18,12 @@ mod records;
 pub mod testing;
 
 use std::str::FromStr;
+use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::any::{AnyConnectOptions, AnyPoolOptions};
 use sqlx::migrate::{Migration, MigrationType, Migrator};
-use sqlx::{AnyPool, Executor, SqlSafeStr};
+use sqlx::{AnyPool, Connection, Executor, SqlSafeStr};
 
 pub use deliveries::{Delivery, DeliveryAttempt, DeliveryResult, DeliveryState};
 pub use keys::{ApiKey, CreatedKey, KeyLimits, hash_secret};
@@ -45,6 +46,10 @@ pub enum StoreError {
     LeaseLost(String),
     #[error("corrupt row: {0}")]
     Corrupt(String),
+    /// The database cannot be trusted with writes: its file vanished, was replaced or does
+    /// not read as a database.
+    #[error("{0}")]
+    Unhealthy(String),
 }
 
 pub type Result<T, E = StoreError> = std::result::Result<T, E>;
@@ -60,6 +65,61 @@ pub enum Backend {
 pub struct JobStore {
     pool: AnyPool,
     backend: Backend,
+    /// The SQLite file as it was opened, to notice it being removed or replaced.
+    sqlite_file: Option<Arc<FileIdentity>>,
+}
+
+/// A file by path and inode.
+#[derive(Debug)]
+struct FileIdentity {
+    path: std::path::PathBuf,
+    device: u64,
+    inode: u64,
+}
+
+impl FileIdentity {
+    fn of(path: &std::path::Path) -> std::io::Result<Self> {
+        use std::os::unix::fs::MetadataExt;
+        let meta = std::fs::metadata(path)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            device: meta.dev(),
+            inode: meta.ino(),
+        })
+    }
+
+    /// Whether the path still names the file that was opened.
+    fn check(&self) -> Result<()> {
+        let shown = self.path.display();
+        match Self::of(&self.path) {
+            Ok(now) if now.device == self.device && now.inode == self.inode => Ok(()),
+            Ok(_) => Err(StoreError::Unhealthy(format!(
+                "the database file {shown} was replaced while the server was running: restart so that it is opened again"
+            ))),
+            Err(err) => Err(StoreError::Unhealthy(format!(
+                "the database file {shown} is gone ({err}): writes would be lost; restore it from a backup and restart"
+            ))),
+        }
+    }
+}
+
+/// An error opening a SQLite database, said so that a person knows what to do.
+fn not_a_database(url: &str, err: sqlx::Error) -> StoreError {
+    let path = sqlite_path(url)
+        .map(|p| p.display().to_string())
+        .unwrap_or_default();
+    StoreError::Unhealthy(format!(
+        "cannot open the database {path}: {err}: if the file is corrupt or not a SQLite database, restore it from a backup or move it away"
+    ))
+}
+
+/// The file of a `sqlite://PATH[?...]` URL (none for an in-memory database).
+fn sqlite_path(url: &str) -> Option<std::path::PathBuf> {
+    let rest = url
+        .strip_prefix("sqlite://")
+        .or_else(|| url.strip_prefix("sqlite:"))?;
+    let path = rest.split('?').next().unwrap_or_default();
+    (!path.is_empty() && path != ":memory:").then(|| std::path::PathBuf::from(path))
 }
 
 /// The schema's migrations, `migrations/{sqlite,postgres}/NNNN_NAME.sql`: (version, name,
@@ -113,6 +173,18 @@ impl JobStore {
             _ => url.to_string(),
         };
         let options = AnyConnectOptions::from_str(&url)?;
+        if backend == Backend::Sqlite {
+            // One connection first, so that a file that is not a database fails at once with
+            // its reason rather than after the pool's acquire timeout.
+            let mut conn = sqlx::AnyConnection::connect_with(&options)
+                .await
+                .map_err(|err| not_a_database(&url, err))?;
+            sqlx::query("SELECT count(*) FROM sqlite_master")
+                .execute(&mut conn)
+                .await
+                .map_err(|err| not_a_database(&url, err))?;
+            conn.close().await?;
+        }
         let pool = match backend {
             Backend::Sqlite => {
                 AnyPoolOptions::new()
@@ -141,7 +213,40 @@ impl JobStore {
             }
         };
         migrator(backend).run(&pool).await?;
-        Ok(Self { pool, backend })
+        let sqlite_file = match sqlite_path(&url) {
+            Some(path) => Some(Arc::new(FileIdentity::of(&path).map_err(|err| {
+                StoreError::Unhealthy(format!(
+                    "cannot inspect the database file {}: {err}",
+                    path.display()
+                ))
+            })?)),
+            None => None,
+        };
+        Ok(Self {
+            pool,
+            backend,
+            sqlite_file,
+        })
+    }
+
+    /// Whether the SQLite file is still the one opened (a `stat`, cheap enough for every
+    /// write; always true for PostgreSQL).
+    pub fn check_file(&self) -> Result<()> {
+        match &self.sqlite_file {
+            Some(file) => file.check(),
+            None => Ok(()),
+        }
+    }
+
+    /// Whether writes can be trusted to the database: its file (SQLite) is the one opened,
+    /// and a real table reads.
+    pub async fn check_health(&self) -> Result<()> {
+        self.check_file()?;
+        sqlx::query("SELECT 1 FROM jobs LIMIT 1")
+            .execute(&self.pool)
+            .await
+            .map_err(|err| StoreError::Unhealthy(format!("the database does not read: {err}")))?;
+        Ok(())
     }
 
     pub fn backend(&self) -> Backend {

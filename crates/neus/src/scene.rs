@@ -259,7 +259,9 @@ impl OccupancyGrid {
 
     /// The occupied stretches of `[near, far]` along the ray, in order and disjoint, each
     /// reaching half a cell beyond its first and last occupied sample; empty when the ray
-    /// meets no occupied cell.
+    /// meets no occupied cell. A stretch longer than the grid's diagonal (a direction that is
+    /// not a unit vector, or distances from a degenerate camera) is walked only as far as a
+    /// unit ray could cross the grid, so the walk is bounded whatever the input.
     pub fn runs(
         &self,
         origin: [f32; 3],
@@ -270,8 +272,13 @@ impl OccupancyGrid {
         let step = self.cell_diagonal() / 3.0_f32.sqrt() * 0.5;
         let mut runs: Vec<(f32, f32)> = Vec::new();
         let mut open: Option<(f32, f32)> = None;
-        let mut t = near;
-        while t <= far {
+        let samples = ((far - near) / step).floor();
+        if samples.is_nan() || samples < 0.0 {
+            return runs;
+        }
+        let most = 4 * self.resolution + 4;
+        for i in 0..=(samples as usize).min(most) {
+            let t = near + i as f32 * step;
             let p = [
                 origin[0] + t * direction[0],
                 origin[1] + t * direction[1],
@@ -283,7 +290,6 @@ impl OccupancyGrid {
             } else if let Some(run) = open.take() {
                 runs.push(run);
             }
-            t += step;
         }
         runs.extend(open);
         let mut merged: Vec<(f32, f32)> = Vec::with_capacity(runs.len());
@@ -416,5 +422,20 @@ mod tests {
             grid.runs([-3.0, 0.95, 0.95], [1.0, 0.0, 0.0], near, far)
                 .is_empty()
         );
+    }
+
+    #[test]
+    fn a_degenerate_stretch_is_walked_a_bounded_number_of_steps() {
+        let d = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+        let grid = OccupancyGrid::full(16, &d);
+        // A tiny direction puts the far end at 10^30: each step would not move t at all.
+        let far = grid.runs([0.0; 3], [1e-30, 0.0, 0.0], 0.0, 1e30);
+        assert_eq!(far.len(), 1);
+        assert!(far[0].1 < 5.0, "{far:?}");
+        assert!(
+            grid.runs([0.0; 3], [1.0, 0.0, 0.0], f32::NAN, 1.0)
+                .is_empty()
+        );
+        assert!(grid.runs([0.0; 3], [1.0, 0.0, 0.0], 1.0, 0.5).is_empty());
     }
 }

@@ -35,7 +35,9 @@ use crate::ingest::INGEST_FILE;
 use autorecon_api::Stage;
 
 use crate::features::{feature_error, point_features};
-use crate::files::{REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report};
+use crate::files::{
+    REPORT_FILE, SFM_REPORT_FILE, link_or_copy, read_cameras, read_points, write_report,
+};
 use crate::visibility::{VISIBILITY_FILE, Visibility};
 use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
 
@@ -130,6 +132,34 @@ fn scalar<'a>(cloud: &'a PointCloud, name: &str, path: &Path) -> Result<&'a [f64
     cloud
         .scalar(name)
         .ok_or_else(|| StageError::unexpected(format!("{} has no {name} scalar", path.display())))
+}
+
+/// Whether the sfm folder's points are finite and their ids distinct whole numbers: the cut
+/// and the box fits are numerical solvers that must not see anything else.
+fn check_points(cloud: &PointCloud, ids: &[f64], path: &Path) -> Result<(), StageError> {
+    let invalid = |message: String| StageError::Input {
+        code: ErrorCode::InvalidInput,
+        message: format!("{} is not valid: {message}", path.display()),
+    };
+    if let Some(i) = cloud
+        .positions
+        .iter()
+        .position(|p| !p.iter().all(|v| v.is_finite() && v.abs() < 1e9))
+    {
+        return Err(invalid(format!("point {i} is not a finite position")));
+    }
+    let mut seen = std::collections::HashSet::with_capacity(ids.len());
+    for (i, &id) in ids.iter().enumerate() {
+        if !(id >= 0.0 && id.fract() == 0.0 && id < 2f64.powi(53)) {
+            return Err(invalid(format!(
+                "point {i} has point_id {id}, not a whole number"
+            )));
+        }
+        if !seen.insert(id as u64) {
+            return Err(invalid(format!("point_id {id} appears more than once")));
+        }
+    }
+    Ok(())
 }
 
 fn map_box(frame: &Sim3, b: &OrientedBox) -> OrientedBox {
@@ -391,11 +421,11 @@ pub fn decompose_with_features(
     // Inputs, aligned with the features by point id.
     let t = Instant::now();
     let points_path = sfm_dir.join("points.ply");
-    let cloud = ply::read_points(&points_path)
-        .map_err(|e| internal(&format!("cannot read {}", points_path.display()), e))?;
+    let cloud = read_points(&points_path)?;
     let ids = scalar(&cloud, "point_id", &points_path)?;
     let track = scalar(&cloud, "track_length", &points_path)?;
     let reproj = scalar(&cloud, "reprojection_error", &points_path)?;
+    check_points(&cloud, ids, &points_path)?;
     let n = cloud.len();
     let dim = features.dim();
     let mut feats = vec![0.0f32; n * dim];
@@ -420,8 +450,7 @@ pub fn decompose_with_features(
     }
     let track_len: Vec<u32> = track.iter().map(|&t| t.max(0.0) as u32).collect();
     let cams_path = sfm_dir.join("cameras.json");
-    let cameras = CamerasFile::read(&cams_path)
-        .map_err(|e| internal(&format!("cannot read {}", cams_path.display()), e))?;
+    let cameras = read_cameras(&cams_path)?;
     let poses = cameras.poses();
     step("read", t);
 
@@ -553,4 +582,37 @@ pub fn decompose_with_features(
         ),
     );
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use autorecon_geometry::Vector3;
+
+    use super::*;
+
+    #[test]
+    fn points_must_be_finite_with_distinct_whole_ids() {
+        let path = Path::new("sfm/points.ply");
+        let cloud = |positions: Vec<Vector3<f64>>| PointCloud::new(positions);
+        let two = vec![Vector3::new(0.0, 0.0, 0.0), Vector3::new(1.0, 0.0, 0.0)];
+        check_points(&cloud(two.clone()), &[3.0, 7.0], path).unwrap();
+        let message = |r: Result<(), StageError>| match r {
+            Err(StageError::Input { code, message }) => {
+                assert_eq!(code, ErrorCode::InvalidInput);
+                message
+            }
+            other => panic!("{other:?}"),
+        };
+        let dup = message(check_points(&cloud(two.clone()), &[3.0, 3.0], path));
+        assert!(
+            dup.contains("sfm/points.ply") && dup.contains("more than once"),
+            "{dup}"
+        );
+        let frac = message(check_points(&cloud(two.clone()), &[3.5, 4.0], path));
+        assert!(frac.contains("whole number"), "{frac}");
+        let mut far = two;
+        far[1].y = f64::NAN;
+        let nan = message(check_points(&cloud(far), &[1.0, 2.0], path));
+        assert!(nan.contains("point 1"), "{nan}");
+    }
 }

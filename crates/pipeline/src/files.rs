@@ -3,6 +3,9 @@
 
 use std::path::Path;
 
+use autorecon_api::ErrorCode;
+use autorecon_geometry::ply::{self, PlyError};
+use autorecon_geometry::{BoxFile, CamerasFile, FormatError, PointCloud};
 use serde::Serialize;
 
 use crate::StageError;
@@ -20,6 +23,38 @@ pub(crate) fn write_report(out_dir: &Path, report: &impl Serialize) -> Result<()
         serde_json::to_vec_pretty(report).map_err(|e| StageError::internal(REPORT_FILE, e))?;
     std::fs::write(out_dir.join(REPORT_FILE), json)?;
     Ok(())
+}
+
+/// Reads and checks a stage folder's `cameras.json`: a file that breaks its format is the
+/// input's fault (`invalid_input`, naming the file and the field).
+pub fn read_cameras(path: &Path) -> Result<CamerasFile, StageError> {
+    CamerasFile::read(path).map_err(format_error)
+}
+
+/// Reads and checks a `box.json` or `region.json`, as [`read_cameras`] does.
+pub fn read_box(path: &Path) -> Result<BoxFile, StageError> {
+    BoxFile::read(path).map_err(format_error)
+}
+
+/// Reads a stage folder's `points.ply`, as [`read_cameras`] does.
+pub fn read_points(path: &Path) -> Result<PointCloud, StageError> {
+    ply::read_points(path).map_err(|err| match err {
+        PlyError::Invalid { .. } => StageError::Input {
+            code: ErrorCode::InvalidInput,
+            message: err.to_string(),
+        },
+        other => StageError::internal("reading a stage file", other),
+    })
+}
+
+fn format_error(err: FormatError) -> StageError {
+    match err {
+        FormatError::Invalid { .. } => StageError::Input {
+            code: ErrorCode::InvalidInput,
+            message: err.to_string(),
+        },
+        other => StageError::internal("reading a stage file", other),
+    }
 }
 
 /// Hard-links `from` to `to` (replacing it), copying where linking fails.

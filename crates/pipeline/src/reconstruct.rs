@@ -30,7 +30,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::decompose::{BOX_FILE, REGION_FILE};
 use crate::files::{
-    DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy, write_report,
+    DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy, read_box, read_cameras,
+    read_points, write_report,
 };
 use crate::ingest::INGEST_FILE;
 use crate::visibility::Visibility;
@@ -225,18 +226,29 @@ fn carry(from: &Path, out_dir: &Path, cameras: &CamerasFile) -> Result<(), Stage
         }
     }
     for frame in &cameras.frames {
+        let src = from.join(&frame.file);
+        if !src.is_file() {
+            return Err(StageError::Input {
+                code: ErrorCode::InvalidInput,
+                message: format!(
+                    "frame {} listed in {} is not a file",
+                    frame.file,
+                    from.join("cameras.json").display()
+                ),
+            });
+        }
         let dst = out_dir.join(&frame.file);
         if let Some(parent) = dst.parent() {
             std::fs::create_dir_all(parent)?;
         }
-        link_or_copy(&from.join(&frame.file), &dst)?;
+        link_or_copy(&src, &dst)?;
     }
     Ok(())
 }
 
 /// The foreground domain: the region's bounds in the object frame, floor raised to the ground.
 fn domain_of(dir: &Path) -> Result<Domain, StageError> {
-    let region = BoxFile::read(&dir.join(REGION_FILE)).map_err(|e| internal("region.json", e))?;
+    let region = read_box(&dir.join(REGION_FILE))?;
     let mut lo = Vector3::repeat(f64::INFINITY);
     let mut hi = Vector3::repeat(f64::NEG_INFINITY);
     for c in &region.corners {
@@ -263,7 +275,10 @@ fn load_images(dir: &Path, cameras: &CamerasFile) -> Result<Vec<TrainingImage>, 
         .map(|frame| {
             let path = dir.join(&frame.file);
             let img = image::open(&path)
-                .map_err(|e| internal(&format!("reading {}", path.display()), e))?
+                .map_err(|e| StageError::Input {
+                    code: ErrorCode::InvalidInput,
+                    message: format!("frame {} is not a readable image: {e}", path.display()),
+                })?
                 .to_rgb8();
             let intrinsics = k.scaled(img.width(), img.height());
             let rgb = img.as_raw().iter().map(|v| f32::from(*v) / 255.0).collect();
@@ -315,11 +330,11 @@ fn neighbour_thresholds(points: &[Vector3<f64>], k: usize, lambda: f64) -> Vec<f
 /// which would otherwise carve the bottom off the object.
 fn priors_of(dir: &Path, domain: &Domain, cameras: &CamerasFile) -> Result<Priors, StageError> {
     let path = dir.join("points.ply");
-    let cloud: PointCloud = ply::read_points(&path).map_err(|e| internal("points.ply", e))?;
+    let cloud: PointCloud = read_points(&path)?;
     let labels = cloud
         .scalar("label")
         .ok_or_else(|| internal("points.ply", "no label scalar"))?;
-    let box_file = BoxFile::read(&dir.join(BOX_FILE)).map_err(|e| internal("box.json", e))?;
+    let box_file = read_box(&dir.join(BOX_FILE))?;
     let height = 2.0 * box_file.half_extents[2];
     let lo = domain.center - domain.half_extents;
     let hi = domain.center + domain.half_extents;
@@ -445,8 +460,7 @@ pub fn run_train(
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
-    let cameras =
-        CamerasFile::read(&input.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
+    let cameras = read_cameras(&input.join("cameras.json"))?;
     if cameras.frames.is_empty() {
         return Err(StageError::Input {
             code: ErrorCode::TooFewFrames,
@@ -558,8 +572,7 @@ pub fn run_extract(
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
-    let mut cameras =
-        CamerasFile::read(&input.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
+    let mut cameras = read_cameras(&input.join("cameras.json"))?;
     std::fs::create_dir_all(out_dir)?;
     carry(input, out_dir, &cameras)?;
     let mut report: ReconstructReport =
@@ -733,8 +746,7 @@ pub(crate) fn run_extract_stage(
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
     let report = run_extract(&ctx.stage_dir(Stage::Reconstruct), dir, None, progress)?;
-    let cameras =
-        CamerasFile::read(&dir.join("cameras.json")).map_err(|e| internal("cameras.json", e))?;
+    let cameras = read_cameras(&dir.join("cameras.json"))?;
     let publish = |name: &str| Published {
         name: name.into(),
         file: name.into(),
@@ -774,9 +786,7 @@ fn write_mesh_box(
     } else {
         &box_path
     };
-    let coarse = BoxFile::read(coarse_file)
-        .map_err(|e| internal(COARSE_BOX_FILE, e))?
-        .to_box();
+    let coarse = read_box(coarse_file)?.to_box();
     let (fitted, candidates) =
         tight_upright_box_near(&mesh.vertices, &ground, &coarse, BOX_YAW_TOLERANCE);
     let fitted = snap_to_plane(&fitted, &ground);
