@@ -51,6 +51,7 @@ as_root() {
 #   postgresql           the server scripts/test.sh starts a throwaway cluster of, for the
 #                        tests against PostgreSQL
 #   wrk                  HTTP benchmarks
+#   time                 /usr/bin/time: the hostile-input tests' peak memory per case
 #   curl, jq             scripts/demo.sh
 #   pkg-config, build-essential, cmake
 #                        native build needs; aws-lc-sys (rustls' crypto) builds with cc
@@ -64,6 +65,7 @@ packages=(
     mesa-vulkan-drivers
     postgresql
     wrk
+    time
     pkg-config
     build-essential
     cmake

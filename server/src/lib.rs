@@ -8,6 +8,7 @@
 mod auth;
 mod background;
 mod error;
+mod extract;
 mod listen;
 mod metrics;
 mod openapi;
@@ -181,6 +182,7 @@ pub fn router(state: AppState) -> Router {
         .route("/readyz", get(routes::readyz))
         .route("/metrics", get(metrics::serve))
         .fallback(routes::not_found)
+        .method_not_allowed_fallback(routes::method_not_allowed)
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             routes::refuse_writes_when_unhealthy,

@@ -4,7 +4,7 @@ use std::any::Any;
 
 use axum::Json;
 use axum::body::Body;
-use axum::extract::{Path, Query, State};
+use axum::extract::State;
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use base64::Engine;
@@ -18,6 +18,7 @@ use autorecon_jobs::CancelOutcome;
 use crate::AppState;
 use crate::auth::Caller;
 use crate::error::ApiError;
+use crate::extract::{Path, Query};
 
 const DEFAULT_PAGE: u32 = 20;
 const MAX_PAGE: u32 = 100;
@@ -208,7 +209,10 @@ pub async fn download_artifact(
         .ok_or_else(|| ApiError::not_found("artifact"))?;
     let size = artifact.size;
     let range = match headers.get(header::RANGE).and_then(|v| v.to_str().ok()) {
-        Some(spec) => parse_range(spec, size)?,
+        Some(spec) => match parse_range(spec, size) {
+            Ok(range) => range,
+            Err(Unsatisfiable) => return Ok(unsatisfiable_response(spec, size)),
+        },
         None => None,
     };
     let (_, stream) = state
@@ -245,16 +249,8 @@ pub async fn download_artifact(
 }
 
 /// One `bytes=` range as a half-open interval; None means the whole file.
-fn parse_range(spec: &str, size: u64) -> Result<Option<std::ops::Range<u64>>, ApiError> {
-    let unsatisfiable = || {
-        let mut err = ApiError::new(
-            StatusCode::RANGE_NOT_SATISFIABLE,
-            ErrorCode::InvalidInput,
-            format!("the range {spec:?} is outside the file of {size} bytes"),
-        );
-        err.retry_after = None;
-        err
-    };
+fn parse_range(spec: &str, size: u64) -> Result<Option<std::ops::Range<u64>>, Unsatisfiable> {
+    // A header that does not parse is ignored (RFC 9110 §14.2): the whole file is sent.
     let Some(ranges) = spec.trim().strip_prefix("bytes=") else {
         return Ok(None);
     };
@@ -262,29 +258,59 @@ fn parse_range(spec: &str, size: u64) -> Result<Option<std::ops::Range<u64>>, Ap
         // Several ranges would need multipart/byteranges; the whole file is a valid answer.
         return Ok(None);
     }
-    let (start, end) = ranges.split_once('-').ok_or_else(unsatisfiable)?;
+    let Some((start, end)) = ranges.split_once('-') else {
+        return Ok(None);
+    };
     let (start, end) = (start.trim(), end.trim());
+    let number = |text: &str| text.parse::<u64>().ok();
     let range = if start.is_empty() {
-        let suffix: u64 = end.parse().map_err(|_| unsatisfiable())?;
+        let Some(suffix) = number(end) else {
+            return Ok(None);
+        };
         if suffix == 0 {
-            return Err(unsatisfiable());
+            return Err(Unsatisfiable);
         }
         size.saturating_sub(suffix)..size
     } else {
-        let start: u64 = start.parse().map_err(|_| unsatisfiable())?;
-        let end: u64 = if end.is_empty() {
+        let Some(start) = number(start) else {
+            return Ok(None);
+        };
+        let end = if end.is_empty() {
             size.saturating_sub(1)
         } else {
-            end.parse::<u64>()
-                .map_err(|_| unsatisfiable())?
-                .min(size.saturating_sub(1))
+            let Some(end) = number(end) else {
+                return Ok(None);
+            };
+            if end < start {
+                return Ok(None);
+            }
+            end.min(size.saturating_sub(1))
         };
-        if start >= size || end < start {
-            return Err(unsatisfiable());
+        if start >= size {
+            return Err(Unsatisfiable);
         }
         start..end + 1
     };
     Ok(Some(range))
+}
+
+/// A valid range that the file cannot satisfy.
+#[derive(Debug, PartialEq, Eq)]
+struct Unsatisfiable;
+
+/// 416 with the file's size in `Content-Range`, as RFC 9110 §15.5.17 asks.
+fn unsatisfiable_response(spec: &str, size: u64) -> Response {
+    let mut err = ApiError::new(
+        StatusCode::RANGE_NOT_SATISFIABLE,
+        ErrorCode::InvalidInput,
+        format!("the range {spec:?} is outside the file of {size} bytes"),
+    );
+    err.retry_after = None;
+    let mut response = err.into_response();
+    if let Ok(value) = HeaderValue::from_str(&format!("bytes */{size}")) {
+        response.headers_mut().insert(header::CONTENT_RANGE, value);
+    }
+    response
 }
 
 #[utoipa::path(get, path = "/healthz", tag = "service", responses((status = 200, body = Health)))]
@@ -347,6 +373,14 @@ pub async fn not_found() -> ApiError {
     ApiError::not_found("route")
 }
 
+pub async fn method_not_allowed(method: axum::http::Method) -> ApiError {
+    ApiError::new(
+        StatusCode::METHOD_NOT_ALLOWED,
+        ErrorCode::InvalidInput,
+        format!("method {method} is not allowed on this route"),
+    )
+}
+
 pub fn panic_response(_err: Box<dyn Any + Send + 'static>) -> Response {
     tracing::error!("a request handler panicked");
     ApiError::new(
@@ -367,9 +401,16 @@ mod tests {
         assert_eq!(parse_range("bytes=90-", 100).unwrap(), Some(90..100));
         assert_eq!(parse_range("bytes=-5", 100).unwrap(), Some(95..100));
         assert_eq!(parse_range("bytes=10-1000", 100).unwrap(), Some(10..100));
-        assert!(parse_range("bytes=100-", 100).is_err());
-        assert!(parse_range("bytes=5-2", 100).is_err());
+        assert_eq!(parse_range("bytes=100-", 100), Err(Unsatisfiable));
+        assert_eq!(parse_range("bytes=-0", 100), Err(Unsatisfiable));
         assert_eq!(parse_range("bytes=0-1,5-6", 100).unwrap(), None);
         assert_eq!(parse_range("items=0-1", 100).unwrap(), None);
+        // Syntax that does not parse is ignored, not refused.
+        for spec in ["bytes=abc", "bytes=5-2", "bytes=1-x", "bytes=-y", "bytes=7"] {
+            assert_eq!(parse_range(spec, 100).unwrap(), None, "{spec}");
+        }
+        let response = unsatisfiable_response("bytes=200-", 100);
+        assert_eq!(response.status(), StatusCode::RANGE_NOT_SATISFIABLE);
+        assert_eq!(response.headers()[header::CONTENT_RANGE], "bytes */100");
     }
 }

@@ -73,7 +73,11 @@ struct Outcome {
     code: Option<i32>,
     stderr: String,
     seconds: f64,
+    peak_mib: f64,
 }
+
+/// The most memory a hostile case may take (the binary alone takes a few tens of MiB).
+const PEAK_MIB: f64 = 512.0;
 
 /// `autorecon ARGS` under the time and address-space limits.
 fn run_limited(args: &[&str]) -> Outcome {
@@ -81,18 +85,28 @@ fn run_limited(args: &[&str]) -> Outcome {
     let output = Command::new("sh")
         .arg("-c")
         .arg(format!(
-            "ulimit -v {ADDRESS_SPACE_KIB} && exec timeout {LIMIT_SECONDS} \"$@\""
+            "ulimit -v {ADDRESS_SPACE_KIB} && exec /usr/bin/time -f 'peak_kib=%M' timeout {LIMIT_SECONDS} \"$@\""
         ))
         .arg("sh")
         .arg(BIN)
         .args(args)
         .env("AUTORECON_MODELS_DIR", "/nonexistent-models")
         .output()
-        .expect("run autorecon under sh");
+        .expect("run autorecon under sh and /usr/bin/time (Debian's time package)");
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    let peak_kib: f64 = stderr
+        .lines()
+        .rev()
+        .find_map(|line| line.strip_prefix("peak_kib="))
+        .and_then(|kib| kib.trim().parse().ok())
+        .unwrap_or_else(|| {
+            panic!("/usr/bin/time printed no peak (is Debian's time package installed?):\n{stderr}")
+        });
     Outcome {
         code: output.status.code(),
-        stderr: String::from_utf8_lossy(&output.stderr).into_owned(),
+        stderr,
         seconds: started.elapsed().as_secs_f64(),
+        peak_mib: peak_kib / 1024.0,
     }
 }
 
@@ -212,9 +226,16 @@ fn hostile_decompose_folders_fail_fast_naming_the_file_and_touch_nothing_outside
             "1",
         ]);
         table.push(format!(
-            "{name:40} exit {:?} in {:.2} s",
-            outcome.code, outcome.seconds
+            "| {name} | exit {} | {:.2} s | {:.0} MiB |",
+            outcome.code.unwrap_or(-1),
+            outcome.seconds,
+            outcome.peak_mib
         ));
+        assert!(
+            outcome.peak_mib < PEAK_MIB,
+            "{name}: peak {:.0} MiB",
+            outcome.peak_mib
+        );
         assert!(
             outcome.code.is_some_and(|c| c != 0 && c != 124),
             "{name}: exit {:?} (124 is the time limit):\n{}",
@@ -444,4 +465,45 @@ async fn scratch_and_spool_left_by_a_killed_process_are_removed_at_start_up() {
         "the cut-off upload's spool file is still there"
     );
     assert!(models.exists(), "a folder that is not a job's was removed");
+}
+
+#[tokio::test]
+async fn axum_s_own_rejections_use_the_error_body_too() {
+    let service = crate::common::Service::start("server", &[]);
+    let bad_query = service
+        .client
+        .get(service.url("/v1/jobs?limit=many"))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(bad_query.status(), reqwest::StatusCode::BAD_REQUEST);
+    let body: Value = bad_query.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "invalid_input", "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .starts_with("query string:"),
+        "{body}"
+    );
+    let wrong_method = service
+        .client
+        .put(service.url("/v1/jobs"))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        wrong_method.status(),
+        reqwest::StatusCode::METHOD_NOT_ALLOWED
+    );
+    let body: Value = wrong_method.json().await.unwrap();
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("method PUT"),
+        "{body}"
+    );
 }

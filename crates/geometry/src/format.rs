@@ -307,7 +307,17 @@ pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, Forma
         path: path.display().to_string(),
         source,
     })?;
+    if file.metadata().is_ok_and(|m| m.len() > MAX_JSON_BYTES) {
+        return Err(too_large(path));
+    }
     parse_json(file, path)
+}
+
+fn too_large(path: &Path) -> FormatError {
+    FormatError::Invalid {
+        path: path.display().to_string(),
+        message: format!("the file is larger than {} MiB", MAX_JSON_BYTES >> 20),
+    }
 }
 
 /// Parses JSON read from `reader` (for `path`'s messages), refusing more than
@@ -325,10 +335,7 @@ fn parse_json<T: serde::de::DeserializeOwned>(
             source,
         })?;
     if bytes.len() as u64 > MAX_JSON_BYTES {
-        return Err(FormatError::Invalid {
-            path: path.display().to_string(),
-            message: format!("the file is larger than {} MiB", MAX_JSON_BYTES >> 20),
-        });
+        return Err(too_large(path));
     }
     serde_json::from_slice(&bytes).map_err(|e| FormatError::Invalid {
         path: path.display().to_string(),
