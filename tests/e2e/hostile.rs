@@ -507,3 +507,46 @@ async fn axum_s_own_rejections_use_the_error_body_too() {
         "{body}"
     );
 }
+
+#[tokio::test]
+async fn an_upload_with_poisoned_poses_is_refused_naming_the_field_and_leaves_nothing() {
+    let service = crate::common::Service::start("server", &[]);
+    let video = crate::common::make_video(service.data(), "clip.mp4", "160x120", 1);
+    let mut cameras = sound_cameras();
+    let frame = cameras["frames"][0].clone();
+    cameras["frames"] = json!([frame.clone(), frame.clone(), frame]);
+    cameras["frames"][2]["world_to_camera"] = json!([
+        [1e308, 1e308, 1e308, 1e308],
+        [1e308, 1e308, 1e308, 1e308],
+        [1e308, 1e308, 1e308, 1e308],
+        [0.0, 0.0, 0.0, 1.0]
+    ]);
+    let form = reqwest::multipart::Form::new()
+        .part(
+            "video",
+            reqwest::multipart::Part::bytes(std::fs::read(&video).unwrap()).file_name("clip.mp4"),
+        )
+        .part(
+            "cameras",
+            reqwest::multipart::Part::bytes(cameras.to_string().into_bytes())
+                .file_name("cameras.json"),
+        );
+    let response = service
+        .client
+        .post(service.url("/v1/jobs"))
+        .bearer_auth(&service.key)
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), reqwest::StatusCode::UNPROCESSABLE_ENTITY);
+    let body: Value = response.json().await.unwrap();
+    let message = body["error"]["message"].as_str().unwrap();
+    assert!(
+        message.starts_with("cameras: frames[2].world_to_camera"),
+        "{message}"
+    );
+    assert_eq!(crate::common::count_rows(service.data(), "jobs").await, 0);
+    let spool: Vec<String> = files_under(&service.data().join("spool"));
+    assert!(spool.is_empty(), "{spool:?}");
+}
