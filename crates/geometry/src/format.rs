@@ -459,6 +459,69 @@ mod tests {
         assert!(bad.validate().unwrap_err().starts_with("center"));
     }
 
+    fn hostile_f64() -> impl proptest::strategy::Strategy<Value = f64> {
+        proptest::prop_oneof![
+            proptest::num::f64::ANY,
+            proptest::strategy::Just(1e308),
+            proptest::strategy::Just(0.0),
+            -2.0f64..2.0,
+        ]
+    }
+
+    proptest::proptest! {
+        /// Any text: an error or a file, never a panic, and validation never panics on
+        /// what parses.
+        #[test]
+        fn any_text_parses_or_fails_cleanly(text in ".{0,512}") {
+            if let Ok(cameras) = parse_json::<CamerasFile>(text.as_bytes(), Path::new("cameras.json")) {
+                let _ = cameras.validate();
+            }
+            if let Ok(file) = parse_json::<BoxFile>(text.as_bytes(), Path::new("box.json")) {
+                let _ = file.validate();
+            }
+        }
+
+        /// Well-formed files with hostile values: validation answers, and what it passes
+        /// is finite with a rigid pose and relative frame names.
+        #[test]
+        fn hostile_values_are_judged_without_panicking(
+            width in proptest::num::u32::ANY,
+            height in 0u32..5000,
+            k in proptest::array::uniform4(hostile_f64()),
+            pose in proptest::array::uniform16(hostile_f64()),
+            file in "[a-z./\\\\]{0,12}",
+            extents in proptest::array::uniform3(hostile_f64()),
+        ) {
+            let mut rows = [[0.0; 4]; 4];
+            for (i, v) in pose.iter().enumerate() {
+                rows[i / 4][i % 4] = *v;
+            }
+            let cameras = CamerasFile {
+                width,
+                height,
+                fx: k[0],
+                fy: k[1],
+                cx: k[2],
+                cy: k[3],
+                frames: vec![FrameEntry { file: file.clone(), mask: None, world_to_camera: rows, source_index: None }],
+            };
+            if cameras.validate().is_ok() {
+                proptest::prop_assert!(k.iter().all(|v| v.is_finite()));
+                proptest::prop_assert!(check_relative_file(&file).is_ok() && !file.contains(".."));
+            }
+            let file = BoxFile {
+                center: [k[0], k[1], k[2]],
+                rotation: [[rows[0][0], rows[0][1], rows[0][2]], [rows[1][0], rows[1][1], rows[1][2]], [rows[2][0], rows[2][1], rows[2][2]]],
+                half_extents: extents,
+                corners: [[0.0; 3]; 8],
+                ground_plane: Some(pose[..4].try_into().unwrap()),
+            };
+            if file.validate().is_ok() {
+                proptest::prop_assert!(extents.iter().all(|h| *h > 0.0 && h.is_finite()));
+            }
+        }
+    }
+
     #[test]
     fn json_past_the_limit_is_refused_before_it_is_parsed() {
         let path = Path::new("cameras.json");

@@ -817,6 +817,47 @@ property list ushort int vertex_indices\r\nelement extra 1\r\nproperty int q\r\n
         ));
     }
 
+    proptest::proptest! {
+        /// Any bytes: an error or a cloud, never a panic.
+        #[test]
+        fn any_bytes_parse_or_fail_cleanly(bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..4096)) {
+            let _ = parse_ply(&bytes);
+        }
+
+        /// A header built from real PLY lines with random counts and types, then a random
+        /// body: the reader's every branch sees hostile numbers.
+        #[test]
+        fn plausible_headers_over_random_bodies_parse_or_fail_cleanly(
+            format in 0usize..3,
+            elements in proptest::collection::vec(
+                (0usize..3, 0u64..u64::MAX, proptest::collection::vec((0usize..9, proptest::bool::ANY), 0..6)),
+                0..4,
+            ),
+            body in proptest::collection::vec(proptest::num::u8::ANY, 0..2048),
+        ) {
+            const TYPES: [&str; 9] = ["char", "uchar", "short", "ushort", "int", "uint", "float", "double", "int8"];
+            const NAMES: [&str; 3] = ["vertex", "face", "extra"];
+            const PROPS: [&str; 6] = ["x", "y", "z", "red", "label", "vertex_indices"];
+            let mut text = String::from("ply\n");
+            text.push_str(["format ascii 1.0\n", "format binary_little_endian 1.0\n", "format binary_big_endian 1.0\n"][format]);
+            for (name, count, props) in &elements {
+                let count = if count % 2 == 0 { count % 64 } else { *count };
+                text.push_str(&format!("element {} {count}\n", NAMES[*name]));
+                for (k, (ty, list)) in props.iter().enumerate() {
+                    if *list {
+                        text.push_str(&format!("property list uchar {} {}\n", TYPES[*ty], PROPS[k % 6]));
+                    } else {
+                        text.push_str(&format!("property {} {}\n", TYPES[*ty], PROPS[k % 6]));
+                    }
+                }
+            }
+            text.push_str("end_header\n");
+            let mut bytes = text.into_bytes();
+            bytes.extend_from_slice(&body);
+            let _ = parse_ply(&bytes);
+        }
+    }
+
     #[test]
     fn counts_the_body_cannot_hold_are_refused_before_anything_is_reserved() {
         let mut header = String::from("ply\nformat binary_little_endian 1.0\n");

@@ -510,6 +510,24 @@ pub fn rotation_to_qvec(r: &Matrix3<f64>) -> [f64; 4] {
 mod tests {
     use super::*;
 
+    proptest::proptest! {
+        /// Any bytes, or a count followed by any bytes: each reader gives an error or a
+        /// model, never a panic or an allocation past what the data holds.
+        #[test]
+        fn colmap_readers_fail_cleanly_on_any_bytes(
+            count in proptest::num::u64::ANY,
+            bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..2048),
+        ) {
+            let mut counted = count.to_le_bytes().to_vec();
+            counted.extend_from_slice(&bytes);
+            for data in [&bytes[..], &counted[..]] {
+                let _ = read_cameras(data);
+                let _ = read_images(data);
+                let _ = read_points(data);
+            }
+        }
+    }
+
     pub(crate) fn tiny_model() -> Model {
         let mut model = Model::default();
         model.cameras.insert(
