@@ -123,6 +123,7 @@ impl JobStore {
             Some(worker),
         )
         .await?;
+        close_open_stage_runs(&mut tx, &job.id, now, "interrupted", Some(job.attempts)).await?;
         tx.commit().await?;
         Ok(Some(ClaimedJob {
             attempt: job.attempts,
@@ -212,6 +213,27 @@ impl JobStore {
             }
         }
         Ok(out)
+    }
+
+    /// Every stage run of a job, in order of start: stage, attempt and outcome (`None`
+    /// while it runs).
+    pub async fn stage_runs(&self, job_id: &str) -> Result<Vec<(api::Stage, u32, Option<String>)>> {
+        let rows = sqlx::query(
+            "SELECT stage, attempt, outcome FROM stage_runs WHERE job_id = $1 \
+             ORDER BY started_at, attempt",
+        )
+        .bind(job_id)
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter()
+            .map(|row| {
+                let stage: String = row.try_get("stage")?;
+                let attempt: i64 = row.try_get("attempt")?;
+                let stage = api::Stage::parse(&stage)
+                    .ok_or_else(|| StoreError::Corrupt(format!("unknown stage {stage}")))?;
+                Ok((stage, attempt as u32, row.try_get("outcome")?))
+            })
+            .collect()
     }
 
     /// Marks the start of a stage run.
@@ -382,6 +404,7 @@ impl JobStore {
             Some(worker),
         )
         .await?;
+        close_open_stage_runs(&mut tx, job_id, now, state.as_str(), None).await?;
         enqueue_event(&mut tx, &job, now).await?;
         tx.commit().await?;
         Ok(job)
@@ -414,6 +437,7 @@ impl JobStore {
                 Some(worker),
             )
             .await?;
+            close_open_stage_runs(&mut tx, job_id, now, "released", None).await?;
         }
         tx.commit().await?;
         Ok(())
@@ -504,6 +528,7 @@ impl JobStore {
             if job.deleted_at.is_none() {
                 enqueue_event(&mut tx, job, now).await?;
             }
+            close_open_stage_runs(&mut tx, &job.id, now, "interrupted", None).await?;
         }
         tx.commit().await?;
         Ok(jobs.len())
@@ -543,4 +568,26 @@ impl JobStore {
 fn int_column(row: &sqlx::any::AnyRow, name: &str) -> Result<u64> {
     let value: Option<i64> = row.try_get(name)?;
     Ok(value.unwrap_or(0).max(0) as u64)
+}
+
+/// Gives the job's stage runs that never ended an outcome (`interrupted` for a worker that
+/// died or stopped, else the job's end): those of attempts before `before_attempt`, or all.
+async fn close_open_stage_runs(
+    tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+    job_id: &str,
+    now: i64,
+    outcome: &str,
+    before_attempt: Option<u32>,
+) -> Result<()> {
+    sqlx::query(
+        "UPDATE stage_runs SET finished_at = $1, outcome = $2 \
+         WHERE job_id = $3 AND outcome IS NULL AND attempt < $4",
+    )
+    .bind(now)
+    .bind(outcome)
+    .bind(job_id)
+    .bind(before_attempt.map_or(i64::MAX, i64::from))
+    .execute(&mut **tx)
+    .await?;
+    Ok(())
 }

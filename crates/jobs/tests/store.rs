@@ -219,8 +219,24 @@ async fn expired_lease_is_taken_over_and_attempts_are_bounded(store: JobStore) {
     store.create_job(job).await.unwrap();
     let short = Duration::from_millis(50);
     let first = store.claim("w1", short).await.unwrap().unwrap();
+    store
+        .begin_stage(&first.job.id, "w1", 1, api::Stage::Ingest, 0.0)
+        .await
+        .unwrap();
     tokio::time::sleep(Duration::from_millis(80)).await;
     let second = store.claim("w2", LEASE).await.unwrap().expect("taken over");
+    store
+        .begin_stage(&second.job.id, "w2", 2, api::Stage::Ingest, 0.0)
+        .await
+        .unwrap();
+    assert_eq!(
+        store.stage_runs(&first.job.id).await.unwrap(),
+        vec![
+            (api::Stage::Ingest, 1, Some("interrupted".to_string())),
+            (api::Stage::Ingest, 2, None),
+        ],
+        "the dead worker's run is closed when the job is taken over"
+    );
     assert_eq!(second.job.id, first.job.id);
     assert_eq!(second.attempt, 2);
     assert_eq!(
@@ -241,6 +257,12 @@ async fn expired_lease_is_taken_over_and_attempts_are_bounded(store: JobStore) {
     let failed = store.get_job(&first.job.id).await.unwrap().unwrap();
     assert_eq!(failed.state, api::JobState::Failed);
     assert_eq!(failed.error.unwrap().code, api::ErrorCode::Internal);
+    let runs = store.stage_runs(&first.job.id).await.unwrap();
+    assert!(
+        runs.iter()
+            .all(|(_, _, outcome)| outcome.as_deref() == Some("interrupted")),
+        "no stage run of a settled job is left without an outcome: {runs:?}"
+    );
 }
 
 async fn sqlx_expire(store: &JobStore, id: &str, worker: &str) {
