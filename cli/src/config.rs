@@ -43,6 +43,8 @@ pub struct Config {
     /// Connections served at once; past it a connection gets a 503. Held under the
     /// process's descriptor limit, with room left for files and the database.
     pub max_connections: usize,
+    /// When set, `/metrics` answers only scrapes that bring it as a bearer token.
+    pub metrics_token: Option<String>,
     /// Local scratch space of workers; default: the data dir's `work/`.
     pub work_dir: Option<PathBuf>,
     /// Model weights (`dinov2_vits14.safetensors`, segmenter checkpoints); default: the data
@@ -82,6 +84,7 @@ const FIELDS: &[&str] = &[
     "header_timeout_seconds",
     "body_idle_seconds",
     "max_connections",
+    "metrics_token",
     "work_dir",
     "models_dir",
     "workers",
@@ -110,6 +113,7 @@ impl Default for Config {
             header_timeout_seconds: 30.0,
             body_idle_seconds: 30.0,
             max_connections: 512,
+            metrics_token: None,
             work_dir: None,
             models_dir: None,
             workers: 1,

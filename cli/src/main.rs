@@ -726,6 +726,7 @@ fn server_config(config: &Config) -> anyhow::Result<ServerConfig> {
         max_connections: connection_cap(config.max_connections),
     };
     server.body_idle_timeout = Config::seconds(config.body_idle_seconds);
+    server.metrics_token = config.metrics_token.clone().filter(|t| !t.is_empty());
     Ok(server)
 }
 

@@ -47,6 +47,8 @@ pub struct ServerConfig {
     pub connections: ConnectionLimits,
     /// A request body that sends nothing for this long is cut off.
     pub body_idle_timeout: Duration,
+    /// When set, `/metrics` answers only requests bearing it.
+    pub metrics_token: Option<String>,
     /// Largest accepted upload body, in bytes.
     pub max_upload_bytes: u64,
     /// When false every request acts as the built-in `anonymous` key.
@@ -76,6 +78,7 @@ impl ServerConfig {
             stale_spool_age: upload::STALE_SPOOL_AGE,
             connections: ConnectionLimits::default(),
             body_idle_timeout: Duration::from_secs(30),
+            metrics_token: None,
             max_upload_bytes: 2 * 1024 * 1024 * 1024,
             auth: true,
             webhook_allow: Vec::new(),

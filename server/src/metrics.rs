@@ -1,6 +1,7 @@
 //! `GET /metrics` in the Prometheus text format. Job counts and stage durations come from
 //! the job store, so every server instance reports the same fleet-wide numbers; upload
-//! counters are this process's own.
+//! counters are this process's own. With a metrics token set, a scrape must bring it as a
+//! bearer token.
 
 use std::fmt::Write;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -8,6 +9,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use axum::extract::State;
 use axum::http::{HeaderValue, header};
 use axum::response::{IntoResponse, Response};
+use subtle::ConstantTimeEq;
 
 use autorecon_jobs::JobStore;
 
@@ -27,7 +29,22 @@ impl Counters {
     }
 }
 
-pub async fn serve(State(state): State<AppState>) -> Result<Response, ApiError> {
+pub async fn serve(
+    State(state): State<AppState>,
+    headers: axum::http::HeaderMap,
+) -> Result<Response, ApiError> {
+    if let Some(token) = &state.config.metrics_token {
+        let given = headers
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .unwrap_or_default();
+        if !bool::from(given.as_bytes().ct_eq(token.as_bytes())) {
+            return Err(ApiError::unauthorized(
+                "/metrics needs the metrics token as a bearer token",
+            ));
+        }
+    }
     let counts = state.store.count_by_state().await?;
     let stages = state.store.stage_durations().await?;
     let mut out = String::new();

@@ -550,3 +550,39 @@ async fn an_upload_with_poisoned_poses_is_refused_naming_the_field_and_leaves_no
     let spool: Vec<String> = files_under(&service.data().join("spool"));
     assert!(spool.is_empty(), "{spool:?}");
 }
+
+#[tokio::test]
+async fn metrics_need_the_metrics_token_when_one_is_set() {
+    let service =
+        crate::common::Service::start("server", &[("AUTORECON_METRICS_TOKEN", "scrape-me")]);
+    let anonymous = service
+        .client
+        .get(service.url("/metrics"))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(anonymous.status(), reqwest::StatusCode::UNAUTHORIZED);
+    let wrong = service
+        .client
+        .get(service.url("/metrics"))
+        .bearer_auth("guess")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(wrong.status(), reqwest::StatusCode::UNAUTHORIZED);
+    let scrape = service
+        .client
+        .get(service.url("/metrics"))
+        .bearer_auth("scrape-me")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(scrape.status(), reqwest::StatusCode::OK);
+    assert!(
+        scrape
+            .text()
+            .await
+            .unwrap()
+            .contains("autorecon_queue_depth")
+    );
+}
