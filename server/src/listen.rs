@@ -14,6 +14,7 @@ use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
+use tower::Layer;
 
 /// How connections are held.
 #[derive(Debug, Clone, Copy)]
@@ -66,7 +67,7 @@ pub(crate) async fn serve_connections(
             connections.spawn(refuse(stream));
             continue;
         };
-        let service = TowerToHyperService::new(app.clone().layer(Extension(ConnectInfo(peer))));
+        let service = TowerToHyperService::new(Extension(ConnectInfo(peer)).layer(app.clone()));
         let shutdown = shutdown.clone();
         connections.spawn(async move {
             let _permit = permit;

@@ -85,14 +85,7 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
     )
     .await;
     let form = reqwest::multipart::Form::new().text("options", "{}");
-    let no_file = service
-        .client
-        .post(service.url("/v1/jobs"))
-        .bearer_auth(&service.key)
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let no_file = service.post_form(form).await;
     expect_error(no_file, StatusCode::BAD_REQUEST, "invalid_input", "video").await;
 
     // Random bytes named .mp4, and a truncated mp4.

@@ -273,6 +273,17 @@ impl Service {
         request.send().await.expect("upload")
     }
 
+    /// `POST /v1/jobs` with `form` as it is, under the service's key.
+    pub async fn post_form(&self, form: reqwest::multipart::Form) -> reqwest::Response {
+        self.client
+            .post(self.url("/v1/jobs"))
+            .bearer_auth(&self.key)
+            .multipart(form)
+            .send()
+            .await
+            .expect("upload")
+    }
+
     /// Uploads and returns the new job's id.
     pub async fn submit(&self, file: &Path, options: &str) -> String {
         let response = self.upload("video", file, Some(options)).await;

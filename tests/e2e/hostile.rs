@@ -531,14 +531,7 @@ async fn an_upload_with_poisoned_poses_is_refused_naming_the_field_and_leaves_no
             reqwest::multipart::Part::bytes(cameras.to_string().into_bytes())
                 .file_name("cameras.json"),
         );
-    let response = service
-        .client
-        .post(service.url("/v1/jobs"))
-        .bearer_auth(&service.key)
-        .multipart(form)
-        .send()
-        .await
-        .unwrap();
+    let response = service.post_form(form).await;
     assert_eq!(response.status(), reqwest::StatusCode::UNPROCESSABLE_ENTITY);
     let body: Value = response.json().await.unwrap();
     let message = body["error"]["message"].as_str().unwrap();
@@ -555,28 +548,22 @@ async fn an_upload_with_poisoned_poses_is_refused_naming_the_field_and_leaves_no
 async fn metrics_need_the_metrics_token_when_one_is_set() {
     let service =
         crate::common::Service::start("server", &[("AUTORECON_METRICS_TOKEN", "scrape-me")]);
-    let anonymous = service
-        .client
-        .get(service.url("/metrics"))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(anonymous.status(), reqwest::StatusCode::UNAUTHORIZED);
-    let wrong = service
-        .client
-        .get(service.url("/metrics"))
-        .bearer_auth("guess")
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(wrong.status(), reqwest::StatusCode::UNAUTHORIZED);
-    let scrape = service
-        .client
-        .get(service.url("/metrics"))
-        .bearer_auth("scrape-me")
-        .send()
-        .await
-        .unwrap();
+    let scrape = async |token: Option<&str>| {
+        let mut request = service.client.get(service.url("/metrics"));
+        if let Some(token) = token {
+            request = request.bearer_auth(token);
+        }
+        request.send().await.unwrap()
+    };
+    assert_eq!(
+        scrape(None).await.status(),
+        reqwest::StatusCode::UNAUTHORIZED
+    );
+    assert_eq!(
+        scrape(Some("guess")).await.status(),
+        reqwest::StatusCode::UNAUTHORIZED
+    );
+    let scrape = scrape(Some("scrape-me")).await;
     assert_eq!(scrape.status(), reqwest::StatusCode::OK);
     assert!(
         scrape
