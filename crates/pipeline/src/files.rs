@@ -28,32 +28,41 @@ pub(crate) fn write_report(out_dir: &Path, report: &impl Serialize) -> Result<()
 /// Reads and checks a stage folder's `cameras.json`: a file that breaks its format is the
 /// input's fault (`invalid_input`, naming the file and the field).
 pub fn read_cameras(path: &Path) -> Result<CamerasFile, StageError> {
-    CamerasFile::read(path).map_err(format_error)
+    CamerasFile::read(path).map_err(|err| {
+        let invalid = matches!(err, FormatError::Invalid { .. });
+        stage_file_error(err, invalid)
+    })
 }
 
 /// Reads and checks a `box.json` or `region.json`, as [`read_cameras`] does.
 pub fn read_box(path: &Path) -> Result<BoxFile, StageError> {
-    BoxFile::read(path).map_err(format_error)
+    BoxFile::read(path).map_err(|err| {
+        let invalid = matches!(err, FormatError::Invalid { .. });
+        stage_file_error(err, invalid)
+    })
 }
 
 /// Reads a stage folder's `points.ply`, as [`read_cameras`] does.
 pub fn read_points(path: &Path) -> Result<PointCloud, StageError> {
-    ply::read_points(path).map_err(|err| match err {
-        PlyError::Invalid { .. } => StageError::Input {
-            code: ErrorCode::InvalidInput,
-            message: err.to_string(),
-        },
-        other => StageError::internal("reading a stage file", other),
+    ply::read_points(path).map_err(|err| {
+        let invalid = matches!(err, PlyError::Invalid { .. });
+        stage_file_error(err, invalid)
     })
 }
 
-fn format_error(err: FormatError) -> StageError {
-    match err {
-        FormatError::Invalid { .. } => StageError::Input {
+/// A stage file that could not be used: the input's fault when its content is `invalid`,
+/// else (it could not be read at all) an internal error.
+fn stage_file_error<E>(err: E, invalid: bool) -> StageError
+where
+    E: std::error::Error + Send + Sync + 'static,
+{
+    if invalid {
+        StageError::Input {
             code: ErrorCode::InvalidInput,
             message: err.to_string(),
-        },
-        other => StageError::internal("reading a stage file", other),
+        }
+    } else {
+        StageError::internal("reading a stage file", err)
     }
 }
 

@@ -461,12 +461,6 @@ pub fn run_train(
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
     let cameras = read_cameras(&input.join("cameras.json"))?;
-    if cameras.frames.is_empty() {
-        return Err(StageError::Input {
-            code: ErrorCode::TooFewFrames,
-            message: "the decompose folder has no frames".into(),
-        });
-    }
     std::fs::create_dir_all(out_dir)?;
     carry(input, out_dir, &cameras)?;
     let decompose_report = input.join(REPORT_FILE);
