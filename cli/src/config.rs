@@ -33,6 +33,8 @@ pub struct Config {
     /// A long stage (training) saves a checkpoint to the store this often, so that a job
     /// taken over after a crash loses at most this much work.
     pub checkpoint_seconds: f64,
+    /// A stage that runs longer than this fails its job with `timed_out`.
+    pub stage_timeout_seconds: f64,
     /// Finished jobs are removed after this many hours.
     pub retention_hours: f64,
     pub key_cache_seconds: f64,
@@ -40,6 +42,9 @@ pub struct Config {
     pub header_timeout_seconds: f64,
     /// A request body that sends nothing for this long is cut off.
     pub body_idle_seconds: f64,
+    /// A request body slower than this over twice `body_idle_seconds` is cut off; 0: no
+    /// minimum.
+    pub min_body_bytes_per_second: u64,
     /// Connections served at once; past it a connection gets a 503. Held under the
     /// process's descriptor limit, with room left for files and the database.
     pub max_connections: usize,
@@ -55,7 +60,7 @@ pub struct Config {
     pub log_format: LogFormat,
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum LogFormat {
     Text,
@@ -79,10 +84,12 @@ const FIELDS: &[&str] = &[
     "heartbeat_seconds",
     "poll_seconds",
     "checkpoint_seconds",
+    "stage_timeout_seconds",
     "retention_hours",
     "key_cache_seconds",
     "header_timeout_seconds",
     "body_idle_seconds",
+    "min_body_bytes_per_second",
     "max_connections",
     "metrics_token",
     "work_dir",
@@ -108,10 +115,12 @@ impl Default for Config {
             heartbeat_seconds: 2.0,
             poll_seconds: 1.0,
             checkpoint_seconds: 120.0,
+            stage_timeout_seconds: 6.0 * 3600.0,
             retention_hours: 24.0 * 30.0,
             key_cache_seconds: 5.0,
             header_timeout_seconds: 30.0,
             body_idle_seconds: 30.0,
+            min_body_bytes_per_second: 1024,
             max_connections: 512,
             metrics_token: None,
             work_dir: None,
@@ -163,6 +172,7 @@ impl Config {
             ("heartbeat_seconds", self.heartbeat_seconds),
             ("poll_seconds", self.poll_seconds),
             ("checkpoint_seconds", self.checkpoint_seconds),
+            ("stage_timeout_seconds", self.stage_timeout_seconds),
             ("webhook_timeout_seconds", self.webhook_timeout_seconds),
         ] {
             if !(value.is_finite() && value > 0.0) {

@@ -85,6 +85,14 @@ enum Command {
         #[arg(long)]
         work_dir: Option<PathBuf>,
     },
+    /// One stage of a job for a worker, which sends the request on stdin and reads messages
+    /// from stdout.
+    #[cfg(feature = "worker")]
+    #[command(hide = true)]
+    RunStage {
+        #[arg(long, value_enum, default_value = "text")]
+        log_format: LogFormat,
+    },
     /// Manage API keys.
     Keys {
         #[command(flatten)]
@@ -388,6 +396,19 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             init_logging(&config);
             worker(config).await
         }
+        #[cfg(feature = "worker")]
+        Command::RunStage { log_format } => {
+            init_logging_as(log_format);
+            autorecon_worker::isolation::die_with_parent().context("the stage process")?;
+            tokio::task::spawn_blocking(|| {
+                autorecon_worker::isolation::serve_stage(
+                    std::io::BufReader::new(std::io::stdin()),
+                    std::io::stdout().lock(),
+                )
+            })
+            .await?
+            .context("the stage process")
+        }
         Command::Keys { common, command } => {
             let config = load(file, &common, None, None, None)?;
             keys(config, command).await
@@ -634,13 +655,17 @@ fn load(
 }
 
 fn init_logging(config: &Config) {
+    init_logging_as(config.log_format);
+}
+
+fn init_logging_as(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("AUTORECON_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,sqlx=warn"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
-    match config.log_format {
+    match format {
         LogFormat::Json => builder.json().init(),
         LogFormat::Text => builder.init(),
     }
@@ -658,14 +683,56 @@ fn init_cli_logging() {
 }
 
 async fn open_stores(config: &Config) -> anyhow::Result<(JobStore, ArtifactStore)> {
-    let database_url = config.database_url()?;
-    let store = JobStore::connect(&database_url)
-        .await
-        .with_context(|| format!("cannot open the database {}", redact(&database_url)))?;
     let store_url = config.store_url()?;
     let artifacts = ArtifactStore::from_url(&store_url)
         .with_context(|| format!("cannot open the artifact store {store_url}"))?;
+    let store = open_database(config, &artifacts).await?;
     Ok((store, artifacts))
+}
+
+/// Written into the artifact store once it has a SQLite database beside it, so that a start
+/// whose database file has vanished stops instead of creating an empty one over the jobs the
+/// store still holds.
+const DATABASE_MARKER: &str = "database.json";
+
+async fn open_database(config: &Config, artifacts: &ArtifactStore) -> anyhow::Result<JobStore> {
+    let database_url = config.database_url()?;
+    let sqlite = autorecon_jobs::sqlite_path(&database_url);
+    if let Some(path) = &sqlite
+        && !path.exists()
+    {
+        let marker = artifacts
+            .head(DATABASE_MARKER)
+            .await
+            .context("cannot read the artifact store")?;
+        if marker.is_some() {
+            bail!(
+                "the database {} does not exist, but the artifact store {} holds the jobs of one that did: \
+                 restore the database from a backup (README: backups) and start again, or remove {DATABASE_MARKER} \
+                 from the store to start with an empty database on purpose",
+                path.display(),
+                config.store_url()?
+            );
+        }
+    }
+    let store = JobStore::connect(&database_url)
+        .await
+        .with_context(|| format!("cannot open the database {}", redact(&database_url)))?;
+    if let Some(path) = &sqlite {
+        let marked = artifacts
+            .head(DATABASE_MARKER)
+            .await
+            .context("cannot read the artifact store")?
+            .is_some();
+        if !marked {
+            let body = serde_json::json!({ "database": path.display().to_string() });
+            artifacts
+                .put_bytes(DATABASE_MARKER, body.to_string().into())
+                .await
+                .context("cannot write to the artifact store")?;
+        }
+    }
+    Ok(store)
 }
 
 fn redact(url: &str) -> String {
@@ -726,6 +793,10 @@ fn server_config(config: &Config) -> anyhow::Result<ServerConfig> {
         max_connections: connection_cap(config.max_connections),
     };
     server.body_idle_timeout = Config::seconds(config.body_idle_seconds);
+    server.min_body_rate = autorecon_server::MinimumRate {
+        bytes_per_second: config.min_body_bytes_per_second,
+        window: server.body_idle_timeout * 2,
+    };
     server.metrics_token = config.metrics_token.clone().filter(|t| !t.is_empty());
     Ok(server)
 }
@@ -799,15 +870,27 @@ fn check_worker_tools() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Each stage runs in a child process of this binary (`autorecon run-stage`), so that cancel,
+/// shutdown and the stage time limit can stop it wherever it is.
 #[cfg(feature = "worker")]
-fn worker_config(config: &Config) -> autorecon_worker::WorkerConfig {
+fn worker_config(config: &Config) -> anyhow::Result<autorecon_worker::WorkerConfig> {
     let mut worker = autorecon_worker::WorkerConfig::new(config.work_dir());
     worker.lease = Config::seconds(config.lease_seconds);
     worker.heartbeat = Config::seconds(config.heartbeat_seconds);
     worker.poll_interval = Config::seconds(config.poll_seconds);
     worker.checkpoint_interval = Config::seconds(config.checkpoint_seconds);
+    worker.stage_timeout = Config::seconds(config.stage_timeout_seconds);
     worker.models_dir = config.models_dir();
-    worker
+    let program = std::env::current_exe().context("cannot find this program to run stages")?;
+    let log_format = match config.log_format {
+        LogFormat::Json => "json",
+        LogFormat::Text => "text",
+    };
+    worker.runner = autorecon_worker::StageRunner::Child {
+        program,
+        args: vec!["run-stage".into(), "--log-format".into(), log_format.into()],
+    };
+    Ok(worker)
 }
 
 #[cfg(feature = "worker")]
@@ -821,7 +904,7 @@ fn spawn_workers(
     let mut handles = Vec::new();
     for _ in 0..config.workers.max(1) {
         let worker =
-            autorecon_worker::Worker::new(store.clone(), artifacts.clone(), worker_config(config));
+            autorecon_worker::Worker::new(store.clone(), artifacts.clone(), worker_config(config)?);
         let shutdown = shutdown.clone();
         handles.push(tokio::spawn(async move { worker.run(shutdown).await }));
     }
@@ -843,7 +926,7 @@ async fn worker(config: Config) -> anyhow::Result<()> {
     check_worker_tools()?;
     let (store, artifacts) = open_stores(&config).await?;
     let shutdown = shutdown_signal();
-    let worker = autorecon_worker::Worker::new(store.clone(), artifacts, worker_config(&config));
+    let worker = autorecon_worker::Worker::new(store.clone(), artifacts, worker_config(&config)?);
     let result = worker.run(shutdown).await;
     store.close().await;
     result
@@ -855,10 +938,7 @@ async fn worker(_config: Config) -> anyhow::Result<()> {
 }
 
 async fn keys(config: Config, command: KeysCommand) -> anyhow::Result<()> {
-    let database_url = config.database_url()?;
-    let store = JobStore::connect(&database_url)
-        .await
-        .with_context(|| format!("cannot open the database {}", redact(&database_url)))?;
+    let (store, _) = open_stores(&config).await?;
     match command {
         KeysCommand::Create {
             name,

@@ -81,6 +81,24 @@ impl ApiError {
         )
     }
 
+    /// 507 when the service's disk is full (nothing was stored; a retry later may work),
+    /// [`ApiError::internal`] otherwise.
+    pub fn storage(context: &str, err: impl std::error::Error + 'static) -> Self {
+        if storage_full(&err) {
+            return Self::disk_full(context, &err);
+        }
+        Self::internal(context, err)
+    }
+
+    fn disk_full(context: &str, err: &dyn std::fmt::Display) -> Self {
+        tracing::error!(error = %err, context, "storage full");
+        Self::new(
+            StatusCode::INSUFFICIENT_STORAGE,
+            ErrorCode::InsufficientStorage,
+            "the service's disk is full and nothing was stored: try again later, and tell the operator if it keeps happening",
+        )
+    }
+
     /// Logs the cause and answers 500 without exposing it.
     pub fn internal(context: &str, err: impl std::fmt::Display) -> Self {
         tracing::error!(error = %err, context, "internal error");
@@ -94,8 +112,25 @@ impl ApiError {
 
 impl From<autorecon_jobs::StoreError> for ApiError {
     fn from(err: autorecon_jobs::StoreError) -> Self {
+        if err.is_storage_full() {
+            return ApiError::disk_full("job store", &err);
+        }
         ApiError::internal("job store", err)
     }
+}
+
+/// Whether an I/O error in `err`'s source chain says the disk or quota is full.
+fn storage_full(err: &(dyn std::error::Error + 'static)) -> bool {
+    let mut next = Some(err);
+    while let Some(err) = next {
+        if let Some(io) = err.downcast_ref::<std::io::Error>()
+            && autorecon_jobs::is_storage_full_io(io)
+        {
+            return true;
+        }
+        next = err.source();
+    }
+    false
 }
 
 impl IntoResponse for ApiError {
@@ -118,5 +153,31 @@ impl IntoResponse for ApiError {
                 .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
         }
         response
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("writing the object")]
+    struct Wrapper(#[source] std::io::Error);
+
+    #[test]
+    fn a_full_disk_anywhere_in_the_chain_is_507_and_other_faults_500() {
+        let full = ApiError::storage(
+            "storing the upload",
+            Wrapper(std::io::Error::from_raw_os_error(28)),
+        );
+        assert_eq!(full.status, StatusCode::INSUFFICIENT_STORAGE);
+        assert_eq!(full.code, ErrorCode::InsufficientStorage);
+        assert!(full.message.contains("disk is full"), "{}", full.message);
+        let other = ApiError::storage(
+            "storing the upload",
+            Wrapper(std::io::Error::from(std::io::ErrorKind::PermissionDenied)),
+        );
+        assert_eq!(other.status, StatusCode::INTERNAL_SERVER_ERROR);
+        assert_eq!(other.code, ErrorCode::Internal);
     }
 }

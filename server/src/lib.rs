@@ -7,6 +7,7 @@
 
 mod auth;
 mod background;
+mod body_rate;
 mod error;
 mod extract;
 mod listen;
@@ -32,6 +33,7 @@ use autorecon_jobs::{ApiKey, JobStore};
 use autorecon_webhooks::{Backoff, UrlPolicy};
 
 pub use auth::{KeyCache, RateLimiter};
+pub use body_rate::MinimumRate;
 pub use error::ApiError;
 pub use listen::ConnectionLimits;
 pub use openapi::openapi_json;
@@ -47,6 +49,8 @@ pub struct ServerConfig {
     pub connections: ConnectionLimits,
     /// A request body that sends nothing for this long is cut off.
     pub body_idle_timeout: Duration,
+    /// A request body slower than this over a window is cut off with `408`.
+    pub min_body_rate: MinimumRate,
     /// When set, `/metrics` answers only requests bearing it.
     pub metrics_token: Option<String>,
     /// Largest accepted upload body, in bytes.
@@ -78,6 +82,10 @@ impl ServerConfig {
             stale_spool_age: upload::STALE_SPOOL_AGE,
             connections: ConnectionLimits::default(),
             body_idle_timeout: Duration::from_secs(30),
+            min_body_rate: MinimumRate {
+                bytes_per_second: 1024,
+                window: Duration::from_secs(60),
+            },
             metrics_token: None,
             max_upload_bytes: 2 * 1024 * 1024 * 1024,
             auth: true,
@@ -189,6 +197,10 @@ pub fn router(state: AppState) -> Router {
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             routes::refuse_writes_when_unhealthy,
+        ))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            body_rate::enforce_minimum_rate,
         ))
         .layer(RequestBodyTimeoutLayer::new(body_idle))
         .layer(CatchPanicLayer::custom(routes::panic_response))

@@ -11,7 +11,7 @@ use axum::response::{IntoResponse, Response};
 use tokio::io::AsyncWriteExt;
 use utoipa::ToSchema;
 
-use autorecon_api::{InputKind, Job, JobOptions};
+use autorecon_api::{ErrorCode, InputKind, Job, JobOptions};
 use autorecon_geometry::CamerasFile;
 use autorecon_jobs::{NewJob, layout};
 use autorecon_media as media;
@@ -132,17 +132,17 @@ pub async fn create_job(
     let path = spooled
         .path
         .keep()
-        .map_err(|e| ApiError::internal("keeping the spooled upload", e))?;
+        .map_err(|e| ApiError::storage("keeping the spooled upload", e))?;
     if let Err(err) = state.artifacts.adopt_file(&input_key, &path).await {
         let _ = tokio::fs::remove_file(&path).await;
-        return Err(ApiError::internal("storing the upload", err));
+        return Err(ApiError::storage("storing the upload", err));
     }
     let cameras_key = layout::known_cameras_key(&job_id);
     if let Some(bytes) = cameras
         && let Err(err) = state.artifacts.put_bytes(&cameras_key, bytes.into()).await
     {
         let _ = state.artifacts.delete(&input_key).await;
-        return Err(ApiError::internal("storing the cameras", err));
+        return Err(ApiError::storage("storing the cameras", err));
     }
     let created_job = state
         .store
@@ -241,6 +241,13 @@ fn multipart_rejection(rejection: MultipartRejection) -> ApiError {
 fn multipart_error(err: MultipartError, limit: u64) -> ApiError {
     if err.status() == StatusCode::PAYLOAD_TOO_LARGE {
         return ApiError::too_large(limit);
+    }
+    if let Some(slow) = crate::body_rate::too_slow(&err) {
+        return ApiError::new(
+            StatusCode::REQUEST_TIMEOUT,
+            ErrorCode::InvalidInput,
+            format!("{slow}: upload over a faster connection"),
+        );
     }
     ApiError::bad_request(format!(
         "the multipart body could not be read: {}",
@@ -425,7 +432,7 @@ async fn spool(
         .prefix("upload-")
         .suffix(".part")
         .tempfile_in(&state.config.spool_dir)
-        .map_err(|e| ApiError::internal("creating the spool file", e))?;
+        .map_err(|e| ApiError::storage("creating the spool file", e))?;
     let (file, path) = temp.into_parts();
     let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(file));
     let mut size: u64 = 0;
@@ -436,11 +443,11 @@ async fn spool(
         }
         file.write_all(&chunk)
             .await
-            .map_err(|e| ApiError::internal("writing the spool file", e))?;
+            .map_err(|e| ApiError::storage("writing the spool file", e))?;
     }
     file.flush()
         .await
-        .map_err(|e| ApiError::internal("writing the spool file", e))?;
+        .map_err(|e| ApiError::storage("writing the spool file", e))?;
     Ok(Spooled { kind, path, size })
 }
 

@@ -249,7 +249,7 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
     // Nothing was kept.
     assert_eq!(count_rows(&dir, "jobs").await, 0);
     assert_eq!(count_rows(&dir, "idempotency").await, 0);
-    assert!(files_under(&dir.join("artifacts")).is_empty());
+    assert!(files_under(&dir.join("artifacts/jobs")).is_empty());
     assert!(
         files_under(&dir.join("spool")).is_empty(),
         "spool files left: {:?}",

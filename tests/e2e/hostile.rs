@@ -363,8 +363,60 @@ async fn idle_and_excess_connections_cannot_starve_the_server() {
 }
 
 #[tokio::test]
-async fn a_database_removed_under_the_server_makes_it_unready_and_refuse_writes() {
-    let service = crate::common::Service::start("server", &[]);
+async fn a_body_trickled_just_inside_the_idle_timeout_is_cut_off() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+    let service = crate::common::Service::start(
+        "server",
+        &[
+            ("AUTORECON_BODY_IDLE_SECONDS", "1"),
+            ("AUTORECON_MIN_BODY_BYTES_PER_SECOND", "1000"),
+        ],
+    );
+    let address = service
+        .url("")
+        .trim_start_matches("http://")
+        .trim_end_matches('/')
+        .to_string();
+    let mut stream = tokio::net::TcpStream::connect(&address).await.unwrap();
+    let head = format!(
+        "POST /v1/jobs HTTP/1.1\r\nHost: autorecon\r\nAuthorization: Bearer {}\r\n\
+         Content-Type: multipart/form-data; boundary=XX\r\nContent-Length: 100000\r\n\r\n\
+         --XX\r\nContent-Disposition: form-data; name=\"video\"; filename=\"a.mp4\"\r\n\r\n",
+        service.key
+    );
+    stream.write_all(head.as_bytes()).await.unwrap();
+    let started = Instant::now();
+    let mut answer = Vec::new();
+    let mut buf = [0u8; 4096];
+    // Ten bytes every 0.6 s: never idle for the 1 s timeout, far below 1000 bytes a second.
+    while started.elapsed() < Duration::from_secs(15) {
+        if stream.write_all(&[b'x'; 10]).await.is_err() {
+            break;
+        }
+        match tokio::time::timeout(Duration::from_millis(600), stream.read(&mut buf)).await {
+            Ok(Ok(0)) | Ok(Err(_)) => break,
+            Ok(Ok(n)) => answer.extend_from_slice(&buf[..n]),
+            Err(_) => {}
+        }
+    }
+    let took = started.elapsed();
+    assert!(
+        took < Duration::from_secs(8),
+        "the trickle was held for {took:?}"
+    );
+    let answer = String::from_utf8_lossy(&answer);
+    assert!(answer.starts_with("HTTP/1.1 408"), "{answer}");
+    assert!(answer.contains("slower than the minimum"), "{answer}");
+    assert!(
+        crate::common::files_under(&service.data().join("spool")).is_empty(),
+        "the cut upload's spool file is left"
+    );
+}
+
+#[tokio::test]
+async fn a_database_removed_under_the_server_makes_it_unready_refuse_writes_and_not_restart() {
+    let mut service = crate::common::Service::start("server", &[]);
     assert_eq!(
         service.get("/readyz").await.status(),
         reqwest::StatusCode::OK
@@ -399,6 +451,33 @@ async fn a_database_removed_under_the_server_makes_it_unready_and_refuse_writes(
             .unwrap()
             .starts_with("writes are refused"),
         "{body}"
+    );
+
+    // A restart does not create an empty database over the jobs the store still holds.
+    assert!(service.process.terminate().success());
+    for suffix in ["-wal", "-shm"] {
+        let _ = std::fs::remove_file(service.data().join(format!("autorecon.db{suffix}")));
+    }
+    let output = Command::new("timeout")
+        .arg("20")
+        .arg(BIN)
+        .args(crate::common::server_args("server", service.data()))
+        .envs(service.env.iter().cloned())
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        output.status.code().is_some_and(|c| c != 0 && c != 124),
+        "{:?}: {stderr}",
+        output.status
+    );
+    assert!(
+        stderr.contains("autorecon.db does not exist") && stderr.contains("backup"),
+        "{stderr}"
+    );
+    assert!(
+        !service.data().join("autorecon.db").exists(),
+        "an empty database was created"
     );
 }
 
@@ -572,4 +651,83 @@ async fn metrics_need_the_metrics_token_when_one_is_set() {
             .unwrap()
             .contains("autorecon_queue_depth")
     );
+}
+
+/// A small tmpfs mounted for one test, unmounted when dropped.
+struct SmallDisk {
+    point: tempfile::TempDir,
+}
+
+impl SmallDisk {
+    fn mount(size: &str) -> SmallDisk {
+        let point = tempfile::tempdir().unwrap();
+        let status = Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &format!("size={size}"), "tmpfs"])
+            .arg(point.path())
+            .status()
+            .expect("mount");
+        assert!(
+            status.success(),
+            "this test fills a small tmpfs and needs to mount one: run it as root (CI does)"
+        );
+        SmallDisk { point }
+    }
+
+    fn free_bytes(&self) -> u64 {
+        let output = Command::new("df")
+            .args(["--output=avail", "-B1"])
+            .arg(self.point.path())
+            .output()
+            .unwrap();
+        String::from_utf8_lossy(&output.stdout)
+            .lines()
+            .nth(1)
+            .and_then(|l| l.trim().parse().ok())
+            .unwrap()
+    }
+}
+
+impl Drop for SmallDisk {
+    fn drop(&mut self) {
+        let _ = Command::new("umount")
+            .arg("-l")
+            .arg(self.point.path())
+            .status();
+    }
+}
+
+#[tokio::test]
+async fn a_full_disk_answers_507_keeps_nothing_and_recovers() {
+    let disk = SmallDisk::mount("16m");
+    let data = tempfile::tempdir_in(disk.point.path()).unwrap();
+    let service = crate::common::Service::start_in(data, crate::common::fast_env(), "server");
+    let clips = tempfile::tempdir().unwrap();
+    let video = crate::common::make_video(clips.path(), "clip.mp4", "640x480", 2);
+    let size = std::fs::metadata(&video).unwrap().len();
+
+    let filler = disk.point.path().join("filler");
+    let keep_free = size / 2;
+    let fill = disk.free_bytes().saturating_sub(keep_free);
+    std::fs::write(&filler, vec![0u8; fill as usize]).unwrap();
+    let refused = service.upload("video", &video, None).await;
+    assert_eq!(refused.status(), reqwest::StatusCode::INSUFFICIENT_STORAGE);
+    let body: Value = refused.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "insufficient_storage", "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("disk is full"),
+        "{body}"
+    );
+    assert!(
+        files_under(&service.data().join("spool")).is_empty(),
+        "a spool file was left"
+    );
+    assert!(files_under(&service.data().join("artifacts/jobs")).is_empty());
+    assert_eq!(crate::common::count_rows(service.data(), "jobs").await, 0);
+
+    std::fs::remove_file(&filler).unwrap();
+    let accepted = service.upload("video", &video, None).await;
+    assert_eq!(accepted.status(), reqwest::StatusCode::CREATED);
 }

@@ -8,8 +8,8 @@ use reqwest::StatusCode;
 use serde_json::Value;
 
 use crate::common::{
-    Receiver, Service, count_rows, files_under, make_blank_video, make_long_video,
-    make_scene_video, make_video, verify_signature,
+    Receiver, Service, child_processes, count_rows, files_under, make_blank_video, make_long_video,
+    make_scene_video, make_video, process_gone, verify_signature,
 };
 
 fn artifact_names(job: &Value) -> Vec<String> {
@@ -205,6 +205,93 @@ async fn cancel_stops_a_running_stage_within_seconds() {
         .await
         .unwrap();
     assert_eq!(again.status(), StatusCode::CONFLICT);
+}
+
+#[tokio::test]
+async fn shutdown_and_cancel_stop_a_training_stage_within_seconds() {
+    let service = Service::start("server", &[]);
+    let clip = make_scene_video(service.data(), 5, 20);
+    let id = service
+        .submit(&clip, r#"{"preset":"preview","iterations":200000}"#)
+        .await;
+    let training = |job: &Value| {
+        job["state"] == "running"
+            && job["stage"] == "reconstruct"
+            && job["message"].as_str().is_some_and(|m| m.contains("step"))
+    };
+    let mut first = service.spawn_worker("worker-1");
+    service
+        .wait_for(&id, Duration::from_secs(300), training)
+        .await;
+    let stages = child_processes(first.child.id(), "run-stage");
+    assert_eq!(stages.len(), 1, "one stage process: {stages:?}");
+    let asked = Instant::now();
+    let status = first.terminate();
+    let took = asked.elapsed();
+    assert!(status.success(), "{status}: {}", first.log_text());
+    assert!(
+        took < Duration::from_secs(10),
+        "the worker took {took:?} to stop"
+    );
+    assert!(
+        process_gone(stages[0]),
+        "the stage process outlived its worker"
+    );
+    service
+        .wait_for(&id, Duration::from_secs(5), |job| job["state"] == "queued")
+        .await;
+
+    let second = service.spawn_worker("worker-2");
+    service
+        .wait_for(&id, Duration::from_secs(120), training)
+        .await;
+    let stages = child_processes(second.child.id(), "run-stage");
+    assert_eq!(stages.len(), 1, "one stage process: {stages:?}");
+    let asked = Instant::now();
+    let response = service
+        .client
+        .post(service.url(&format!("/v1/jobs/{id}/cancel")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::ACCEPTED);
+    service
+        .wait_state(&id, "canceled", Duration::from_secs(10))
+        .await;
+    let took = asked.elapsed();
+    assert!(took < Duration::from_secs(5), "cancel took {took:?}");
+    let deadline = Instant::now() + Duration::from_secs(2);
+    while !process_gone(stages[0]) && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(
+        process_gone(stages[0]),
+        "the canceled stage is still running"
+    );
+}
+
+#[tokio::test]
+async fn a_stage_past_its_time_limit_fails_the_job_with_timed_out() {
+    let service = Service::start("serve", &[("AUTORECON_STAGE_TIMEOUT_SECONDS", "3")]);
+    let clip = make_scene_video(service.data(), 5, 20);
+    let id = service
+        .submit(&clip, r#"{"preset":"preview","iterations":200000}"#)
+        .await;
+    let job = service
+        .wait_state(&id, "failed", Duration::from_secs(300))
+        .await;
+    assert_eq!(job["error"]["code"], "timed_out", "{job}");
+    let message = job["error"]["message"].as_str().unwrap();
+    assert!(
+        message.contains("time limit") && message.contains("stage"),
+        "{message}"
+    );
+    let pid = service.process.child.id();
+    assert!(
+        child_processes(pid, "run-stage").is_empty(),
+        "a stage process is left"
+    );
 }
 
 #[tokio::test]
@@ -549,6 +636,30 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
         .wait_state(&first, "failed", Duration::from_secs(60))
         .await;
     assert_eq!(failed["error"]["code"], "sfm_failed", "{failed}");
+    let message = failed["error"]["message"].as_str().unwrap();
+    assert!(
+        !message.contains(" | ") && !message.contains("0x"),
+        "a tool's log in the error: {message}"
+    );
+    let logs: Vec<&Value> = failed["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|a| a["name"].as_str().unwrap().starts_with("logs/sfm/"))
+        .collect();
+    assert!(!logs.is_empty(), "the sfm logs are kept: {failed}");
+    for log in logs {
+        let response = service.get(log["url"].as_str().unwrap()).await;
+        assert_eq!(response.status(), StatusCode::OK);
+        assert!(
+            response.headers()["content-type"]
+                .to_str()
+                .unwrap()
+                .starts_with("text/plain")
+        );
+        let text = response.text().await.unwrap();
+        assert_eq!(text.len() as u64, log["size"].as_u64().unwrap());
+    }
     receiver.wait_for(1, Duration::from_secs(20)).await;
     assert!(
         worker.terminate().success(),

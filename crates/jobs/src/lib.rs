@@ -52,6 +52,31 @@ pub enum StoreError {
     Unhealthy(String),
 }
 
+impl StoreError {
+    /// The database's disk (or its quota) is full: SQLite's `SQLITE_FULL`, PostgreSQL's
+    /// `disk_full`, or an I/O error saying so.
+    pub fn is_storage_full(&self) -> bool {
+        let StoreError::Database(err) = self else {
+            return false;
+        };
+        match err {
+            sqlx::Error::Database(db) => {
+                matches!(db.code().as_deref(), Some("13" | "53100"))
+                    || db.message().contains("database or disk is full")
+            }
+            sqlx::Error::Io(io) => is_storage_full_io(io),
+            _ => false,
+        }
+    }
+}
+
+/// `ENOSPC` or `EDQUOT`.
+pub fn is_storage_full_io(err: &std::io::Error) -> bool {
+    err.kind() == std::io::ErrorKind::StorageFull
+        || err.kind() == std::io::ErrorKind::QuotaExceeded
+        || matches!(err.raw_os_error(), Some(28 | 122))
+}
+
 pub type Result<T, E = StoreError> = std::result::Result<T, E>;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -113,8 +138,8 @@ fn not_a_database(url: &str, err: sqlx::Error) -> StoreError {
     ))
 }
 
-/// The file of a `sqlite://PATH[?...]` URL (none for an in-memory database).
-fn sqlite_path(url: &str) -> Option<std::path::PathBuf> {
+/// The file of a `sqlite://PATH[?...]` URL (none for an in-memory database or another backend).
+pub fn sqlite_path(url: &str) -> Option<std::path::PathBuf> {
     let rest = url
         .strip_prefix("sqlite://")
         .or_else(|| url.strip_prefix("sqlite:"))?;

@@ -311,21 +311,7 @@ impl JobStore {
         if held.rows_affected() == 0 {
             return Err(StoreError::LeaseLost(job_id.to_string()));
         }
-        for artifact in artifacts {
-            sqlx::query(
-                "INSERT INTO artifacts (job_id, name, object_key, size, content_type, stage) \
-                 VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (job_id, name) DO UPDATE SET \
-                 object_key = $3, size = $4, content_type = $5, stage = $6",
-            )
-            .bind(job_id)
-            .bind(&artifact.name)
-            .bind(&artifact.object_key)
-            .bind(i64::try_from(artifact.size).unwrap_or(i64::MAX))
-            .bind(&artifact.content_type)
-            .bind(stage.as_str())
-            .execute(&mut *tx)
-            .await?;
-        }
+        insert_artifacts(&mut tx, job_id, stage, artifacts).await?;
         sqlx::query(
             "UPDATE stage_runs SET finished_at = $1, outcome = 'succeeded' \
              WHERE job_id = $2 AND stage = $3 AND attempt = $4",
@@ -346,6 +332,32 @@ impl JobStore {
             Some(worker),
         )
         .await?;
+        tx.commit().await?;
+        Ok(())
+    }
+
+    /// Lists files of a stage that did not complete (its tools' logs) as artifacts of the
+    /// job the worker holds.
+    pub async fn add_artifacts(
+        &self,
+        job_id: &str,
+        worker: &str,
+        stage: api::Stage,
+        artifacts: &[NewArtifact],
+    ) -> Result<()> {
+        let mut tx = self.pool.begin().await?;
+        let held = sqlx::query(
+            "UPDATE jobs SET updated_at = $1 WHERE id = $2 AND lease_owner = $3 AND state = 'running'",
+        )
+        .bind(now_ms())
+        .bind(job_id)
+        .bind(worker)
+        .execute(&mut *tx)
+        .await?;
+        if held.rows_affected() == 0 {
+            return Err(StoreError::LeaseLost(job_id.to_string()));
+        }
+        insert_artifacts(&mut tx, job_id, stage, artifacts).await?;
         tx.commit().await?;
         Ok(())
     }
@@ -589,5 +601,29 @@ async fn close_open_stage_runs(
     .bind(before_attempt.map_or(i64::MAX, i64::from))
     .execute(&mut **tx)
     .await?;
+    Ok(())
+}
+
+async fn insert_artifacts(
+    tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+    job_id: &str,
+    stage: api::Stage,
+    artifacts: &[NewArtifact],
+) -> Result<()> {
+    for artifact in artifacts {
+        sqlx::query(
+            "INSERT INTO artifacts (job_id, name, object_key, size, content_type, stage) \
+             VALUES ($1, $2, $3, $4, $5, $6) ON CONFLICT (job_id, name) DO UPDATE SET \
+             object_key = $3, size = $4, content_type = $5, stage = $6",
+        )
+        .bind(job_id)
+        .bind(&artifact.name)
+        .bind(&artifact.object_key)
+        .bind(i64::try_from(artifact.size).unwrap_or(i64::MAX))
+        .bind(&artifact.content_type)
+        .bind(stage.as_str())
+        .execute(&mut **tx)
+        .await?;
+    }
     Ok(())
 }

@@ -505,3 +505,41 @@ async fn sqlite_two_pools_claim_each_job_once() {
     assert_eq!(seen.len(), 60);
     assert_eq!(unique.len(), 60);
 }
+
+#[tokio::test]
+async fn a_full_database_disk_is_told_apart_from_other_faults() {
+    use sqlx::Connection;
+
+    let dir = tempfile::tempdir().unwrap();
+    sqlx::any::install_default_drivers();
+    let url = format!(
+        "sqlite://{}?mode=rwc",
+        dir.path().join("small.db").display()
+    );
+    let mut conn = sqlx::AnyConnection::connect(&url).await.unwrap();
+    sqlx::query("PRAGMA max_page_count = 8")
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    sqlx::query("CREATE TABLE blobs (data BLOB)")
+        .execute(&mut conn)
+        .await
+        .unwrap();
+    let mut full = None;
+    for _ in 0..64 {
+        let written = sqlx::query("INSERT INTO blobs (data) VALUES (zeroblob(4096))")
+            .execute(&mut conn)
+            .await;
+        if let Err(err) = written {
+            full = Some(err);
+            break;
+        }
+    }
+    let err = autorecon_jobs::StoreError::Database(full.expect("the database filled up"));
+    assert!(err.is_storage_full(), "{err}");
+    let other = sqlx::query("SELECT * FROM no_such_table")
+        .execute(&mut conn)
+        .await
+        .unwrap_err();
+    assert!(!autorecon_jobs::StoreError::Database(other).is_storage_full());
+}

@@ -363,4 +363,78 @@ mod tests {
         assert!(!has_image_extension("png"));
         assert!(!has_image_extension("a.png.txt"));
     }
+
+    /// Small limits, so that a case that passes them cannot make a test slow.
+    fn small_limits() -> ZipLimits {
+        ZipLimits {
+            max_entries: 64,
+            max_entry_bytes: 64 * 1024,
+            max_total_bytes: 256 * 1024,
+        }
+    }
+
+    /// Inspects `bytes` as an upload is inspected, then extracts every image entry the scan
+    /// accepts: any outcome but a panic or an allocation past the limits is fine.
+    fn inspect_and_extract(bytes: Vec<u8>) {
+        let limits = small_limits();
+        let Ok(mut archive) = ZipArchive::new(std::io::Cursor::new(bytes)) else {
+            return;
+        };
+        let Ok(entries) = scan(&archive, &limits) else {
+            return;
+        };
+        let mut total = 0;
+        for entry in &entries {
+            if let Ok(data) = read_entry(&mut archive, entry, &limits, &mut total) {
+                assert!(data.len() as u64 <= limits.max_entry_bytes);
+            }
+        }
+        assert!(total <= limits.max_total_bytes);
+    }
+
+    fn real_zip(files: &[(String, Vec<u8>, bool)]) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        let mut writer = zip::ZipWriter::new(&mut out);
+        for (name, data, deflate) in files {
+            let method = if *deflate {
+                CompressionMethod::Deflated
+            } else {
+                CompressionMethod::Stored
+            };
+            let options = zip::write::SimpleFileOptions::default().compression_method(method);
+            if writer.start_file(name.as_str(), options).is_ok() {
+                let _ = std::io::Write::write_all(&mut writer, data);
+            }
+        }
+        let _ = writer.finish();
+        out.into_inner()
+    }
+
+    proptest::proptest! {
+        /// Any bytes: refused or inspected, never a panic.
+        #[test]
+        fn any_bytes_inspect_or_fail_cleanly(bytes in proptest::collection::vec(proptest::num::u8::ANY, 0..4096)) {
+            inspect_and_extract(bytes);
+        }
+
+        /// A real archive of frames with some of its bytes overwritten: headers, sizes, offsets
+        /// and compressed streams all see hostile values.
+        #[test]
+        fn damaged_real_archives_inspect_or_fail_cleanly(
+            files in proptest::collection::vec(
+                ("[a-z./]{1,12}(png|jpg|txt)", proptest::collection::vec(proptest::num::u8::ANY, 0..2048), proptest::bool::ANY),
+                1..6,
+            ),
+            damage in proptest::collection::vec((proptest::num::usize::ANY, proptest::num::u8::ANY), 0..16),
+        ) {
+            let mut bytes = real_zip(&files);
+            let len = bytes.len();
+            for (at, value) in damage {
+                if len > 0 {
+                    bytes[at % len] = value;
+                }
+            }
+            inspect_and_extract(bytes);
+        }
+    }
 }

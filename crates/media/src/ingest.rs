@@ -436,6 +436,14 @@ fn decode_image(data: &[u8], name: &str) -> Result<RgbImage, MediaError> {
         Ok(image)
     };
     match decode() {
+        Ok(image) if image.width().min(image.height()) < crate::probe::MIN_FRAME_SIDE => {
+            Err(MediaError::invalid(format!(
+                "the zip entry {name:?} is {}x{}, smaller than {} pixels a side: upload the original photos, not thumbnails",
+                image.width(),
+                image.height(),
+                crate::probe::MIN_FRAME_SIDE
+            )))
+        }
         Ok(image) => Ok(image.into_rgb8()),
         Err(ImageError::Limits(err)) => Err(MediaError::invalid(format!(
             "the zip entry {name:?} is too large to decode ({}): use images of at most {MAX_IMAGE_SIDE} pixels a side",

@@ -19,5 +19,5 @@ pub use ingest::{
     IngestOptions, IngestReport, IngestedFrame, NoProgress, Progress, ingest_images_zip,
     ingest_images_zip_with_limits, ingest_video,
 };
-pub use probe::{ProbeLimits, VideoInfo, probe_video};
+pub use probe::{MIN_FRAME_SIDE, ProbeLimits, VideoInfo, probe_video};
 pub use process::check_tools;

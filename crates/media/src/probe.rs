@@ -16,6 +16,10 @@ pub(crate) const FORMAT_WHITELIST: &str = "mov,mp4,m4a,3gp,3g2,mj2,matroska,webm
 const ACCEPTED_FORMATS: [&str; 3] = ["mov,mp4,m4a,3gp,3g2,mj2", "matroska,webm", "avi"];
 const ACCEPTED_HINT: &str = "upload a video in mp4, mov, mkv, webm or avi";
 
+/// The smallest frame side accepted, in pixels: below it no feature detector finds anything to
+/// match.
+pub const MIN_FRAME_SIDE: u32 = 16;
+
 /// Bounds on what a video may be before any decoding starts.
 #[derive(Debug, Clone)]
 pub struct ProbeLimits {
@@ -167,6 +171,11 @@ fn check(parsed: ProbeOutput, limits: &ProbeLimits) -> Result<Probed, MediaError
     }
     if stream.rotation().rem_euclid(180) == 90 {
         std::mem::swap(&mut width, &mut height);
+    }
+    if width.min(height) < MIN_FRAME_SIDE {
+        return Err(MediaError::invalid(format!(
+            "the video is {width}x{height}, smaller than {MIN_FRAME_SIDE} pixels a side: upload the original recording, not a thumbnail"
+        )));
     }
     if width > limits.max_width || height > limits.max_height {
         return Err(MediaError::invalid(format!(

@@ -370,10 +370,34 @@ fn zip_with_too_few_images() {
 }
 
 #[test]
+fn zip_of_thumbnails_is_refused_naming_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("frames.zip");
+    let tiny = png(&checker(8, 8, 0, 50));
+    zip(
+        &input,
+        &[
+            Entry::File("a.png", tiny.clone()),
+            Entry::File("b.png", tiny.clone()),
+            Entry::File("c.png", tiny),
+        ],
+    );
+    let out = dir.path().join("out");
+    let err =
+        ingest_images_zip(&input, &out, &IngestOptions::default(), &mut NoProgress).unwrap_err();
+    let message = err.to_string();
+    assert!(
+        err.is_user_error() && message.contains("8x8") && message.contains("16 pixels"),
+        "{message}"
+    );
+    assert_no_output(&out);
+}
+
+#[test]
 fn zip_with_undecodable_image() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("frames.zip");
-    let good = png(&checker(8, 8, 0, 50));
+    let good = png(&checker(32, 32, 0, 50));
     zip(
         &input,
         &[

@@ -167,6 +167,17 @@ fn limits_are_enforced() {
 }
 
 #[test]
+fn a_thumbnail_sized_video_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = video(dir.path(), "tiny.mp4", "color=c=gray:s=2x2:r=10:d=1", &[]);
+    let message = invalid_message(probe_video(&path, &ProbeLimits::default()));
+    assert!(
+        message.contains("2x2") && message.contains("16 pixels"),
+        "{message}"
+    );
+}
+
+#[test]
 fn missing_file_is_not_a_user_error() {
     let err = probe_video("/nonexistent/a.mp4".as_ref(), &ProbeLimits::default()).unwrap_err();
     assert!(matches!(err, MediaError::Io(_)), "{err:?}");

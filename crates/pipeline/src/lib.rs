@@ -217,7 +217,7 @@ pub fn stage_dir(work_dir: &Path, stage: Stage) -> PathBuf {
 }
 
 /// Bounds on the work one job may cause.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Limits {
     /// Time limit of each external tool call.
     pub tool_timeout: Duration,
@@ -290,6 +290,7 @@ pub fn content_type_for(name: &str) -> &'static str {
         "glb" => "model/gltf-binary",
         "zip" => "application/zip",
         "mp4" => "video/mp4",
+        "log" | "txt" => "text/plain; charset=utf-8",
         _ => "application/octet-stream",
     }
 }

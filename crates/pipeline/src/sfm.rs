@@ -162,6 +162,19 @@ fn stage_error(err: SfmError) -> StageError {
             code: ErrorCode::InvalidInput,
             message,
         },
+        SfmError::Tool { step, message } => StageError::Input {
+            code: ErrorCode::SfmFailed,
+            message: format!(
+                "structure from motion failed: colmap {step} {message}, kept with the job's logs: \
+                 film a slower walk around the object with more overlap and texture, or report it if the clip is good"
+            ),
+        },
+        SfmError::Timeout { step, seconds } => StageError::Input {
+            code: ErrorCode::TimedOut,
+            message: format!(
+                "structure from motion took too long: colmap {step} ran past its limit of {seconds} s: upload fewer frames or a shorter clip"
+            ),
+        },
         SfmError::Canceled => StageError::Stopped,
         other => StageError::internal("sfm", other),
     }

@@ -284,24 +284,16 @@ pub(crate) fn run_step(
     };
     let status = outcome?;
     if !status.success() {
-        let last: Vec<&String> = tail
-            .iter()
-            .rev()
-            .take(8)
-            .collect::<Vec<_>>()
-            .into_iter()
-            .rev()
-            .collect();
+        let start = tail.len().saturating_sub(8);
+        tracing::warn!(
+            command = step.command,
+            %status,
+            tail = tail[start..].join(" | "),
+            "colmap step failed"
+        );
         return Err(SfmError::Tool {
             step: step.command.to_string(),
-            message: format!(
-                "exited with {status} (log: logs/{}.log): {}",
-                step.command,
-                last.iter()
-                    .map(|s| s.as_str())
-                    .collect::<Vec<_>>()
-                    .join(" | ")
-            ),
+            message: format!("exited with {status} (its log: logs/{}.log)", step.command),
         });
     }
     progress.report(step.range.1, step.label);
