@@ -185,9 +185,8 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
     let mut workers = vec![spawn(&service), spawn(&service)];
     let mut killed = 0;
     let mut orphans = Vec::new();
-    let mut finished = Vec::new();
     let deadline = started + Duration::from_secs(240 * jobs as u64 + 120);
-    loop {
+    let finished = loop {
         let mut done = Vec::new();
         for id in &ids {
             let job = service.get_json(&format!("/v1/jobs/{id}")).await;
@@ -199,8 +198,7 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
             }
         }
         if done.len() == ids.len() {
-            finished = done;
-            break;
+            break done;
         }
         assert!(
             std::time::Instant::now() < deadline,
@@ -217,7 +215,7 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
             workers[victim] = spawn(&service);
         }
         tokio::time::sleep(Duration::from_millis(500 + next_random(2500))).await;
-    }
+    };
     let seconds = started.elapsed().as_secs_f64();
     for mut worker in workers {
         assert!(worker.terminate().success());
