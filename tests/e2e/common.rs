@@ -274,6 +274,23 @@ impl Service {
     }
 
     /// `POST /v1/jobs` with `form` as it is, under the service's key.
+    pub async fn cancel(&self, id: &str) -> reqwest::Response {
+        self.client
+            .post(self.url(&format!("/v1/jobs/{id}/cancel")))
+            .bearer_auth(&self.key)
+            .send()
+            .await
+            .unwrap()
+    }
+
+    /// `host:port` of the API, for tests that speak raw TCP.
+    pub fn address(&self) -> String {
+        self.base
+            .trim_start_matches("http://")
+            .trim_end_matches('/')
+            .to_string()
+    }
+
     pub async fn post_form(&self, form: reqwest::multipart::Form) -> reqwest::Response {
         self.client
             .post(self.url("/v1/jobs"))

@@ -318,11 +318,7 @@ async fn idle_and_excess_connections_cannot_starve_the_server() {
             ("AUTORECON_MAX_CONNECTIONS", "4"),
         ],
     );
-    let address = service
-        .url("")
-        .trim_start_matches("http://")
-        .trim_end_matches('/')
-        .to_string();
+    let address = service.address();
     // Four connections that never finish their request head hold every slot.
     let mut idle = Vec::new();
     for _ in 0..4 {
@@ -373,11 +369,7 @@ async fn a_body_trickled_just_inside_the_idle_timeout_is_cut_off() {
             ("AUTORECON_MIN_BODY_BYTES_PER_SECOND", "1000"),
         ],
     );
-    let address = service
-        .url("")
-        .trim_start_matches("http://")
-        .trim_end_matches('/')
-        .to_string();
+    let address = service.address();
     let mut stream = tokio::net::TcpStream::connect(&address).await.unwrap();
     let head = format!(
         "POST /v1/jobs HTTP/1.1\r\nHost: autorecon\r\nAuthorization: Bearer {}\r\n\

@@ -175,13 +175,7 @@ async fn cancel_stops_a_running_stage_within_seconds() {
         })
         .await;
     let asked = Instant::now();
-    let response = service
-        .client
-        .post(service.url(&format!("/v1/jobs/{id}/cancel")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+    let response = service.cancel(&id).await;
     assert_eq!(response.status(), StatusCode::ACCEPTED);
     let job = service
         .wait_state(&id, "canceled", Duration::from_secs(10))
@@ -197,13 +191,7 @@ async fn cancel_stops_a_running_stage_within_seconds() {
     assert_eq!(event["type"], "job.canceled");
     verify_signature(&service.webhook_secret, &hooks[0]);
 
-    let again = service
-        .client
-        .post(service.url(&format!("/v1/jobs/{id}/cancel")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+    let again = service.cancel(&id).await;
     assert_eq!(again.status(), StatusCode::CONFLICT);
 }
 
@@ -248,13 +236,7 @@ async fn shutdown_and_cancel_stop_a_training_stage_within_seconds() {
     let stages = child_processes(second.child.id(), "run-stage");
     assert_eq!(stages.len(), 1, "one stage process: {stages:?}");
     let asked = Instant::now();
-    let response = service
-        .client
-        .post(service.url(&format!("/v1/jobs/{id}/cancel")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+    let response = service.cancel(&id).await;
     assert_eq!(response.status(), StatusCode::ACCEPTED);
     service
         .wait_state(&id, "canceled", Duration::from_secs(10))
@@ -645,7 +627,7 @@ async fn queued_jobs_and_webhook_retries_survive_a_restart() {
         .as_array()
         .unwrap()
         .iter()
-        .filter(|a| a["name"].as_str().unwrap().starts_with("logs/sfm/"))
+        .filter(|a| a["name"].as_str().unwrap().starts_with("logs/"))
         .collect();
     assert!(!logs.is_empty(), "the sfm logs are kept: {failed}");
     for log in logs {

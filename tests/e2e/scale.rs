@@ -166,7 +166,13 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
     let stores = ScaleStores::new("soak_with_workers_killed_at_random").await;
     let mut env = stores.env.clone();
     env.push(("AUTORECON_MAX_ATTEMPTS".into(), "10".into()));
-    let service = Service::start_in(tempfile::tempdir().unwrap(), env, "server");
+    let mut service = Service::start_in(tempfile::tempdir().unwrap(), env.clone(), "server");
+    (service.key, _) = crate::common::create_key(
+        service.data(),
+        &env,
+        "soak",
+        &["--max-active-jobs", "0", "--rate", "0"],
+    );
     let scene = make_scene_video(service.data(), 11, 16);
     let started = std::time::Instant::now();
     let mut ids = Vec::new();
@@ -206,7 +212,8 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
             done.len(),
             ids.len()
         );
-        if killed < kills && next_random(4) == 0 {
+        // About one kill every 14 s, so that they fall across the whole run.
+        if killed < kills && next_random(8) == 0 {
             let victim = next_random(2) as usize;
             let pid = workers[victim].child.id();
             orphans.extend(child_processes(pid, "run-stage"));

@@ -294,10 +294,12 @@ impl Worker {
             Err(Ended::Stopped) if flags.lost.load(Ordering::Relaxed) => None,
             Err(Ended::Stopped) if flags.cancel.load(Ordering::Relaxed) => Some(Finish::Canceled),
             Err(Ended::Stopped) => {
-                if let Err(err) = self.store.release(&job.id, &worker).await {
-                    tracing::warn!(job_id = %job.id, error = %err, "cannot release the job");
+                match self.store.release(&job.id, &worker).await {
+                    Ok(()) => tracing::info!(job_id = %job.id, "job released for another worker"),
+                    Err(err) => {
+                        tracing::warn!(job_id = %job.id, error = %err, "cannot release the job: another worker takes it over when its lease runs out")
+                    }
                 }
-                tracing::info!(job_id = %job.id, "job released for another worker");
                 None
             }
             Err(Ended::Failed { code, message }) => Some(Finish::Failed { code, message }),
@@ -586,9 +588,10 @@ impl Worker {
 }
 
 impl Worker {
-    /// Stores what a failed stage's tools wrote to its `logs/` folder and lists it as
-    /// `logs/<stage>/<file>`, so that the job's error can point at the logs instead of
-    /// quoting them. A log that cannot be stored is only logged here.
+    /// Stores what a failed stage's tools wrote to its `logs/` folder and lists it under the
+    /// same name (`logs/<file>`: a job fails at one stage, so the names cannot meet), so that
+    /// the job's error can point at the logs instead of quoting them. A log that cannot be
+    /// stored is only logged here.
     async fn publish_failure_logs(&self, job: &JobRecord, stage: Stage, work_dir: &Path) {
         let logs = pipeline::stage_dir(work_dir, stage).join("logs");
         if !tokio::fs::try_exists(&logs).await.unwrap_or(false) {
@@ -607,7 +610,7 @@ impl Worker {
             .filter_map(|object| {
                 let file = object.key.strip_prefix(&format!("{prefix}/"))?.to_string();
                 Some(NewArtifact {
-                    name: format!("logs/{}/{file}", stage.as_str()),
+                    name: format!("logs/{file}"),
                     content_type: pipeline::content_type_for(&file).to_string(),
                     object_key: object.key,
                     size: object.size,

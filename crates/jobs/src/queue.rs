@@ -300,17 +300,7 @@ impl JobStore {
     ) -> Result<()> {
         let now = now_ms();
         let mut tx = self.pool.begin().await?;
-        let held = sqlx::query(
-            "UPDATE jobs SET updated_at = $1 WHERE id = $2 AND lease_owner = $3 AND state = 'running'",
-        )
-        .bind(now)
-        .bind(job_id)
-        .bind(worker)
-        .execute(&mut *tx)
-        .await?;
-        if held.rows_affected() == 0 {
-            return Err(StoreError::LeaseLost(job_id.to_string()));
-        }
+        touch_held(&mut tx, job_id, worker, now).await?;
         insert_artifacts(&mut tx, job_id, stage, artifacts).await?;
         sqlx::query(
             "UPDATE stage_runs SET finished_at = $1, outcome = 'succeeded' \
@@ -346,17 +336,7 @@ impl JobStore {
         artifacts: &[NewArtifact],
     ) -> Result<()> {
         let mut tx = self.pool.begin().await?;
-        let held = sqlx::query(
-            "UPDATE jobs SET updated_at = $1 WHERE id = $2 AND lease_owner = $3 AND state = 'running'",
-        )
-        .bind(now_ms())
-        .bind(job_id)
-        .bind(worker)
-        .execute(&mut *tx)
-        .await?;
-        if held.rows_affected() == 0 {
-            return Err(StoreError::LeaseLost(job_id.to_string()));
-        }
+        touch_held(&mut tx, job_id, worker, now_ms()).await?;
         insert_artifacts(&mut tx, job_id, stage, artifacts).await?;
         tx.commit().await?;
         Ok(())
@@ -601,6 +581,28 @@ async fn close_open_stage_runs(
     .bind(before_attempt.map_or(i64::MAX, i64::from))
     .execute(&mut **tx)
     .await?;
+    Ok(())
+}
+
+/// Touches the job the worker holds (the write that starts the transaction), or
+/// [`StoreError::LeaseLost`].
+async fn touch_held(
+    tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+    job_id: &str,
+    worker: &str,
+    now: i64,
+) -> Result<()> {
+    let held = sqlx::query(
+        "UPDATE jobs SET updated_at = $1 WHERE id = $2 AND lease_owner = $3 AND state = 'running'",
+    )
+    .bind(now)
+    .bind(job_id)
+    .bind(worker)
+    .execute(&mut **tx)
+    .await?;
+    if held.rows_affected() == 0 {
+        return Err(StoreError::LeaseLost(job_id.to_string()));
+    }
     Ok(())
 }
 

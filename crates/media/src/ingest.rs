@@ -30,6 +30,9 @@ pub struct IngestOptions {
     /// The time each ffmpeg run may take.
     pub timeout: Duration,
     pub probe: ProbeLimits,
+    /// Where the stderr of an ffmpeg run that failed is kept (`ffmpeg-<pass>.log`); the error
+    /// names the file instead of quoting it.
+    pub log_dir: Option<PathBuf>,
 }
 
 impl Default for IngestOptions {
@@ -40,6 +43,7 @@ impl Default for IngestOptions {
             min_frames: 3,
             timeout: Duration::from_secs(600),
             probe: ProbeLimits::default(),
+            log_dir: None,
         }
     }
 }
@@ -141,7 +145,7 @@ pub fn ingest_video(
             Ok(())
         },
     )?;
-    check_decode(&scanned, input)?;
+    check_decode(&scanned, input, opts, "scan")?;
     let decoded = sharpness.len();
     if decoded == 0 {
         return Err(MediaError::invalid(
@@ -197,7 +201,7 @@ pub fn ingest_video(
             Ok(())
         },
     )?;
-    check_decode(&written, input)?;
+    check_decode(&written, input, opts, "decode")?;
     if frames.len() != chosen.len() {
         return Err(MediaError::Tool {
             tool: FFMPEG,
@@ -376,12 +380,16 @@ fn sum_expression(mut terms: Vec<String>) -> String {
     terms.join("+")
 }
 
-fn check_decode(streamed: &Streamed, input: &Path) -> Result<(), MediaError> {
+fn check_decode(
+    streamed: &Streamed,
+    input: &Path,
+    opts: &IngestOptions,
+    pass: &str,
+) -> Result<(), MediaError> {
     if !streamed.status.success() {
-        let reason = process::reason(
-            &streamed.stderr,
-            &process::file_url(input).to_string_lossy(),
-        );
+        let url = process::file_url(input).to_string_lossy().into_owned();
+        let reason = process::reason(&streamed.stderr, &url);
+        let log = keep_log(opts, pass, &streamed.stderr.replace(&url, "input"));
         let damaged = [
             "Invalid data",
             "partial file",
@@ -392,12 +400,12 @@ fn check_decode(streamed: &Streamed, input: &Path) -> Result<(), MediaError> {
         .any(|sign| streamed.stderr.contains(sign));
         return Err(if damaged {
             MediaError::invalid(format!(
-                "the video could not be decoded ({reason}): export it again or upload another file"
+                "the video could not be decoded ({reason}{log}): export it again or upload another file"
             ))
         } else {
             MediaError::Tool {
                 tool: FFMPEG,
-                message: format!("exited with {} ({reason})", streamed.status),
+                message: format!("exited with {} ({reason}{log})", streamed.status),
             }
         });
     }
@@ -408,6 +416,23 @@ fn check_decode(streamed: &Streamed, input: &Path) -> Result<(), MediaError> {
         });
     }
     Ok(())
+}
+
+/// Writes a failed run's stderr to `log_dir/ffmpeg-<pass>.log`; returns `; its log:
+/// logs/...` for the message, or nothing when there is no log folder or it cannot be
+/// written.
+fn keep_log(opts: &IngestOptions, pass: &str, stderr: &str) -> String {
+    let Some(dir) = &opts.log_dir else {
+        return String::new();
+    };
+    let name = format!("ffmpeg-{pass}.log");
+    match fs::create_dir_all(dir).and_then(|()| fs::write(dir.join(&name), stderr)) {
+        Ok(()) => format!("; its log: logs/{name}"),
+        Err(err) => {
+            tracing::warn!(error = %err, dir = %dir.display(), "cannot keep the ffmpeg log");
+            String::new()
+        }
+    }
 }
 
 fn decode_image(data: &[u8], name: &str) -> Result<RgbImage, MediaError> {
@@ -586,5 +611,22 @@ mod tests {
             }
         }
         widest.max(stack[0])
+    }
+
+    #[test]
+    fn a_failed_run_s_log_is_kept_and_named_only_with_a_log_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let without = IngestOptions::default();
+        assert_eq!(keep_log(&without, "scan", "boom"), "");
+        let with = IngestOptions {
+            log_dir: Some(dir.path().join("logs")),
+            ..IngestOptions::default()
+        };
+        assert_eq!(
+            keep_log(&with, "scan", "line one\nboom\n"),
+            "; its log: logs/ffmpeg-scan.log"
+        );
+        let kept = fs::read_to_string(dir.path().join("logs/ffmpeg-scan.log")).unwrap();
+        assert_eq!(kept, "line one\nboom\n");
     }
 }

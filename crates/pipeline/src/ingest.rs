@@ -38,6 +38,7 @@ pub(crate) fn run(
             max_height: ctx.limits.max_side,
             ..Default::default()
         },
+        log_dir: Some(dir.join("logs")),
         ..Default::default()
     };
     let mut adapter = Adapter(progress);

@@ -165,8 +165,8 @@ fn stage_error(err: SfmError) -> StageError {
         SfmError::Tool { step, message } => StageError::Input {
             code: ErrorCode::SfmFailed,
             message: format!(
-                "structure from motion failed: colmap {step} {message}, kept with the job's logs: \
-                 film a slower walk around the object with more overlap and texture, or report it if the clip is good"
+                "structure from motion failed: colmap {step} {message}: film a slower walk around \
+                 the object with more overlap and texture, or report it if the clip is good"
             ),
         },
         SfmError::Timeout { step, seconds } => StageError::Input {
