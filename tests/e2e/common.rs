@@ -141,6 +141,21 @@ impl Process {
     pub fn log_text(&self) -> String {
         std::fs::read_to_string(&self.log).unwrap_or_default()
     }
+
+    /// Waits until the process has logged `line` (a SIGTERM before it listens for one ends
+    /// it the default way).
+    pub fn wait_logged(&self, line: &str, timeout: Duration) {
+        let deadline = Instant::now() + timeout;
+        while !self.log_text().contains(line) {
+            assert!(
+                Instant::now() < deadline,
+                "{} did not log {line:?} within {timeout:?}:\n{}",
+                self.name,
+                self.log_text()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
 }
 
 impl Drop for Process {

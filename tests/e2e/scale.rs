@@ -225,7 +225,9 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
     };
     let seconds = started.elapsed().as_secs_f64();
     for mut worker in workers {
-        assert!(worker.terminate().success());
+        worker.wait_logged("worker started", Duration::from_secs(30));
+        let status = worker.terminate();
+        assert!(status.success(), "{status}: {}", worker.log_text());
     }
 
     let mut succeeded = 0;
@@ -270,12 +272,14 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
 
     // A worker starting on the shared scratch folder clears what killed ones left.
     let mut last = spawn(&service);
+    last.wait_logged("worker started", Duration::from_secs(30));
     let scratch = service.data().join("work");
     let deadline = std::time::Instant::now() + Duration::from_secs(20);
     while scratch_dirs(&scratch) > 0 && std::time::Instant::now() < deadline {
         tokio::time::sleep(Duration::from_millis(200)).await;
     }
-    assert!(last.terminate().success());
+    let status = last.terminate();
+    assert!(status.success(), "{status}: {}", last.log_text());
     assert_eq!(scratch_dirs(&scratch), 0, "scratch folders left");
     assert!(
         crate::common::files_under(&service.data().join("spool")).is_empty(),

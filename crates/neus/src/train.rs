@@ -83,6 +83,10 @@ pub struct TrainConfig {
     /// field off the object's lower part (not annealed).
     #[serde(default)]
     pub ground_keep_out_weight: f64,
+    /// The keep-out also acts at the step's random domain points that the SDF puts inside
+    /// the object, not only at foreground prior points.
+    #[serde(default)]
+    pub ground_keep_out_inside: bool,
     /// Weight of `L_free`, by how much the SDF falls short of `free_space_margin` (normalised
     /// units) at `prior_points` random points of the free segments a step (not annealed;
     /// 0: off).
@@ -131,6 +135,7 @@ impl Default for TrainConfig {
             prior_points: 1024,
             opacity_weight: 0.01,
             ground_keep_out_weight: 0.1,
+            ground_keep_out_inside: false,
             free_space_weight: 0.0,
             free_space_margin: 0.0,
             inv_s_cap_start: 0.0,
@@ -447,8 +452,8 @@ impl Trainer {
         let r = rays.len();
         let target = Tensor::from_vec(target, (r, 3), &device)?;
         // The SDF at the eikonal and prior points is evaluated in the rendering's pass.
-        let eik_points = self.random_domain_points(c.eikonal_points);
-        let eik_points = Tensor::from_vec(eik_points, (c.eikonal_points, 3), &device)?;
+        let eik_host = self.random_domain_points(c.eikonal_points);
+        let eik_points = Tensor::from_vec(eik_host.clone(), (c.eikonal_points, 3), &device)?;
         let with_laplacian = c.curvature_weight > 0.0;
         let mut extra = vec![difference_points(
             &eik_points,
@@ -536,7 +541,22 @@ impl Trainer {
         }
         let mut ground_keep_out = 0f32;
         if c.ground_keep_out_weight > 0.0 && self.model.ground.is_some() {
-            let points = self.foreground_prior_positions(c.prior_points);
+            let mut points = self.foreground_prior_positions(c.prior_points);
+            if c.ground_keep_out_inside {
+                let shifts = difference_shifts(with_laplacian);
+                let sdf: Vec<f32> = extra_sdf
+                    .narrow(0, 0, eik_count)?
+                    .detach()
+                    .reshape((shifts, c.eikonal_points))?
+                    .mean(0)?
+                    .to_vec1()?;
+                points.extend(
+                    sdf.iter()
+                        .zip(eik_host.chunks_exact(3))
+                        .filter(|(s, _)| **s < 0.0)
+                        .map(|(_, p)| [p[0], p[1], p[2]]),
+                );
+            }
             if let Some(opacity) = self.model.ground_opacity(&points)? {
                 let term = opacity.mean_all()?;
                 ground_keep_out = term.to_scalar()?;
