@@ -162,11 +162,11 @@ fn stage_error(err: SfmError) -> StageError {
             code: ErrorCode::InvalidInput,
             message,
         },
-        SfmError::Tool { step, message } => StageError::Input {
+        err @ SfmError::Exited { .. } => StageError::Input {
             code: ErrorCode::SfmFailed,
             message: format!(
-                "structure from motion failed: colmap {step} {message}: film a slower walk around \
-                 the object with more overlap and texture, or report it if the clip is good"
+                "structure from motion failed: {err}: film a slower walk around the object with \
+                 more overlap and texture, or report it if the clip is good"
             ),
         },
         SfmError::Timeout { step, seconds } => StageError::Input {

@@ -20,6 +20,14 @@ pub enum SfmError {
     Canceled,
     #[error("colmap {step} failed: {message}")]
     Tool { step: String, message: String },
+    /// A COLMAP step ran and exited with an error; its whole output is in `logs/<step>.log`.
+    #[error("colmap {step} exited with {status} (its log: logs/{step}.log)")]
+    Exited {
+        step: String,
+        status: String,
+        /// The last lines it wrote, for telling its failures apart (not for messages).
+        log_tail: Vec<String>,
+    },
     #[error("invalid input: {0}")]
     Input(String),
     #[error(transparent)]
@@ -32,9 +40,11 @@ impl SfmError {
     /// The job error code this maps to.
     pub fn code(&self) -> &'static str {
         match self {
-            SfmError::Failed { .. } | SfmError::TooFewFrames { .. } => "sfm_failed",
+            SfmError::Failed { .. } | SfmError::TooFewFrames { .. } | SfmError::Exited { .. } => {
+                "sfm_failed"
+            }
             SfmError::Canceled => "canceled",
-            SfmError::Timeout { .. } => "timeout",
+            SfmError::Timeout { .. } => "timed_out",
             SfmError::Input(_) => "invalid_input",
             _ => "internal",
         }

@@ -596,9 +596,11 @@ pub fn run_sfm(
             ) {
                 Ok(_) => {}
                 // COLMAP's mapper exits with an error when no two frames share matches.
-                Err(SfmError::Tool { message, .. })
-                    if message.contains("No images with matches")
-                        || message.contains("failed to create sparse model") =>
+                Err(SfmError::Exited { log_tail, .. })
+                    if log_tail.iter().any(|line| {
+                        line.contains("No images with matches")
+                            || line.contains("failed to create sparse model")
+                    }) =>
                 {
                     return Err(SfmError::Failed {
                         registered: 0,

@@ -291,9 +291,10 @@ pub(crate) fn run_step(
             tail = tail[start..].join(" | "),
             "colmap step failed"
         );
-        return Err(SfmError::Tool {
+        return Err(SfmError::Exited {
             step: step.command.to_string(),
-            message: format!("exited with {status} (its log: logs/{}.log)", step.command),
+            status: status.to_string(),
+            log_tail: tail[start..].to_vec(),
         });
     }
     progress.report(step.range.1, step.label);
