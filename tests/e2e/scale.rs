@@ -140,6 +140,10 @@ fn soak_setting(name: &str, default: usize) -> usize {
         .unwrap_or(default)
 }
 
+/// Wall seconds a job of the soak takes on two workers of this 2-core machine (20 jobs in
+/// about 1,100 s), for spreading the kills.
+const SOAK_SECONDS_PER_JOB: u64 = 28;
+
 /// The codes a job of the soak may fail with: what the capture or the attempts explain.
 const SOAK_FAILURE_CODES: &[&str] = &[
     "sfm_failed",
@@ -190,6 +194,10 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
     };
     let mut workers = vec![spawn(&service), spawn(&service)];
     let mut killed = 0;
+    let share_ms = |unfinished: usize, kills_left: usize| {
+        unfinished as u64 * SOAK_SECONDS_PER_JOB * 1000 / kills_left.max(1) as u64
+    };
+    let mut next_kill = started + Duration::from_millis(next_random(share_ms(jobs, kills)));
     let mut orphans = Vec::new();
     let deadline = started + Duration::from_secs(240 * jobs as u64 + 120);
     let finished = loop {
@@ -212,14 +220,18 @@ async fn soak_on_postgres_and_s3_with_workers_killed_at_random_loses_no_job() {
             done.len(),
             ids.len()
         );
-        // About one kill every 14 s, so that they fall across the whole run.
-        if killed < kills && next_random(8) == 0 {
+        // The kills left share the time the unfinished jobs should still take (about 28 s
+        // each on two workers), each at a random moment early in its share, so that they
+        // fall over the first half of the run and all are made before the jobs end.
+        if killed < kills && std::time::Instant::now() >= next_kill {
             let victim = next_random(2) as usize;
             let pid = workers[victim].child.id();
             orphans.extend(child_processes(pid, "run-stage"));
             workers[victim].kill();
             killed += 1;
             workers[victim] = spawn(&service);
+            let share = share_ms(ids.len() - done.len(), kills - killed);
+            next_kill = std::time::Instant::now() + Duration::from_millis(next_random(share));
         }
         tokio::time::sleep(Duration::from_millis(500 + next_random(2500))).await;
     };
