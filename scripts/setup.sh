@@ -52,6 +52,7 @@ as_root() {
 #                        tests against PostgreSQL
 #   wrk                  HTTP benchmarks
 #   time                 /usr/bin/time: the hostile-input tests' peak memory per case
+#   mount                mount/umount: the full-disk test fills a small tmpfs (run as root)
 #   curl, jq             scripts/demo.sh
 #   pkg-config, build-essential, cmake
 #                        native build needs; aws-lc-sys (rustls' crypto) builds with cc
@@ -66,6 +67,7 @@ packages=(
     postgresql
     wrk
     time
+    mount
     pkg-config
     build-essential
     cmake
