@@ -698,39 +698,37 @@ const DATABASE_MARKER: &str = "database.json";
 async fn open_database(config: &Config, artifacts: &ArtifactStore) -> anyhow::Result<JobStore> {
     let database_url = config.database_url()?;
     let sqlite = autorecon_jobs::sqlite_path(&database_url);
-    if let Some(path) = &sqlite
-        && !path.exists()
-    {
-        let marker = artifacts
+    let marked = match &sqlite {
+        Some(_) => artifacts
             .head(DATABASE_MARKER)
             .await
-            .context("cannot read the artifact store")?;
-        if marker.is_some() {
-            bail!(
-                "the database {} does not exist, but the artifact store {} holds the jobs of one that did: \
-                 restore the database from a backup (README: backups) and start again, or remove {DATABASE_MARKER} \
-                 from the store to start with an empty database on purpose",
-                path.display(),
-                config.store_url()?
-            );
-        }
+            .context("cannot read the artifact store")?
+            .is_some(),
+        None => false,
+    };
+    if let Some(path) = &sqlite
+        && marked
+        && !path.exists()
+    {
+        bail!(
+            "the database {} does not exist, but the artifact store {} holds the jobs of one that did: \
+             restore the database from a backup (README: backups) and start again, or remove {DATABASE_MARKER} \
+             from the store to start with an empty database on purpose",
+            path.display(),
+            config.store_url()?
+        );
     }
     let store = JobStore::connect(&database_url)
         .await
         .with_context(|| format!("cannot open the database {}", redact(&database_url)))?;
-    if let Some(path) = &sqlite {
-        let marked = artifacts
-            .head(DATABASE_MARKER)
+    if let Some(path) = &sqlite
+        && !marked
+    {
+        let body = serde_json::json!({ "database": path.display().to_string() });
+        artifacts
+            .put_bytes(DATABASE_MARKER, body.to_string().into())
             .await
-            .context("cannot read the artifact store")?
-            .is_some();
-        if !marked {
-            let body = serde_json::json!({ "database": path.display().to_string() });
-            artifacts
-                .put_bytes(DATABASE_MARKER, body.to_string().into())
-                .await
-                .context("cannot write to the artifact store")?;
-        }
+            .context("cannot write to the artifact store")?;
     }
     Ok(store)
 }
