@@ -104,3 +104,63 @@ fn reconstruct_refuses_bad_requests_with_clear_messages() {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("--preset"), "{stderr}");
 }
+
+/// A cup with a handle, through which the background shows: the masks must keep the
+/// background seen through the handle (gap IoU, which is 0 when the handle is filled) while
+/// covering the cup.
+#[test]
+fn the_background_seen_through_a_handle_stays_out_of_the_masks() {
+    let dir = tempfile::tempdir().unwrap();
+    let scene = dir.path().join("scene");
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    run(&[
+        "synth",
+        "--out",
+        &s(&scene),
+        "--shape",
+        "handled",
+        "--seed",
+        "105",
+        "--frames",
+        "24",
+        "--size",
+        "320x240",
+        "--no-video",
+    ]);
+    let sfm = dir.path().join("sfm");
+    run(&[
+        "sfm",
+        &s(&scene.join("images")),
+        "--cameras",
+        &s(&scene.join("cameras.json")),
+        "--out",
+        &s(&sfm),
+    ]);
+    let decompose = dir.path().join("decompose");
+    run(&[
+        "decompose",
+        &s(&sfm),
+        "--out",
+        &s(&decompose),
+        "--features",
+        "color",
+    ]);
+    let out = dir.path().join("reconstruct");
+    run(&[
+        "reconstruct",
+        &s(&decompose),
+        "--out",
+        &s(&out),
+        "--preset",
+        "preview",
+        "--iterations",
+        "400",
+    ]);
+    let scores = crate::common::eval_scores(&scene, &out, &dir.path().join("scores.json"));
+    let mask_iou = scores["mask_iou"].as_f64().unwrap();
+    assert!(mask_iou >= 0.8, "mask IoU {mask_iou}: {scores}");
+    let gap_iou = scores["gap_iou"]
+        .as_f64()
+        .expect("the handle's hole is large enough to be scored");
+    assert!(gap_iou >= 0.15, "gap IoU {gap_iou}: {scores}");
+}

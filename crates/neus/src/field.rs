@@ -142,9 +142,11 @@ pub struct FieldConfig {
     pub ground: Option<GroundConfig>,
 }
 
-/// A small NeRF over the bottom `height_fraction` of the foreground domain. It overlaps the
-/// foreground and, converging faster than the SDF, takes the ground's surface and shading
-/// near the object, so that the object's surface need not.
+/// A small NeRF over a thin slab at the floor of the foreground domain: the ground plane and
+/// `height_fraction` of the domain's height above it. It overlaps the object's base and,
+/// converging faster than the SDF, takes the ground's surface and shading near the object, so
+/// that the object's surface need not; it is thin because whatever of the object lies inside
+/// the slab (legs, feet, a stand) the ground field can take too.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct GroundConfig {
     pub grid: HashGridConfig,
@@ -164,7 +166,7 @@ impl Default for GroundConfig {
                 smoothstep: false,
             },
             hidden: 32,
-            height_fraction: 0.3,
+            height_fraction: 0.05,
         }
     }
 }

@@ -10,9 +10,10 @@
 //! position, with a colour MLP on its geometry feature and the view direction's spherical
 //! harmonics. The background is a NeRF on a second hash grid over the foreground-aware L∞
 //! contraction ([`Domain::contract`], the identity inside the domain). A small ground NeRF on
-//! a third hash grid covers the bottom 30 % of the domain ([`scene::GroundSlab`]), overlapping
-//! the foreground, so that the ground's surface and shading near the object need not be the
-//! SDF's ([`field`]).
+//! a third hash grid covers a thin slab at the domain's floor, 5 % of its height
+//! ([`scene::GroundSlab`]), overlapping the foreground, so that the ground's surface and
+//! shading near the object need not be the SDF's, while the object above the slab is the
+//! SDF's alone ([`field`]).
 //!
 //! # Rendering
 //!

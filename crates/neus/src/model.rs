@@ -800,7 +800,7 @@ mod tests {
         .unwrap();
         let above = [[0.0f32, 0.0, 0.5], [0.2, 0.1, 0.9]];
         assert!(model.ground_opacity(&above).unwrap().is_none());
-        let mixed = [[0.0f32, 0.0, -0.9], [0.2, 0.1, 0.9], [0.5, -0.5, -0.8]];
+        let mixed = [[0.0f32, 0.0, -0.97], [0.2, 0.1, 0.9], [0.5, -0.5, -0.93]];
         let opacity: Vec<f32> = model
             .ground_opacity(&mixed)
             .unwrap()
