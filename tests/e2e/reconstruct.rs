@@ -1,32 +1,41 @@
 //! `autorecon reconstruct` on a generated capture, from its own sfm and decompose folders,
 //! scored against the capture's exact masks and mesh.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde_json::Value;
 
 use crate::common::{autorecon, autorecon_ok as run};
 
-#[test]
-fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
-    let dir = tempfile::tempdir().unwrap();
-    let scene = dir.path().join("scene");
+/// A generated capture of 24 frames of 320x240 (`synth` with `shape_args`) taken through
+/// `sfm` (with the capture's own cameras when `known_cameras`), `decompose --features color`
+/// and `reconstruct --preset preview --iterations N` in `dir`; the scene and the reconstruct
+/// folder.
+fn reconstruct_capture(
+    dir: &Path,
+    shape_args: &[&str],
+    known_cameras: bool,
+    iterations: usize,
+) -> (PathBuf, PathBuf) {
+    let scene = dir.join("scene");
     let s = |p: &Path| p.to_str().unwrap().to_string();
-    run(&[
-        "synth",
-        "--out",
-        &s(&scene),
-        "--seed",
-        "7",
-        "--frames",
-        "24",
-        "--size",
-        "320x240",
-        "--no-video",
-    ]);
-    let sfm = dir.path().join("sfm");
-    run(&["sfm", &s(&scene.join("images")), "--out", &s(&sfm)]);
-    let decompose = dir.path().join("decompose");
+    let scene_arg = s(&scene);
+    let mut synth = vec!["synth", "--out", &scene_arg];
+    synth.extend_from_slice(shape_args);
+    synth.extend_from_slice(&["--frames", "24", "--size", "320x240", "--no-video"]);
+    run(&synth);
+    let sfm = dir.join("sfm");
+    let (images, sfm_arg, cameras) = (
+        s(&scene.join("images")),
+        s(&sfm),
+        s(&scene.join("cameras.json")),
+    );
+    let mut sfm_args = vec!["sfm", &images, "--out", &sfm_arg];
+    if known_cameras {
+        sfm_args.extend_from_slice(&["--cameras", &cameras]);
+    }
+    run(&sfm_args);
+    let decompose = dir.join("decompose");
     run(&[
         "decompose",
         &s(&sfm),
@@ -35,7 +44,7 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
         "--features",
         "color",
     ]);
-    let out = dir.path().join("reconstruct");
+    let out = dir.join("reconstruct");
     run(&[
         "reconstruct",
         &s(&decompose),
@@ -44,8 +53,15 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
         "--preset",
         "preview",
         "--iterations",
-        "400",
+        &iterations.to_string(),
     ]);
+    (scene, out)
+}
+
+#[test]
+fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let (scene, out) = reconstruct_capture(dir.path(), &["--seed", "7"], false, 400);
     for file in [
         "mesh.ply",
         "mesh.glb",
@@ -111,51 +127,12 @@ fn reconstruct_refuses_bad_requests_with_clear_messages() {
 #[test]
 fn the_background_seen_through_a_handle_stays_out_of_the_masks() {
     let dir = tempfile::tempdir().unwrap();
-    let scene = dir.path().join("scene");
-    let s = |p: &Path| p.to_str().unwrap().to_string();
-    run(&[
-        "synth",
-        "--out",
-        &s(&scene),
-        "--shape",
-        "handled",
-        "--seed",
-        "105",
-        "--frames",
-        "24",
-        "--size",
-        "320x240",
-        "--no-video",
-    ]);
-    let sfm = dir.path().join("sfm");
-    run(&[
-        "sfm",
-        &s(&scene.join("images")),
-        "--cameras",
-        &s(&scene.join("cameras.json")),
-        "--out",
-        &s(&sfm),
-    ]);
-    let decompose = dir.path().join("decompose");
-    run(&[
-        "decompose",
-        &s(&sfm),
-        "--out",
-        &s(&decompose),
-        "--features",
-        "color",
-    ]);
-    let out = dir.path().join("reconstruct");
-    run(&[
-        "reconstruct",
-        &s(&decompose),
-        "--out",
-        &s(&out),
-        "--preset",
-        "preview",
-        "--iterations",
-        "400",
-    ]);
+    let (scene, out) = reconstruct_capture(
+        dir.path(),
+        &["--shape", "handled", "--seed", "105"],
+        true,
+        400,
+    );
     let scores = crate::common::eval_scores(&scene, &out, &dir.path().join("scores.json"));
     let mask_iou = scores["mask_iou"].as_f64().unwrap();
     assert!(mask_iou >= 0.8, "mask IoU {mask_iou}: {scores}");
