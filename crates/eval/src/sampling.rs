@@ -84,6 +84,7 @@ pub(crate) mod tests {
             vertices,
             faces,
             colors: None,
+            normals: None,
         }
     }
 

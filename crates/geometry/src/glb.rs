@@ -152,6 +152,7 @@ mod tests {
             ],
             faces: vec![[0, 1, 2]],
             colors: Some(vec![[10, 20, 30], [40, 50, 60], [70, 80, 90]]),
+            normals: None,
         };
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("m.glb");

@@ -201,7 +201,7 @@ fn fan_loop(ids: &[u32], edges: &[(usize, usize)], mirrored: bool, mesh: &mut Tr
 }
 
 /// The connected component (faces joined through shared vertices) with the most faces,
-/// re-indexed, with its vertex colours; unused vertices are dropped. Ties go to the
+/// re-indexed, with its vertex colours and normals; unused vertices are dropped. Ties go to the
 /// component whose first face comes first.
 pub fn largest_component(mesh: &TriMesh) -> TriMesh {
     let components = face_components(mesh);
@@ -211,6 +211,7 @@ pub fn largest_component(mesh: &TriMesh) -> TriMesh {
     else {
         return TriMesh {
             colors: mesh.colors.as_ref().map(|_| Vec::new()),
+            normals: mesh.normals.as_ref().map(|_| Vec::new()),
             ..TriMesh::default()
         };
     };
@@ -252,11 +253,13 @@ pub fn face_components(mesh: &TriMesh) -> Vec<Vec<usize>> {
     out
 }
 
-/// The mesh made of the given faces, re-indexed (vertices in order of first use).
+/// The mesh made of the given faces, re-indexed (vertices in order of first use), with
+/// their colours and normals.
 pub fn submesh(mesh: &TriMesh, faces: &[usize]) -> TriMesh {
     let mut map = vec![u32::MAX; mesh.vertices.len()];
     let mut out = TriMesh {
         colors: mesh.colors.as_ref().map(|_| Vec::new()),
+        normals: mesh.normals.as_ref().map(|_| Vec::new()),
         ..TriMesh::default()
     };
     for &fi in faces {
@@ -267,6 +270,9 @@ pub fn submesh(mesh: &TriMesh, faces: &[usize]) -> TriMesh {
                 out.vertices.push(mesh.vertices[v as usize]);
                 if let (Some(src), Some(dst)) = (&mesh.colors, &mut out.colors) {
                     dst.push(src.get(v as usize).copied().unwrap_or([0, 0, 0]));
+                }
+                if let (Some(src), Some(dst)) = (&mesh.normals, &mut out.normals) {
+                    dst.push(src.get(v as usize).copied().unwrap_or_else(Vector3::zeros));
                 }
             }
             map[v as usize]

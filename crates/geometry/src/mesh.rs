@@ -2,12 +2,14 @@
 
 use nalgebra::Vector3;
 
-/// An indexed triangle mesh with optional per-vertex colours (sRGB, 0–255).
+/// An indexed triangle mesh with optional per-vertex colours (sRGB, 0–255) and unit
+/// normals.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct TriMesh {
     pub vertices: Vec<Vector3<f64>>,
     pub faces: Vec<[u32; 3]>,
     pub colors: Option<Vec<[u8; 3]>>,
+    pub normals: Option<Vec<Vector3<f64>>>,
 }
 
 impl TriMesh {
@@ -28,6 +30,26 @@ impl TriMesh {
             self.vertices[b as usize],
             self.vertices[c as usize],
         ]
+    }
+
+    /// Area-weighted vertex normals of the faces, unit length (zero where a vertex has no
+    /// area).
+    pub fn face_normals_at_vertices(&self) -> Vec<Vector3<f64>> {
+        let mut normals = vec![Vector3::zeros(); self.vertices.len()];
+        for (i, face) in self.faces.iter().enumerate() {
+            let [a, b, c] = self.triangle(i);
+            let n = (b - a).cross(&(c - a));
+            for &v in face {
+                normals[v as usize] += n;
+            }
+        }
+        for n in &mut normals {
+            let len = n.norm();
+            if len > 0.0 {
+                *n /= len;
+            }
+        }
+        normals
     }
 
     pub fn area(&self) -> f64 {

@@ -42,6 +42,7 @@ mod tests {
             vertices: vec![Vector3::zeros(), Vector3::x(), Vector3::new(0.0, 1.5, 0.0)],
             faces: vec![[0, 1, 2]],
             colors: Some(vec![[255, 0, 0], [0, 255, 0], [0, 0, 51]]),
+            normals: None,
         };
         write_obj(&path, &mesh).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();

@@ -136,7 +136,18 @@ pub fn write_mesh(path: &Path, mesh: &TriMesh, binary: bool) -> Result<(), PlyEr
             format!("{} colours for {} vertices", c.len(), mesh.vertices.len()),
         ));
     }
+    if let Some(n) = &mesh.normals
+        && n.len() != mesh.vertices.len()
+    {
+        return Err(invalid(
+            path,
+            format!("{} normals for {} vertices", n.len(), mesh.vertices.len()),
+        ));
+    }
     let mut props = vec![("x", Ty::F32), ("y", Ty::F32), ("z", Ty::F32)];
+    if mesh.normals.is_some() {
+        props.extend([("nx", Ty::F32), ("ny", Ty::F32), ("nz", Ty::F32)]);
+    }
     if mesh.colors.is_some() {
         props.extend([("red", Ty::U8), ("green", Ty::U8), ("blue", Ty::U8)]);
     }
@@ -147,6 +158,11 @@ pub fn write_mesh(path: &Path, mesh: &TriMesh, binary: bool) -> Result<(), PlyEr
         out.value(Ty::F32, v.x);
         out.value(Ty::F32, v.y);
         out.value(Ty::F32, v.z);
+        if let Some(n) = &mesh.normals {
+            for v in n[i].iter() {
+                out.value(Ty::F32, *v);
+            }
+        }
         if let Some(c) = &mesh.colors {
             for ch in c[i] {
                 out.value(Ty::U8, f64::from(ch));
@@ -169,15 +185,18 @@ pub fn write_mesh(path: &Path, mesh: &TriMesh, binary: bool) -> Result<(), PlyEr
 }
 
 /// Reads a mesh (ascii or binary; float or double coordinates; polygon faces triangulated
-/// by fan). Colours are read from `red`, `green`, `blue` when all three are present.
+/// by fan). Colours are read from `red`, `green`, `blue` and normals from `nx`, `ny`, `nz`
+/// when all three are present.
 pub fn read_mesh(path: &Path) -> Result<TriMesh, PlyError> {
     let data = read_ply(path)?;
     let positions = data.positions(path)?;
     let colors = data.colors();
+    let normals = data.normals();
     Ok(TriMesh {
         vertices: positions,
         faces: data.faces,
         colors,
+        normals,
     })
 }
 
@@ -389,6 +408,15 @@ impl PlyData {
         Ok((0..self.vertex_count)
             .map(|i| Vector3::new(x.values[i], y.values[i], z.values[i]))
             .collect())
+    }
+
+    fn normals(&self) -> Option<Vec<Vector3<f64>>> {
+        let (x, y, z) = (self.column("nx")?, self.column("ny")?, self.column("nz")?);
+        Some(
+            (0..self.vertex_count)
+                .map(|i| Vector3::new(x.values[i], y.values[i], z.values[i]))
+                .collect(),
+        )
     }
 
     fn colors(&self) -> Option<Vec<[u8; 3]>> {
@@ -743,6 +771,7 @@ mod tests {
             ],
             faces: vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
             colors: colors.then(|| vec![[255, 0, 0], [0, 255, 0], [0, 0, 255], [7, 8, 9]]),
+            normals: None,
         }
     }
 

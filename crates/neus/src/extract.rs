@@ -169,11 +169,16 @@ pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Resul
     if mesh.vertices.is_empty() {
         return Ok(mesh);
     }
-    let normals = vertex_normals(&mesh);
     let vertex_points: Vec<[f32; 3]> = mesh
         .vertices
         .iter()
         .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+        .collect();
+    let faceted = mesh.face_normals_at_vertices();
+    let normals: Vec<Vector3<f64>> = sdf_normals(model, &vertex_points, cell)?
+        .into_iter()
+        .zip(faceted)
+        .map(|(smooth, faceted)| smooth.unwrap_or(faceted))
         .collect();
     let directions: Vec<[f32; 3]> = normals
         .iter()
@@ -186,6 +191,7 @@ pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Resul
             .map(|c| c.map(|v| (v.clamp(0.0, 1.0) * 255.0).round() as u8))
             .collect(),
     );
+    mesh.normals = Some(normals);
     for v in &mut mesh.vertices {
         *v = model
             .domain
@@ -194,21 +200,34 @@ pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Resul
     Ok(mesh)
 }
 
-/// Area-weighted vertex normals, unit length (zero where a vertex has no area).
-fn vertex_normals(mesh: &TriMesh) -> Vec<Vector3<f64>> {
-    let mut normals = vec![Vector3::zeros(); mesh.vertices.len()];
-    for i in 0..mesh.faces.len() {
-        let [a, b, c] = mesh.triangle(i);
-        let n = (b - a).cross(&(c - a));
-        for &v in &mesh.faces[i] {
-            normals[v as usize] += n;
+/// The SDF's unit normals at normalised points: its gradient by central differences of step
+/// `h`, normalised (the object frame is the normalised one scaled and moved, so directions
+/// carry over); None where the gradient vanishes.
+fn sdf_normals(
+    model: &SceneModel,
+    points: &[[f32; 3]],
+    h: f32,
+) -> candle_core::Result<Vec<Option<Vector3<f64>>>> {
+    let mut probes = Vec::with_capacity(points.len() * 6);
+    for p in points {
+        for axis in 0..3 {
+            for sign in [1.0, -1.0] {
+                let mut q = *p;
+                q[axis] += sign * h;
+                probes.push(q);
+            }
         }
     }
-    for n in &mut normals {
-        let len = n.norm();
-        if len > 0.0 {
-            *n /= len;
-        }
-    }
-    normals
+    let values = model.sdf_values(&probes, 65_536)?;
+    Ok(values
+        .chunks_exact(6)
+        .map(|v| {
+            Vector3::new(
+                f64::from(v[0] - v[1]),
+                f64::from(v[2] - v[3]),
+                f64::from(v[4] - v[5]),
+            )
+            .try_normalize(1e-12)
+        })
+        .collect())
 }

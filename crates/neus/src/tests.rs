@@ -110,6 +110,27 @@ fn a_few_hundred_steps_give_masks_of_unseen_views_and_a_mesh_of_the_ball() {
             .as_ref()
             .is_some_and(|c| c.len() == mesh.vertices.len())
     );
+    // The SDF's normals on a ball point away from its centre; the faces' own normals of a
+    // 48-cell marching-cubes ball stray by several degrees.
+    let normals = mesh.normals.as_ref().expect("normals");
+    assert_eq!(normals.len(), mesh.vertices.len());
+    let mean_angle: f64 = mesh
+        .vertices
+        .iter()
+        .zip(normals)
+        .map(|(v, n)| {
+            assert!((n.norm() - 1.0).abs() < 1e-6);
+            n.dot(&(v - center()).normalize())
+                .clamp(-1.0, 1.0)
+                .acos()
+                .to_degrees()
+        })
+        .sum::<f64>()
+        / normals.len() as f64;
+    assert!(
+        mean_angle < 10.0,
+        "normals {mean_angle:.1} degrees off radial"
+    );
 }
 
 #[test]

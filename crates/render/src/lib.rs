@@ -556,6 +556,7 @@ mod tests {
             vertices: c.to_vec(),
             faces,
             colors: Some(vec![[40, 90, 220]; 8]),
+            normals: None,
         }
     }
 

@@ -287,6 +287,7 @@ mod tests {
             ],
             faces: vec![[0, 1, 2], [0, 2, 3]],
             colors: None,
+            normals: None,
         };
         let s = silhouette(&mesh, &k, &Pose::identity());
         let n = s.iter().filter(|&&b| b).count();

@@ -104,6 +104,7 @@ pub(crate) fn sphere_grid(nu: usize, nv: usize, f: impl Fn(f64, f64) -> Vector3<
         vertices,
         faces,
         colors: None,
+        normals: None,
     })
 }
 
