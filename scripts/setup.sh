@@ -54,6 +54,7 @@ as_root() {
 #   time                 /usr/bin/time: the hostile-input tests' peak memory per case
 #   mount                mount/umount: the full-disk test fills a small tmpfs (run as root)
 #   curl, jq             scripts/demo.sh
+#   nodejs, npm          the glTF validator of the export tests (only when npm is missing)
 #   pkg-config, build-essential, cmake
 #                        native build needs; aws-lc-sys (rustls' crypto) builds with cc
 #                        on Linux, cmake is kept for its fallback builder
@@ -88,9 +89,12 @@ if command -v dpkg-query >/dev/null 2>&1; then
     if ! python3 -m pip --version >/dev/null 2>&1 && ! have_pkg python3-pip; then
         missing+=(python3-pip)
     fi
+    if ! command -v npm >/dev/null 2>&1; then
+        missing+=(nodejs npm)
+    fi
 else
     # Not Debian: check the commands and let the person install them.
-    for tool in ffmpeg ffprobe colmap curl jq python3 pkg-config cc; do
+    for tool in ffmpeg ffprobe colmap curl jq python3 npm pkg-config cc; do
         if ! command -v "$tool" >/dev/null 2>&1; then
             say "missing $tool and no dpkg here: install it with your package manager"
             exit 1
@@ -125,6 +129,26 @@ if ! command -v moto_server >/dev/null 2>&1; then
     fi
 else
     say "moto_server present"
+fi
+
+# The validators the export tests run: Khronos glTF-Validator (npm, pinned in
+# tests/tools/package.json) and Pixar's USD validators (PyPI usd-core).
+if [ ! -f tests/tools/node_modules/gltf-validator/package.json ]; then
+    say "installing gltf-validator with npm"
+    npm ci --prefix tests/tools --no-audit --no-fund --loglevel=error
+else
+    say "gltf-validator present"
+fi
+if ! python3 -c 'from pxr import UsdValidation' >/dev/null 2>&1; then
+    say "installing usd-core with pip"
+    usd_install() { python3 -m pip install --quiet "$@" 'usd-core==26.11'; }
+    if [ "$(id -u)" -eq 0 ] || [ -n "${VIRTUAL_ENV:-}" ] || [ -n "${PYENV_ROOT:-}" ]; then
+        usd_install || usd_install --break-system-packages
+    else
+        usd_install --user || usd_install --user --break-system-packages
+    fi
+else
+    say "usd-core present"
 fi
 
 # Rust toolchain: not installed here (rustup is not a package registry); say what to do.

@@ -241,6 +241,10 @@ pub struct JobOptions {
     /// fewer for a quick look, more for a hard capture.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub iterations: Option<u32>,
+    /// Most faces of the exported models (`mesh.glb`, `mesh.obj`, `mesh.usdz`; default
+    /// 100000, between 1000 and 2000000); `mesh.ply` keeps every face.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target_faces: Option<u32>,
 }
 
 impl JobOptions {
@@ -264,12 +268,23 @@ impl JobOptions {
                 "iterations must be between 1 and {MAX_ITERATIONS}, got {n}"
             ));
         }
+        if let Some(n) = self.target_faces
+            && !(MIN_TARGET_FACES..=MAX_TARGET_FACES).contains(&n)
+        {
+            return Err(format!(
+                "target_faces must be between {MIN_TARGET_FACES} and {MAX_TARGET_FACES}, got {n}"
+            ));
+        }
         Ok(())
     }
 }
 
 /// Most training steps a job may ask for.
 pub const MAX_ITERATIONS: u32 = 200_000;
+
+/// The range of `target_faces`.
+pub const MIN_TARGET_FACES: u32 = 1_000;
+pub const MAX_TARGET_FACES: u32 = 2_000_000;
 
 /// What kind of upload the job was created from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]

@@ -169,6 +169,9 @@ enum Command {
         /// colour edges (0: the rendered contour); the model's setting by default.
         #[arg(long)]
         mask_refine_radius: Option<usize>,
+        /// Most faces of the exported models (mesh.glb, mesh.obj, mesh.usdz).
+        #[arg(long, default_value_t = autorecon_pipeline::asset::DEFAULT_TARGET_FACES)]
+        target_faces: usize,
     },
     #[cfg(feature = "worker")]
     Models {
@@ -315,6 +318,9 @@ struct PipelineArgs {
     /// Frames kept from the video (default 120).
     #[arg(long)]
     max_frames: Option<u32>,
+    /// Most faces of the exported models (default 100000).
+    #[arg(long)]
+    target_faces: Option<u32>,
     /// Model weights folder.
     #[arg(long, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
     models_dir: PathBuf,
@@ -323,7 +329,13 @@ struct PipelineArgs {
 #[cfg(feature = "worker")]
 impl PipelineArgs {
     fn options(&self) -> anyhow::Result<autorecon_api::JobOptions> {
-        run::job_options(self.preset, self.iterations, self.features, self.max_frames)
+        run::job_options(
+            self.preset,
+            self.iterations,
+            self.features,
+            self.max_frames,
+            self.target_faces,
+        )
     }
 }
 
@@ -471,10 +483,11 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             reconstruct_dir,
             out,
             mask_refine_radius,
+            target_faces,
         } => {
             init_cli_logging();
             tokio::task::spawn_blocking(move || {
-                science::extract(&reconstruct_dir, &out, mask_refine_radius)
+                science::extract(&reconstruct_dir, &out, mask_refine_radius, target_faces)
             })
             .await?
         }

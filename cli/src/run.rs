@@ -259,14 +259,17 @@ pub fn job_options(
     iterations: Option<u32>,
     features: FeatureBackend,
     max_frames: Option<u32>,
+    target_faces: Option<u32>,
 ) -> anyhow::Result<JobOptions> {
     let options = JobOptions {
         preset,
         features,
         iterations,
         max_frames,
+        target_faces,
         webhook_url: None,
     };
+    options.validate().map_err(anyhow::Error::msg)?;
     Ok(options)
 }
 

@@ -364,11 +364,12 @@ pub fn reconstruct(
     Ok(())
 }
 
-/// `autorecon extract RECONSTRUCT_DIR --out DIR [--mask-refine-radius N]`.
+/// `autorecon extract RECONSTRUCT_DIR --out DIR [--mask-refine-radius N] [--target-faces N]`.
 pub fn extract(
     reconstruct_dir: &Path,
     out: &Path,
     mask_refine_radius: Option<usize>,
+    target_faces: usize,
 ) -> anyhow::Result<()> {
     let model = reconstruct_dir.join(autorecon_pipeline::reconstruct::MODEL_FILE);
     if !model.is_file() {
@@ -387,6 +388,7 @@ pub fn extract(
         reconstruct_dir,
         out,
         refinement,
+        target_faces,
         &mut progress,
     )
     .map_err(stage_error)?;

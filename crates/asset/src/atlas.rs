@@ -17,8 +17,8 @@ pub struct UvMesh {
     pub faces: Vec<[u32; 3]>,
     /// For each vertex, the source mesh's vertex it was split from.
     pub source_vertex: Vec<u32>,
-    /// The texture's size in texels: `width` the page size asked for, `height` at most that
-    /// (the atlas is cropped to the rows its charts use).
+    /// The texture's size in texels: the page size asked for, square (a power of two where
+    /// that was asked for, as mipmapping likes).
     pub width: u32,
     pub height: u32,
 }
@@ -97,7 +97,12 @@ pub fn unwrap(
             .as_ref()
             .filter(|c| c.len() == mesh.vertices.len())
             .map(|c| source_vertex.iter().map(|i| c[pick(i)]).collect()),
-        uvs: out.vertices.iter().map(|v| v.uv).collect(),
+        // The packer crops the page to the rows it used; the texture stays square.
+        uvs: out
+            .vertices
+            .iter()
+            .map(|v| [v.uv[0], v.uv[1] * atlas.height as f32 / atlas.width as f32])
+            .collect(),
         faces: out
             .indices
             .chunks_exact(3)
@@ -105,7 +110,7 @@ pub fn unwrap(
             .collect(),
         source_vertex,
         width: atlas.width,
-        height: atlas.height,
+        height: atlas.width,
     })
 }
 
@@ -126,8 +131,7 @@ mod tests {
     fn charts_cover_the_texture_without_overlapping() {
         let mesh = sphere(24);
         let uv = unwrap(&mesh, 256, 2, &|| true).unwrap();
-        assert_eq!(uv.width, 256);
-        assert!(uv.height <= 256);
+        assert_eq!((uv.width, uv.height), (256, 256));
         assert_eq!(uv.faces.len(), mesh.faces.len());
         for (i, f) in uv.faces.iter().enumerate() {
             let source = f.map(|v| uv.source_vertex[v as usize]);

@@ -54,7 +54,7 @@ fn usda(mesh: &TexturedMesh, placement: &Placement, texture: &str) -> String {
     let _ = write!(
         s,
         "#usda 1.0\n(\n    defaultPrim = \"Object\"\n    metersPerUnit = 1\n    upAxis = \"Y\"\n)\n\n\
-         def Xform \"Object\" (\n    kind = \"component\"\n)\n{{\n    def Mesh \"Mesh\"\n    {{\n\
+         def Xform \"Object\" (\n    kind = \"component\"\n)\n{{\n    def Mesh \"Mesh\" (\n        prepend apiSchemas = [\"MaterialBindingAPI\"]\n    )\n    {{\n\
          \x20       uniform bool doubleSided = 0\n        int[] faceVertexCounts = "
     );
     list(&mut s, &mut mesh.faces.iter().map(|_| "3".to_string()));

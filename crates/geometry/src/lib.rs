@@ -7,12 +7,10 @@
 pub mod bvh;
 pub mod camera;
 pub mod format;
-pub mod glb;
 pub mod knn;
 pub mod mcubes;
 pub mod mesh;
 pub mod obb;
-pub mod obj;
 pub mod pca;
 pub mod plane;
 pub mod ply;
@@ -22,7 +20,6 @@ pub mod sim3;
 pub use bvh::{SurfacePoint, TriangleIndex, closest_point_on_triangle};
 pub use camera::{Intrinsics, Pose};
 pub use format::{BoxFile, CamerasFile, FormatError, FrameEntry};
-pub use glb::write_glb;
 pub use knn::{PointIndex, euclidean_clusters, mean_knn_distances, statistical_outlier_mask};
 pub use mcubes::{largest_component, marching_cubes};
 pub use mesh::TriMesh;
@@ -31,7 +28,6 @@ pub use obb::{
     enclosing_rects, min_area_rect, rect_angle_distance, snap_to_plane, tight_upright_box,
     tight_upright_box_near,
 };
-pub use obj::write_obj;
 pub use pca::{principal_axes, principal_axes_2d};
 pub use plane::{Plane, fit_least_squares, ransac_plane};
 pub use ply::{PlyError, PointCloud, read_mesh, read_points, write_mesh, write_points};

@@ -7,6 +7,7 @@
 //! A job's work directory holds one folder per stage (`ingest/`, `package/`, ...), each
 //! complete on its own: a stage reads only the folder of the stage before it.
 
+pub mod asset;
 pub mod decompose;
 pub mod features;
 pub mod files;
@@ -288,6 +289,8 @@ pub fn content_type_for(name: &str) -> &'static str {
         "ply" => "application/x-ply",
         "obj" => "model/obj",
         "glb" => "model/gltf-binary",
+        "usdz" => "model/vnd.usdz+zip",
+        "mtl" => "model/mtl",
         "zip" => "application/zip",
         "mp4" => "video/mp4",
         "log" | "txt" => "text/plain; charset=utf-8",

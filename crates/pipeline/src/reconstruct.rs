@@ -8,9 +8,11 @@
 //!
 //! - `masks/NNN.png` for every frame (`NNN` its `source_index`), at the input's resolution:
 //!   foreground opacity above 0.5; `cameras.json`'s frames name their mask;
-//! - `mesh.ply` (binary, vertex colours), `mesh.glb` (glTF's y-up) and `mesh.obj`: the SDF's
-//!   zero level inside the region, largest connected component;
-//! - `box.json`: the mesh's tight upright box; the decompose stage's is `coarse-box.json`.
+//! - `mesh.ply` (binary, vertex colours and the SDF's normals): the SDF's zero level inside
+//!   the region, largest connected component;
+//! - `box.json`: the mesh's tight upright box; the decompose stage's is `coarse-box.json`;
+//!
+//! and, y-up on the box's footprint, the textured exports of [`crate::asset`].
 
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -28,6 +30,7 @@ use autorecon_neus::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::asset::{ASSET_FILES, AssetReport, DEFAULT_TARGET_FACES, write_assets};
 use crate::decompose::{BOX_FILE, REGION_FILE};
 use crate::files::{
     DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy, read_box, read_cameras,
@@ -40,8 +43,6 @@ use autorecon_api::Stage;
 
 pub const MODEL_FILE: &str = "model.safetensors";
 pub const MESH_PLY: &str = "mesh.ply";
-pub const MESH_GLB: &str = "mesh.glb";
-pub const MESH_OBJ: &str = "mesh.obj";
 pub const MASKS_DIR: &str = "masks";
 /// The decompose stage's box, beside the mesh's own `box.json`.
 pub const COARSE_BOX_FILE: &str = "coarse-box.json";
@@ -71,6 +72,8 @@ pub struct ReconstructOptions {
     pub checkpoint_dir: Option<PathBuf>,
     /// Wall time between checkpoints.
     pub checkpoint_interval: Duration,
+    /// Most faces of the exported models.
+    pub target_faces: usize,
 }
 
 impl Default for ReconstructOptions {
@@ -82,6 +85,7 @@ impl Default for ReconstructOptions {
             train_config: None,
             checkpoint_dir: None,
             checkpoint_interval: crate::DEFAULT_CHECKPOINT_INTERVAL,
+            target_faces: DEFAULT_TARGET_FACES,
         }
     }
 }
@@ -176,6 +180,9 @@ pub struct ReconstructReport {
     /// smallest area; `box.json` took the one nearest the coarse box's.
     #[serde(default)]
     pub box_yaw_candidates: Vec<BoxYawCandidate>,
+    /// The exported, textured model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub asset: Option<AssetReport>,
 }
 
 /// One footprint orientation of the mesh's box, in `report.json`.
@@ -547,6 +554,7 @@ pub fn run_train(
         mesh_faces: 0,
         extract_seconds: 0.0,
         box_yaw_candidates: Vec::new(),
+        asset: None,
     };
     write_report(out_dir, &report)?;
     if let Some(path) = &checkpoint {
@@ -558,11 +566,13 @@ pub fn run_train(
 }
 
 /// Masks and meshes from a reconstruct folder `input`, into `out_dir` (may be `input`), the
-/// masks refined as the model's settings say unless `refinement` says otherwise.
+/// masks refined as the model's settings say unless `refinement` says otherwise, the
+/// exported models with at most `target_faces` faces.
 pub fn run_extract(
     input: &Path,
     out_dir: &Path,
     refinement: Option<MaskRefinement>,
+    target_faces: usize,
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
@@ -613,7 +623,7 @@ pub fn run_extract(
             .map_err(|e| internal(&name, e))?;
         frame.mask = Some(name);
         progress.report(
-            (i + 1) as f64 / (n + 1) as f64,
+            0.6 * (i + 1) as f64 / n as f64,
             &format!("extract: mask {}/{n}", i + 1),
         );
     }
@@ -624,7 +634,7 @@ pub fn run_extract(
     cameras
         .write(&cameras_path)
         .map_err(|e| internal("cameras.json", e))?;
-    progress.report(n as f64 / (n + 1) as f64, "extract: mesh");
+    progress.report(0.6, "extract: mesh");
     let mesh =
         extract_mesh(&model, meta.config.mesh_resolution).map_err(|e| neus_error(e.into()))?;
     if mesh.faces.is_empty() {
@@ -632,10 +642,17 @@ pub fn run_extract(
     }
     report.box_yaw_candidates = write_mesh_box(out_dir, &mesh)?;
     ply::write_mesh(&out_dir.join(MESH_PLY), &mesh, true).map_err(|e| internal(MESH_PLY, e))?;
-    autorecon_geometry::glb::write_glb(&out_dir.join(MESH_GLB), &mesh)
-        .map_err(|e| internal(MESH_GLB, e))?;
-    autorecon_geometry::obj::write_obj(&out_dir.join(MESH_OBJ), &mesh)
-        .map_err(|e| internal(MESH_OBJ, e))?;
+    let obox = read_box(&out_dir.join(BOX_FILE))?.to_box();
+    report.asset = Some(write_assets(
+        input,
+        out_dir,
+        &cameras,
+        &mesh,
+        &obox,
+        target_faces,
+        progress,
+        (0.7, 1.0),
+    )?);
     report.masks = n;
     report.mesh_vertices = mesh.vertices.len();
     report.mesh_faces = mesh.faces.len();
@@ -689,16 +706,12 @@ pub fn run_reconstruct(
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let result = run_train(input, out_dir, options, progress)
-        .and_then(|_| run_extract(out_dir, out_dir, None, progress));
+        .and_then(|_| run_extract(out_dir, out_dir, None, options.target_faces, progress));
     if result.is_err() {
-        for name in [
-            MODEL_FILE,
-            "model.json",
-            MESH_PLY,
-            MESH_GLB,
-            MESH_OBJ,
-            REPORT_FILE,
-        ] {
+        for name in [MODEL_FILE, "model.json", MESH_PLY, REPORT_FILE]
+            .iter()
+            .chain(ASSET_FILES)
+        {
             let _ = std::fs::remove_file(out_dir.join(name));
         }
         let _ = std::fs::remove_dir_all(out_dir.join(MASKS_DIR));
@@ -739,7 +752,17 @@ pub(crate) fn run_extract_stage(
     dir: &Path,
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
-    let report = run_extract(&ctx.stage_dir(Stage::Reconstruct), dir, None, progress)?;
+    let target_faces = ctx
+        .options
+        .target_faces
+        .map_or(DEFAULT_TARGET_FACES, |n| n as usize);
+    let report = run_extract(
+        &ctx.stage_dir(Stage::Reconstruct),
+        dir,
+        None,
+        target_faces,
+        progress,
+    )?;
     let cameras = read_cameras(&dir.join("cameras.json"))?;
     let publish = |name: &str| Published {
         name: name.into(),
@@ -752,7 +775,8 @@ pub(crate) fn run_extract_stage(
         .filter_map(|f| f.mask.as_deref())
         .map(publish)
         .collect();
-    published.extend([MESH_PLY, MESH_GLB, MESH_OBJ].map(publish));
+    published.push(publish(MESH_PLY));
+    published.extend(ASSET_FILES.iter().map(|name| publish(name)));
     tracing::info!(
         job_id = ctx.job_id,
         masks = report.masks,
