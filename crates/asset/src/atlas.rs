@@ -45,12 +45,8 @@ pub fn unwrap(
         }
         None => mesh.face_normals_at_vertices(),
     };
-    let positions: Vec<[f32; 3]> = mesh
-        .vertices
-        .iter()
-        .map(|v| [v.x as f32, v.y as f32, v.z as f32])
-        .collect();
-    let indices: Vec<u32> = mesh.faces.iter().flatten().copied().collect();
+    let positions = mesh.vertices_f32();
+    let indices = mesh.flat_indices();
     let options = uvunwrap::Options {
         density: uvunwrap::Density::Auto { page_size: size },
         padding,

@@ -25,15 +25,7 @@ pub fn glb_bytes(
     placement: &Placement,
     format: TextureFormat,
 ) -> Result<Vec<u8>, AssetError> {
-    if mesh.faces.is_empty() {
-        return Err(AssetError::EmptyMesh);
-    }
-    if mesh.normals.len() != mesh.positions.len() || mesh.uvs.len() != mesh.positions.len() {
-        return Err(AssetError::Normals {
-            normals: mesh.normals.len().min(mesh.uvs.len()),
-            vertices: mesh.positions.len(),
-        });
-    }
+    mesh.check()?;
     let image = format.encode(&mesh.texture)?;
     let n = mesh.positions.len();
     let mut bin: Vec<u8> = Vec::new();

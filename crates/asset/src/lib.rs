@@ -42,6 +42,25 @@ pub struct TexturedMesh {
     pub texture: RgbImage,
 }
 
+impl TexturedMesh {
+    /// Whether the mesh can be written: faces, and a normal and texture coordinate for every
+    /// vertex.
+    pub fn check(&self) -> Result<(), AssetError> {
+        if self.faces.is_empty() {
+            return Err(AssetError::EmptyMesh);
+        }
+        let vertices = self.positions.len();
+        if self.normals.len() != vertices || self.uvs.len() != vertices {
+            return Err(AssetError::Attributes {
+                normals: self.normals.len(),
+                uvs: self.uvs.len(),
+                vertices,
+            });
+        }
+        Ok(())
+    }
+}
+
 /// How the texture is stored in the files.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TextureFormat {
@@ -90,6 +109,12 @@ pub enum AssetError {
     EmptyMesh,
     #[error("stopped")]
     Stopped,
+    #[error("the mesh has {normals} normals and {uvs} texture coordinates for {vertices} vertices")]
+    Attributes {
+        normals: usize,
+        uvs: usize,
+        vertices: usize,
+    },
     #[error("the mesh has {normals} normals for {vertices} vertices")]
     Normals { normals: usize, vertices: usize },
     #[error("the uv atlas could not be made: {0}")]

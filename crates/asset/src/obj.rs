@@ -28,9 +28,7 @@ pub fn write_obj(
     placement: &Placement,
     format: TextureFormat,
 ) -> Result<ObjFiles, AssetError> {
-    if mesh.faces.is_empty() {
-        return Err(AssetError::EmptyMesh);
-    }
+    mesh.check()?;
     let texture_name = format!("{stem}.{}", format.extension());
     let mtl_name = format!("{stem}.mtl");
     let obj_name = format!("{stem}.obj");

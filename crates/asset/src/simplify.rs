@@ -10,12 +10,8 @@ pub fn simplify(mesh: &TriMesh, target_faces: usize) -> TriMesh {
     if mesh.faces.len() <= target_faces {
         return mesh.clone();
     }
-    let positions: Vec<[f32; 3]> = mesh
-        .vertices
-        .iter()
-        .map(|v| [v.x as f32, v.y as f32, v.z as f32])
-        .collect();
-    let indices: Vec<u32> = mesh.faces.iter().flatten().copied().collect();
+    let positions = mesh.vertices_f32();
+    let indices = mesh.flat_indices();
     // An error bound of the whole extent: the face count is the only limit.
     let mut kept = meshopt::simplify_decoder(
         &indices,

@@ -16,9 +16,7 @@ pub fn usdz_bytes(
     placement: &Placement,
     format: TextureFormat,
 ) -> Result<Vec<u8>, AssetError> {
-    if mesh.faces.is_empty() {
-        return Err(AssetError::EmptyMesh);
-    }
+    mesh.check()?;
     let texture_name = format!("texture.{}", format.extension());
     let texture = format.encode(&mesh.texture)?;
     let layer = usda(mesh, placement, &texture_name);

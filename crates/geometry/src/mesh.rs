@@ -52,6 +52,19 @@ impl TriMesh {
         normals
     }
 
+    /// The vertices in single precision, as mesh libraries take them.
+    pub fn vertices_f32(&self) -> Vec<[f32; 3]> {
+        self.vertices
+            .iter()
+            .map(|v| [v.x as f32, v.y as f32, v.z as f32])
+            .collect()
+    }
+
+    /// The faces' vertex indices, three per face.
+    pub fn flat_indices(&self) -> Vec<u32> {
+        self.faces.iter().flatten().copied().collect()
+    }
+
     pub fn area(&self) -> f64 {
         (0..self.faces.len())
             .map(|i| {

@@ -169,11 +169,7 @@ pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Resul
     if mesh.vertices.is_empty() {
         return Ok(mesh);
     }
-    let vertex_points: Vec<[f32; 3]> = mesh
-        .vertices
-        .iter()
-        .map(|v| [v.x as f32, v.y as f32, v.z as f32])
-        .collect();
+    let vertex_points = mesh.vertices_f32();
     let faceted = mesh.face_normals_at_vertices();
     let normals: Vec<Vector3<f64>> = sdf_normals(model, &vertex_points, cell)?
         .into_iter()

@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use crate::SynthError;
 use crate::raster::{NONE, Target, Xform, to_camera};
-use crate::shapes::{grid_quad, vertex_normals};
+use crate::shapes::grid_quad;
 use crate::texture::{Material, Rgb};
 
 /// Per-triangle data for deferred shading.
@@ -77,7 +77,8 @@ impl World {
         let obj = self.objects.len() as u32;
         let off = self.verts.len() as u32;
         self.verts.extend(mesh.vertices.iter().map(arr));
-        self.normals.extend(vertex_normals(mesh).iter().map(arr));
+        self.normals
+            .extend(mesh.face_normals_at_vertices().iter().map(arr));
         for f in &mesh.faces {
             let [a, b, c] = f.map(|i| arr(&mesh.vertices[i as usize]));
             let e1 = sub(b, a);

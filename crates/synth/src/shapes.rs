@@ -262,25 +262,6 @@ fn orient_outward(mut m: TriMesh) -> TriMesh {
     m
 }
 
-/// Area-weighted vertex normals (unit; zero for unused vertices).
-pub(crate) fn vertex_normals(m: &TriMesh) -> Vec<Vector3<f64>> {
-    let mut n = vec![Vector3::zeros(); m.vertices.len()];
-    for f in &m.faces {
-        let [a, b, c] = f.map(|i| m.vertices[i as usize]);
-        let fnorm = (b - a).cross(&(c - a));
-        for &i in f {
-            n[i as usize] += fnorm;
-        }
-    }
-    for v in &mut n {
-        let l = v.norm();
-        if l > 0.0 {
-            *v /= l;
-        }
-    }
-    n
-}
-
 /// A tube of radius `radius` along the open curve `c(t)`, t ∈ [0, 1], closed with a flat cap at
 /// each end; `up_hint` as for [`tube`].
 pub(crate) fn open_tube(
