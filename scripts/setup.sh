@@ -110,16 +110,21 @@ else
     say "debian packages present"
 fi
 
+# pip_install PACKAGE: system-wide as root or in a virtual environment, else for the user.
+pip_install() {
+    local pip=(python3 -m pip install --quiet)
+    if [ "$(id -u)" -eq 0 ] || [ -n "${VIRTUAL_ENV:-}" ] || [ -n "${PYENV_ROOT:-}" ]; then
+        # Debian's own python refuses system-wide installs (PEP 668) unless told otherwise.
+        "${pip[@]}" "$1" || "${pip[@]}" --break-system-packages "$1"
+    else
+        "${pip[@]}" --user "$1" || "${pip[@]}" --user --break-system-packages "$1"
+    fi
+}
+
 # moto_server: an S3-compatible server for the S3 tests (scripts/test.sh starts it).
 if ! command -v moto_server >/dev/null 2>&1; then
     say "installing moto[server] with pip"
-    pip_install() { python3 -m pip install --quiet "$@" 'moto[server]'; }
-    if [ "$(id -u)" -eq 0 ] || [ -n "${VIRTUAL_ENV:-}" ] || [ -n "${PYENV_ROOT:-}" ]; then
-        # Debian's own python refuses system-wide installs (PEP 668) unless told otherwise.
-        pip_install || pip_install --break-system-packages
-    else
-        pip_install --user || pip_install --user --break-system-packages
-    fi
+    pip_install 'moto[server]'
     if command -v pyenv >/dev/null 2>&1; then
         pyenv rehash || true
     fi
@@ -141,12 +146,7 @@ else
 fi
 if ! python3 -c 'from pxr import UsdValidation' >/dev/null 2>&1; then
     say "installing usd-core with pip"
-    usd_install() { python3 -m pip install --quiet "$@" 'usd-core==26.11'; }
-    if [ "$(id -u)" -eq 0 ] || [ -n "${VIRTUAL_ENV:-}" ] || [ -n "${PYENV_ROOT:-}" ]; then
-        usd_install || usd_install --break-system-packages
-    else
-        usd_install --user || usd_install --user --break-system-packages
-    fi
+    pip_install 'usd-core==26.11'
 else
     say "usd-core present"
 fi

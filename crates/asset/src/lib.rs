@@ -22,7 +22,7 @@ use image::RgbImage;
 pub use atlas::{UvMesh, unwrap};
 pub use bake::{BakeOptions, BakeReport, BakeView, bake};
 pub use glb::glb_bytes;
-pub use obj::{ObjFiles, write_obj};
+pub use obj::{ObjFiles, write_obj, write_whole};
 pub use placement::Placement;
 pub use raster::{Rasterized, rasterize};
 pub use simplify::simplify;

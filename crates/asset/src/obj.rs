@@ -90,7 +90,7 @@ fn zip_of(entries: &[(&str, &[u8])], path: &Path) -> Result<Vec<u8>, AssetError>
 }
 
 /// Writes `bytes` beside `path` and renames them into place.
-pub(crate) fn write_whole(path: &Path, bytes: &[u8]) -> Result<(), AssetError> {
+pub fn write_whole(path: &Path, bytes: &[u8]) -> Result<(), AssetError> {
     let error = |source| AssetError::Write {
         path: path.display().to_string(),
         source,

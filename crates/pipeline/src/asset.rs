@@ -8,6 +8,7 @@ use std::time::Instant;
 
 use autorecon_asset::{
     BakeOptions, BakeView, Placement, TextureFormat, TexturedMesh, bake, simplify, unwrap,
+    write_whole,
 };
 use autorecon_geometry::{CamerasFile, OrientedBox, Pose, TriMesh};
 use serde::{Deserialize, Serialize};
@@ -116,12 +117,12 @@ pub fn write_assets(
     progress.report(at(0.9), "extract: writing the model files");
     let glb = autorecon_asset::glb_bytes(&textured, &placement, TextureFormat::Png)
         .map_err(|e| internal(MESH_GLB, e))?;
-    write_whole(&out_dir.join(MESH_GLB), &glb)?;
+    write_whole(&out_dir.join(MESH_GLB), &glb).map_err(|e| internal(MESH_GLB, e))?;
     autorecon_asset::write_obj(out_dir, "mesh", &textured, &placement, TextureFormat::Png)
         .map_err(|e| internal(MESH_OBJ, e))?;
     let usdz = autorecon_asset::usdz_bytes(&textured, &placement, TextureFormat::Png)
         .map_err(|e| internal(MESH_USDZ, e))?;
-    write_whole(&out_dir.join(MESH_USDZ), &usdz)?;
+    write_whole(&out_dir.join(MESH_USDZ), &usdz).map_err(|e| internal(MESH_USDZ, e))?;
     progress.report(at(1.0), "extract: model files written");
     Ok(AssetReport {
         faces: textured.faces.len(),
@@ -152,11 +153,4 @@ fn load_frames(
         frames.push((Pose::from_rows(&frame.world_to_camera), image));
     }
     Ok(frames)
-}
-
-fn write_whole(path: &Path, bytes: &[u8]) -> Result<(), StageError> {
-    let partial = path.with_extension("partial");
-    std::fs::write(&partial, bytes)?;
-    std::fs::rename(&partial, path)?;
-    Ok(())
 }
