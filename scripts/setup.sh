@@ -55,6 +55,7 @@ as_root() {
 #   mount                mount/umount: the full-disk test fills a small tmpfs (run as root)
 #   curl, jq             scripts/demo.sh
 #   nodejs, npm          the glTF validator of the export tests (only when npm is missing)
+#   blender              the export tests import mesh.glb and mesh.obj headless
 #   pkg-config, build-essential, cmake
 #                        native build needs; aws-lc-sys (rustls' crypto) builds with cc
 #                        on Linux, cmake is kept for its fallback builder
@@ -72,6 +73,7 @@ packages=(
     pkg-config
     build-essential
     cmake
+    blender
 )
 
 have_pkg() {

@@ -245,6 +245,69 @@ pub struct JobOptions {
     /// 100000, between 1000 and 2000000); `mesh.ply` keeps every face.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub target_faces: Option<u32>,
+    /// The image format of the exported models' texture (`mesh.png` or `mesh.jpg`).
+    #[serde(default)]
+    pub texture_format: TextureFormat,
+    /// One known dimension of the object; every geometric artifact (meshes, box, cameras,
+    /// points) then comes out in metres. Without it the units are arbitrary (SfM's).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scale: Option<KnownSize>,
+}
+
+/// The texture's image format.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "snake_case")]
+pub enum TextureFormat {
+    /// Lossless.
+    #[default]
+    Png,
+    /// Smaller files, quality 90.
+    Jpeg,
+}
+
+/// One real dimension of the object in metres; exactly one field is given.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct KnownSize {
+    /// Height above the ground plane (the box's vertical side).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub height_m: Option<f64>,
+    /// The box's longest side.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub longest_side_m: Option<f64>,
+}
+
+/// The range a known size in metres may take (a grain of rice to a house).
+pub const MIN_KNOWN_SIZE_M: f64 = 0.001;
+pub const MAX_KNOWN_SIZE_M: f64 = 1000.0;
+
+/// Which side of the object's box a [`KnownSize`] gives.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum KnownSide {
+    Height(f64),
+    LongestSide(f64),
+}
+
+impl KnownSize {
+    /// The side it gives, or what is wrong with it (the field named).
+    pub fn side(&self) -> Result<KnownSide, String> {
+        let check = |field: &str, v: f64| {
+            if v.is_finite() && (MIN_KNOWN_SIZE_M..=MAX_KNOWN_SIZE_M).contains(&v) {
+                Ok(v)
+            } else {
+                Err(format!(
+                    "scale.{field} must be between {MIN_KNOWN_SIZE_M} and {MAX_KNOWN_SIZE_M} \
+                     metres, got {v}"
+                ))
+            }
+        };
+        match (self.height_m, self.longest_side_m) {
+            (Some(h), None) => check("height_m", h).map(KnownSide::Height),
+            (None, Some(l)) => check("longest_side_m", l).map(KnownSide::LongestSide),
+            _ => Err("scale must give exactly one of height_m and longest_side_m".into()),
+        }
+    }
 }
 
 impl JobOptions {
@@ -274,6 +337,9 @@ impl JobOptions {
             return Err(format!(
                 "target_faces must be between {MIN_TARGET_FACES} and {MAX_TARGET_FACES}, got {n}"
             ));
+        }
+        if let Some(size) = &self.scale {
+            size.side()?;
         }
         Ok(())
     }
@@ -415,6 +481,38 @@ mod tests {
             ..Default::default()
         };
         assert!(too_many.validate().unwrap_err().contains("max_frames"));
+    }
+
+    #[test]
+    fn a_known_size_is_one_positive_plausible_length() {
+        let parse = |json: &str| serde_json::from_str::<JobOptions>(json).unwrap();
+        let options = parse(r#"{"scale":{"height_m":0.31},"texture_format":"jpeg"}"#);
+        assert!(options.validate().is_ok());
+        assert_eq!(options.texture_format, TextureFormat::Jpeg);
+        assert_eq!(options.scale.unwrap().side(), Ok(KnownSide::Height(0.31)));
+        for (json, field) in [
+            (r#"{"scale":{"height_m":0}}"#, "scale.height_m"),
+            (r#"{"scale":{"height_m":-2}}"#, "scale.height_m"),
+            (
+                r#"{"scale":{"longest_side_m":5000}}"#,
+                "scale.longest_side_m",
+            ),
+            (r#"{"scale":{}}"#, "exactly one"),
+            (
+                r#"{"scale":{"height_m":1,"longest_side_m":2}}"#,
+                "exactly one",
+            ),
+        ] {
+            let message = parse(json).validate().unwrap_err();
+            assert!(message.contains(field), "{json}: {message}");
+        }
+        let nan = KnownSize {
+            height_m: Some(f64::NAN),
+            longest_side_m: None,
+        };
+        assert!(nan.side().unwrap_err().contains("scale.height_m"));
+        assert!(serde_json::from_str::<JobOptions>(r#"{"scale":{"width_m":1}}"#).is_err());
+        assert!(serde_json::from_str::<JobOptions>(r#"{"texture_format":"webp"}"#).is_err());
     }
 
     #[test]

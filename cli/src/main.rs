@@ -172,6 +172,13 @@ enum Command {
         /// Most faces of the exported models (mesh.glb, mesh.obj, mesh.usdz).
         #[arg(long, default_value_t = autorecon_pipeline::asset::DEFAULT_TARGET_FACES)]
         target_faces: usize,
+        /// The texture's image format.
+        #[arg(long, value_enum, default_value_t = autorecon_api::TextureFormat::default())]
+        texture_format: autorecon_api::TextureFormat,
+        /// Leave every N-th frame out of the texture (the first, the (N+1)-th, ...), to
+        /// measure the texture against frames it was not baked from (`eval`); 0 keeps all.
+        #[arg(long, default_value_t = 0)]
+        hold_out_every: usize,
     },
     #[cfg(feature = "worker")]
     Models {
@@ -321,6 +328,15 @@ struct PipelineArgs {
     /// Most faces of the exported models (default 100000).
     #[arg(long)]
     target_faces: Option<u32>,
+    /// The texture's image format.
+    #[arg(long, value_enum, default_value_t = autorecon_api::TextureFormat::default())]
+    texture_format: autorecon_api::TextureFormat,
+    /// The object's real height in metres: every geometric file comes out in metres.
+    #[arg(long, conflicts_with = "longest_side_m")]
+    height_m: Option<f64>,
+    /// The real length of the object's box's longest side in metres, instead of its height.
+    #[arg(long)]
+    longest_side_m: Option<f64>,
     /// Model weights folder.
     #[arg(long, env = "AUTORECON_MODELS_DIR", default_value = "data/models")]
     models_dir: PathBuf,
@@ -329,13 +345,24 @@ struct PipelineArgs {
 #[cfg(feature = "worker")]
 impl PipelineArgs {
     fn options(&self) -> anyhow::Result<autorecon_api::JobOptions> {
-        run::job_options(
-            self.preset,
-            self.iterations,
-            self.features,
-            self.max_frames,
-            self.target_faces,
-        )
+        let scale = (self.height_m.is_some() || self.longest_side_m.is_some()).then_some(
+            autorecon_api::KnownSize {
+                height_m: self.height_m,
+                longest_side_m: self.longest_side_m,
+            },
+        );
+        let options = autorecon_api::JobOptions {
+            preset: self.preset,
+            features: self.features,
+            iterations: self.iterations,
+            max_frames: self.max_frames,
+            target_faces: self.target_faces,
+            texture_format: self.texture_format,
+            scale,
+            webhook_url: None,
+        };
+        options.validate().map_err(anyhow::Error::msg)?;
+        Ok(options)
     }
 }
 
@@ -484,10 +511,18 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             mask_refine_radius,
             target_faces,
+            texture_format,
+            hold_out_every,
         } => {
             init_cli_logging();
+            let export = autorecon_pipeline::asset::ExportOptions {
+                target_faces,
+                texture_format,
+                known_size: None,
+                hold_out_every,
+            };
             tokio::task::spawn_blocking(move || {
-                science::extract(&reconstruct_dir, &out, mask_refine_radius, target_faces)
+                science::extract(&reconstruct_dir, &out, mask_refine_radius, &export)
             })
             .await?
         }

@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use serde::Serialize;
 
-use autorecon_api::{FeatureBackend, InputKind, JobOptions, Preset, Stage};
+use autorecon_api::{InputKind, JobOptions, Stage};
 use autorecon_eval::SceneScores;
 use autorecon_pipeline::{self as pipeline, StageError, StageProgress, StageTiming};
 
@@ -149,13 +149,14 @@ fn stage_failure(stage: Stage, err: StageError) -> anyhow::Error {
 /// Runs every stage on `input` (a video, a zip of frames or a folder of frames) and writes the
 /// job's artifacts (FORMAT.md's result folder, plus `masks.zip`, `preview.png` and
 /// `report.json`) to `out`. The work folder `out/.work` is removed afterwards unless
-/// `keep_work`; nothing is written to `out` itself unless every stage succeeded.
+/// `keep_work`; nothing is written to `out` itself unless every stage succeeded. Every
+/// `hold_out_every`-th frame is left out of the texture, for measuring it (0: none).
 pub fn run_pipeline(
     input: &Path,
     out: &Path,
     options: &JobOptions,
     models_dir: &Path,
-    keep_work: bool,
+    (keep_work, hold_out_every): (bool, usize),
     progress: &mut dyn RunProgress,
 ) -> anyhow::Result<RunSummary> {
     options
@@ -170,7 +171,15 @@ pub fn run_pipeline(
             .with_context(|| format!("cannot clear {}", work.display()))?;
     }
     std::fs::create_dir_all(&work)?;
-    let result = run_stages(input, out, &work, options, models_dir, progress);
+    let result = run_stages(
+        input,
+        out,
+        &work,
+        options,
+        models_dir,
+        hold_out_every,
+        progress,
+    );
     if !keep_work {
         let _ = std::fs::remove_dir_all(&work);
     }
@@ -183,6 +192,7 @@ fn run_stages(
     work: &Path,
     options: &JobOptions,
     models_dir: &Path,
+    hold_out_every: usize,
     progress: &mut dyn RunProgress,
 ) -> anyhow::Result<RunSummary> {
     let started = Instant::now();
@@ -208,6 +218,7 @@ fn run_stages(
             known_cameras: None,
             models_dir,
             checkpoint_interval: pipeline::DEFAULT_CHECKPOINT_INTERVAL,
+            hold_out_every,
         };
         let measured = reset_peak_rss();
         let t = Instant::now();
@@ -254,25 +265,6 @@ fn run_stages(
     })
 }
 
-pub fn job_options(
-    preset: Preset,
-    iterations: Option<u32>,
-    features: FeatureBackend,
-    max_frames: Option<u32>,
-    target_faces: Option<u32>,
-) -> anyhow::Result<JobOptions> {
-    let options = JobOptions {
-        preset,
-        features,
-        iterations,
-        max_frames,
-        target_faces,
-        webhook_url: None,
-    };
-    options.validate().map_err(anyhow::Error::msg)?;
-    Ok(options)
-}
-
 /// `autorecon run INPUT --out DIR`.
 pub fn run_command(
     input: &Path,
@@ -282,7 +274,7 @@ pub fn run_command(
     keep_work: bool,
 ) -> anyhow::Result<()> {
     let mut bar = ProgressBar::new();
-    let summary = run_pipeline(input, out, options, models_dir, keep_work, &mut bar);
+    let summary = run_pipeline(input, out, options, models_dir, (keep_work, 0), &mut bar);
     bar.finish();
     let summary = summary?;
     print!("{}", stage_table(&summary));
@@ -383,6 +375,9 @@ struct DatasetScene {
 /// `autorecon eval --dataset DIR...`: every scene folder of the datasets through the
 /// pipeline (from its `video.mp4`, else its `images/`), scored against its ground truth,
 /// beside the single-view baseline.
+/// `eval --dataset` and `bench` leave every 6th frame out of the texture, to score it there.
+const HOLD_OUT_EVERY: usize = 6;
+
 pub fn eval_dataset(
     datasets: &[PathBuf],
     out: &Path,
@@ -411,7 +406,14 @@ pub fn eval_dataset(
             };
             eprintln!("{name}: running the pipeline on {}", input.display());
             let mut bar = ProgressBar::new();
-            let summary = run_pipeline(&input, &result, options, models_dir, false, &mut bar);
+            let summary = run_pipeline(
+                &input,
+                &result,
+                options,
+                models_dir,
+                (false, HOLD_OUT_EVERY),
+                &mut bar,
+            );
             bar.finish();
             let summary = summary.with_context(|| format!("scene {name}"))?;
             eprintln!("{name}: done in {}", minutes(summary.seconds));
@@ -443,6 +445,11 @@ pub fn eval_dataset(
     );
     let ours: Vec<SceneScores> = rows.iter().map(|r| r.scores.clone()).collect();
     print!("{}", autorecon_eval::format_table(&ours));
+    let exports = autorecon_eval::format_export_table(&ours);
+    if !exports.is_empty() {
+        println!("\nexports (mesh.glb against mesh.ply; PSNR and SSIM at the held-out frames):");
+        print!("{exports}");
+    }
     let single: Vec<SceneScores> = rows.iter().filter_map(|r| r.single_view.clone()).collect();
     if !single.is_empty() {
         println!("\nsingle-view baseline (each frame segmented on its own, same features):");
@@ -530,7 +537,7 @@ pub fn bench(
         &work.join("result"),
         options,
         models_dir,
-        false,
+        (false, HOLD_OUT_EVERY),
         &mut bar,
     );
     bar.finish();
@@ -547,8 +554,9 @@ pub fn bench(
     print!("{}", stage_table(&summary));
     let scores = autorecon_eval::score_result(&capture, &work.join("result"))?;
     print!(
-        "{}",
-        autorecon_eval::format_table(std::slice::from_ref(&scores))
+        "{}{}",
+        autorecon_eval::format_table(std::slice::from_ref(&scores)),
+        autorecon_eval::format_export_table(std::slice::from_ref(&scores))
     );
     Ok(())
 }

@@ -220,8 +220,9 @@ pub fn eval(scene: &Path, result: &Path, json: Option<&Path>) -> anyhow::Result<
         )
     })?;
     print!(
-        "{}",
-        autorecon_eval::format_table(std::slice::from_ref(&scores))
+        "{}{}",
+        autorecon_eval::format_table(std::slice::from_ref(&scores)),
+        autorecon_eval::format_export_table(std::slice::from_ref(&scores))
     );
     if !scores.missing.is_empty() {
         println!("missing from the result: {}", scores.missing.join(", "));
@@ -364,12 +365,13 @@ pub fn reconstruct(
     Ok(())
 }
 
-/// `autorecon extract RECONSTRUCT_DIR --out DIR [--mask-refine-radius N] [--target-faces N]`.
+/// `autorecon extract RECONSTRUCT_DIR --out DIR [--mask-refine-radius N] [--target-faces N]
+/// [--texture-format F] [--hold-out-every N]`.
 pub fn extract(
     reconstruct_dir: &Path,
     out: &Path,
     mask_refine_radius: Option<usize>,
-    target_faces: usize,
+    export: &autorecon_pipeline::asset::ExportOptions,
 ) -> anyhow::Result<()> {
     let model = reconstruct_dir.join(autorecon_pipeline::reconstruct::MODEL_FILE);
     if !model.is_file() {
@@ -388,7 +390,7 @@ pub fn extract(
         reconstruct_dir,
         out,
         refinement,
-        target_faces,
+        export,
         &mut progress,
     )
     .map_err(stage_error)?;

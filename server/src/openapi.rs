@@ -57,3 +57,25 @@ pub fn openapi_json() -> String {
 pub async fn serve() -> Json<utoipa::openapi::OpenApi> {
     Json(ApiDoc::openapi())
 }
+
+#[cfg(test)]
+mod tests {
+    use serde_json::Value;
+
+    #[test]
+    fn the_document_describes_the_export_options() {
+        let doc: Value = serde_json::from_str(&super::openapi_json()).unwrap();
+        let schemas = &doc["components"]["schemas"];
+        let options = &schemas["JobOptions"]["properties"];
+        for field in ["target_faces", "texture_format", "scale"] {
+            assert!(options[field].is_object(), "JobOptions.{field}: {options}");
+        }
+        let size = &schemas["KnownSize"]["properties"];
+        assert!(size["height_m"].is_object() && size["longest_side_m"].is_object());
+        let formats = schemas["TextureFormat"]["enum"].to_string();
+        assert!(
+            formats.contains("png") && formats.contains("jpeg"),
+            "{formats}"
+        );
+    }
+}

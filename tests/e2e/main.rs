@@ -6,6 +6,7 @@ mod common;
 
 mod bad_input;
 mod decompose;
+mod exports;
 mod hostile;
 mod jobs;
 mod reconstruct;

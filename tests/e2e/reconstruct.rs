@@ -100,46 +100,8 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
     // box.json is now the mesh's box; it must still find the object.
     let box_iou = scores["box_iou"].as_f64().unwrap();
     assert!(box_iou >= 0.5, "mesh box IoU {box_iou}: {scores}");
-    the_exports_are_valid(&out);
-}
-
-/// `mesh.glb` passes the Khronos glTF-Validator with no error and no warning, `mesh.usdz`
-/// every USD validator, and the exports hold at most the default 100,000 faces with a
-/// texture most of which the frames saw.
-fn the_exports_are_valid(out: &Path) {
-    let tools = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/tools");
-    let setup = "run scripts/setup.sh, which installs the validators";
-    let glb = std::process::Command::new("node")
-        .arg(tools.join("gltf-validate.js"))
-        .arg(out.join("mesh.glb"))
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run node ({e}): {setup}"));
-    assert!(
-        glb.status.success(),
-        "the glTF validator failed ({setup}): {}",
-        String::from_utf8_lossy(&glb.stderr)
-    );
-    let report: Value = serde_json::from_slice(&glb.stdout).unwrap();
-    assert_eq!(report["errors"], 0, "{report}");
-    assert_eq!(report["warnings"], 0, "{report}");
-    let usd = std::process::Command::new("python3")
-        .arg(tools.join("usd-check.py"))
-        .arg(out.join("mesh.usdz"))
-        .output()
-        .unwrap();
-    assert!(
-        usd.status.success(),
-        "mesh.usdz fails USD's validators ({setup} if pxr is missing):\n{}{}",
-        String::from_utf8_lossy(&usd.stdout),
-        String::from_utf8_lossy(&usd.stderr)
-    );
-    let report: Value =
-        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
-    let asset = &report["asset"];
-    let faces = asset["faces"].as_u64().unwrap();
-    assert!(faces > 0 && faces <= 100_000, "{asset}");
-    assert!(asset["texels_seen"].as_f64().unwrap() > 0.5, "{asset}");
-    assert_eq!(asset["texture_width"], asset["texture_height"], "{asset}");
+    crate::exports::the_exports_are_valid(&out, "mesh.png");
+    crate::exports::blender_opens_them_as_they_are(&out, "mesh.png");
 }
 
 #[test]

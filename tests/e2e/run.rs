@@ -77,6 +77,19 @@ fn eval_dataset_runs_every_scene_and_prints_both_tables() {
     let scene = &scores["scenes"][0];
     assert_eq!(scene["scene"], "tiny");
     assert!(scene["scores"]["box_iou"].as_f64().is_some(), "{scene}");
+    // Every 6th of the 16 frames was left out of the texture and is scored.
+    assert!(table.contains("PSNR tex"), "{table}");
+    let texture = &scene["scores"]["texture"];
+    assert_eq!(texture["frames"], 3, "{scene}");
+    for psnr in ["textured_psnr", "vertex_psnr"] {
+        let db = texture[psnr].as_f64().unwrap();
+        assert!(db > 10.0 && db < 60.0, "{psnr} {db}: {texture}");
+    }
+    assert!(
+        scene["scores"]["export_chamfer"]["chamfer_l2_pct"]
+            .as_f64()
+            .is_some()
+    );
     for metric in ["mask_iou", "boundary_iou"] {
         let ours = scene["scores"][metric].as_f64().unwrap();
         let single = scene["single_view"][metric].as_f64().unwrap();
@@ -177,7 +190,14 @@ fn a_phone_capture_goes_through_frame_selection_and_the_whole_pipeline() {
         "24",
         "--features",
         "color",
+        "--height-m",
+        "0.3",
+        "--texture-format",
+        "jpeg",
     ]);
+    crate::exports::the_exports_are_valid(&result, "mesh.jpg");
+    crate::exports::blender_opens_them_as_they_are(&result, "mesh.jpg");
+    everything_is_in_metres(&result, 0.3);
     let cameras: Value =
         serde_json::from_slice(&std::fs::read(result.join("cameras.json")).unwrap()).unwrap();
     let sources: Vec<u64> = cameras["frames"]
@@ -200,4 +220,86 @@ fn a_phone_capture_goes_through_frame_selection_and_the_whole_pipeline() {
     let boxed = scores["box_iou"].as_f64().unwrap();
     assert!(mask > 0.75, "mask IoU {mask:.3} on the phone capture");
     assert!(boxed > 0.5, "box IoU {boxed:.3} on the phone capture");
+}
+
+/// With a known height, `report.json` says metres, the box is that tall, and the mesh, the
+/// points and the cameras are scaled with it: the mesh's top is the box's, and the scaled
+/// mesh seen through the scaled cameras lands on the object's masks.
+fn everything_is_in_metres(result: &Path, height: f64) {
+    use autorecon_geometry::{BoxFile, CamerasFile, Pose, read_mesh, read_points};
+    let report: Value =
+        serde_json::from_slice(&std::fs::read(result.join("report.json")).unwrap()).unwrap();
+    assert_eq!(report["units"], "metres", "{}", report["units"]);
+    assert_eq!(report["reconstruct"]["asset"]["units"], "metres");
+    let axes = &report["axes"];
+    assert!(axes["z_up"].to_string().contains("box.json"), "{axes}");
+    assert!(axes["y_up"].to_string().contains("mesh.glb"), "{axes}");
+    let obox = BoxFile::read(&result.join("box.json")).unwrap();
+    let tall = 2.0 * obox.half_extents[2];
+    assert!(
+        (tall - height).abs() < 1e-6,
+        "box height {tall}, asked for {height}"
+    );
+    let mesh = read_mesh(&result.join("mesh.ply")).unwrap();
+    let (lo, hi) = mesh.bounds().unwrap();
+    assert!(
+        (hi.z - height).abs() < 0.01 * height,
+        "mesh spans z {lo}..{hi}"
+    );
+    // The object's points lie in the scaled box and fill most of it.
+    let points = read_points(&result.join("points.ply")).unwrap();
+    let labels = points.scalar("label").expect("points.ply has labels");
+    let frame = obox.to_box();
+    let local: Vec<_> = points
+        .positions
+        .iter()
+        .zip(labels)
+        .filter(|(_, l)| **l > 0.0)
+        .map(|(p, _)| frame.rotation.transpose() * (p - frame.center))
+        .collect();
+    assert!(!local.is_empty(), "no object points");
+    let inside = local
+        .iter()
+        .filter(|q| (0..3).all(|i| q[i].abs() <= 1.2 * obox.half_extents[i]))
+        .count();
+    assert!(
+        inside * 10 >= local.len() * 8,
+        "{inside} of {} object points in the box",
+        local.len()
+    );
+    for i in 0..3 {
+        let spread = local.iter().map(|q| q[i]).fold(f64::MIN, f64::max)
+            - local.iter().map(|q| q[i]).fold(f64::MAX, f64::min);
+        assert!(
+            spread >= obox.half_extents[i],
+            "the object points span {spread} along axis {i}, the box {}",
+            2.0 * obox.half_extents[i]
+        );
+    }
+    let cameras = CamerasFile::read(&result.join("cameras.json")).unwrap();
+    let k = cameras.intrinsics();
+    let (mut on_mask, mut seen) = (0usize, 0usize);
+    for frame in &cameras.frames {
+        let mask = image::open(result.join(frame.mask.as_ref().unwrap()))
+            .unwrap()
+            .to_luma8();
+        let k = k.scaled(mask.width(), mask.height());
+        let pose = Pose::from_rows(&frame.world_to_camera);
+        for v in mesh.vertices.iter().step_by(97) {
+            if let Some((x, y)) = k.project(&pose.transform(v)) {
+                if x >= 0.0
+                    && y >= 0.0
+                    && x < f64::from(mask.width())
+                    && y < f64::from(mask.height())
+                {
+                    seen += 1;
+                    on_mask += usize::from(mask.get_pixel(x as u32, y as u32)[0] > 127);
+                }
+            }
+        }
+    }
+    assert!(
+        on_mask * 10 >= seen * 9,
+        "{on_mask} of {seen} projected mesh vertices on the masks"
+    );
 }

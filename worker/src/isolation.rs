@@ -51,6 +51,7 @@ impl StageRequest {
             known_cameras: self.known_cameras.as_deref(),
             models_dir: &self.models_dir,
             checkpoint_interval: self.checkpoint_interval,
+            hold_out_every: 0,
         };
         pipeline::run_stage(self.stage, &ctx, progress)
     }

@@ -144,6 +144,7 @@ mod tests {
         let mesh = textured_square();
         let placement = Placement {
             origin: autorecon_geometry::Vector3::new(0.5, 0.5, 0.0),
+            axes: autorecon_geometry::Matrix3::identity(),
             scale: 2.0,
         };
         let b = glb_bytes(&mesh, &placement, TextureFormat::Png).unwrap();

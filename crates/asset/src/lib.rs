@@ -15,6 +15,7 @@ mod simplify;
 #[cfg(test)]
 mod testing;
 mod usdz;
+mod view;
 
 use autorecon_geometry::Vector3;
 use image::RgbImage;
@@ -27,6 +28,7 @@ pub use placement::Placement;
 pub use raster::{Rasterized, rasterize};
 pub use simplify::simplify;
 pub use usdz::usdz_bytes;
+pub use view::{Rendering, render_textured, render_vertex_colours};
 
 /// A mesh with a UV map and its base-colour texture, in the object frame (z-up).
 #[derive(Debug, Clone)]

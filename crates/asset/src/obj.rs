@@ -117,6 +117,7 @@ mod tests {
         let mesh = textured_square();
         let placement = Placement {
             origin: autorecon_geometry::Vector3::zeros(),
+            axes: autorecon_geometry::Matrix3::identity(),
             scale: 1.0,
         };
         let files = write_obj(dir.path(), "mesh", &mesh, &placement, TextureFormat::Png).unwrap();

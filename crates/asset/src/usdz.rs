@@ -121,6 +121,7 @@ mod tests {
         let mesh = textured_square();
         let placement = Placement {
             origin: autorecon_geometry::Vector3::zeros(),
+            axes: autorecon_geometry::Matrix3::identity(),
             scale: 1.0,
         };
         let bytes = usdz_bytes(&mesh, &placement, TextureFormat::Png).unwrap();

@@ -11,19 +11,22 @@
 //! Pure computation on values and paths: no network, database or async.
 
 pub mod boxes;
+pub mod images;
 pub mod labels;
 pub mod masks;
 pub mod mesh;
 pub mod pose;
 pub mod report;
 pub(crate) mod sampling;
+pub mod texture;
 
 pub use boxes::{average_precision, box_iou};
 pub use labels::{LabelScores, label_scores};
 pub use masks::{Mask, boundary_iou, gap_iou, mask_iou, read_png, windowed_iou};
 pub use mesh::{ChamferResult, chamfer};
 pub use pose::{Alignment, PoseErrors, align_cameras, pose_errors};
-pub use report::{SceneScores, format_table, score_result};
+pub use report::{SceneScores, format_export_table, format_table, score_result};
+pub use texture::{TextureScores, read_glb, score_texture};
 
 /// Why a scene or result could not be scored.
 #[derive(Debug, thiserror::Error)]

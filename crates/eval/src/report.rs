@@ -6,6 +6,8 @@ use autorecon_geometry::sim3::Sim3;
 use autorecon_geometry::{BoxFile, CamerasFile, OrientedBox, TriMesh, Vector3, ply};
 use serde::Serialize;
 
+use autorecon_asset::Placement;
+
 use crate::EvalError;
 use crate::boxes::{average_precision, box_iou};
 use crate::labels::{LabelScores, label_scores};
@@ -42,6 +44,14 @@ pub struct SceneScores {
     pub gap_iou: Option<f64>,
     pub chamfer: Option<ChamferResult>,
     pub labels: Option<LabelScores>,
+    /// Chamfer of the exported model's geometry (`mesh.glb`, simplified to the job's face
+    /// budget), as `chamfer` is of `mesh.ply`.
+    pub export_chamfer: Option<ChamferResult>,
+    pub export_faces: Option<usize>,
+    /// Size of `mesh.glb` in bytes.
+    pub export_bytes: Option<u64>,
+    /// The exports at the frames left out of the texture ([`crate::score_texture`]).
+    pub texture: Option<crate::TextureScores>,
     /// Result files that were absent (or unusable), so their scores are `None`.
     pub missing: Vec<String>,
 }
@@ -263,6 +273,10 @@ pub fn score_result(scene_dir: &Path, result_dir: &Path) -> Result<SceneScores, 
         gap_iou: None,
         chamfer: None,
         labels: None,
+        export_chamfer: None,
+        export_faces: None,
+        export_bytes: None,
+        texture: None,
         missing: Vec::new(),
     };
 
@@ -313,6 +327,34 @@ pub fn score_result(scene_dir: &Path, result_dir: &Path) -> Result<SceneScores, 
         gt_mesh = Some(gt);
     } else {
         out.missing.push("mesh.ply".into());
+    }
+
+    let glb_path = result_dir.join("mesh.glb");
+    if glb_path.is_file() && box_path.is_file() {
+        let placement = Placement::on_footprint(&BoxFile::read(&box_path)?.to_box(), 1.0);
+        let model = crate::read_glb(&glb_path, &placement)?;
+        let exported = TriMesh {
+            vertices: map_points(sim3, &model.positions),
+            faces: model.faces,
+            colors: None,
+            normals: None,
+        };
+        let gt = match &gt_mesh {
+            Some(m) => m.clone(),
+            None => read_mesh(&scene_dir.join("object.ply"))?,
+        };
+        out.export_faces = Some(exported.faces.len());
+        out.export_bytes = std::fs::metadata(&glb_path).ok().map(|m| m.len());
+        out.export_chamfer = Some(chamfer(
+            &gt,
+            &exported,
+            &gt_box,
+            CHAMFER_SAMPLES,
+            CHAMFER_SEED,
+        ));
+        out.texture = crate::score_texture(scene_dir, result_dir)?;
+    } else {
+        out.missing.push("mesh.glb".into());
     }
 
     if points_path.is_file() {
@@ -413,7 +455,19 @@ pub fn format_table(rows: &[SceneScores]) -> String {
         line.extend(format_values(means));
         table.push(line);
     }
-    let widths: Vec<usize> = (0..header.len())
+    let rules = if rows.is_empty() {
+        vec![0]
+    } else {
+        vec![0, rows.len()]
+    };
+    layout(&table, &rules)
+}
+
+/// The table's cells in aligned columns (the first left-aligned, the rest right-aligned),
+/// with a rule under each row numbered in `rules`.
+fn layout(table: &[Vec<String>], rules: &[usize]) -> String {
+    let columns = table.first().map_or(0, Vec::len);
+    let widths: Vec<usize> = (0..columns)
         .map(|c| {
             table
                 .iter()
@@ -439,13 +493,60 @@ pub fn format_table(rows: &[SceneScores]) -> String {
             .collect();
         s.push_str(cells.join("  ").trim_end());
         s.push('\n');
-        if i == 0 || (i == rows.len() && !rows.is_empty()) {
-            let total = widths.iter().sum::<usize>() + 2 * (widths.len() - 1);
+        if rules.contains(&i) {
+            let total = widths.iter().sum::<usize>() + 2 * (widths.len().max(1) - 1);
             s.push_str(&"-".repeat(total));
             s.push('\n');
         }
     }
     s
+}
+
+/// The exports' table: the model's size and shape against `mesh.ply`'s, and the textured
+/// model against the vertex-coloured one at the held-out frames. Empty when no row has
+/// exports.
+pub fn format_export_table(rows: &[SceneScores]) -> String {
+    if rows.iter().all(|r| r.export_chamfer.is_none()) {
+        return String::new();
+    }
+    let header = [
+        "scene",
+        "glb faces",
+        "glb MB",
+        "chamfer % ply",
+        "chamfer % glb",
+        "delta",
+        "held out",
+        "PSNR tex",
+        "PSNR vtx",
+        "dB gain",
+        "SSIM tex",
+        "SSIM vtx",
+    ];
+    let mut table: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
+    for r in rows {
+        let full = r.chamfer.as_ref().map(|c| c.chamfer_l2_pct);
+        let export = r.export_chamfer.as_ref().map(|c| c.chamfer_l2_pct);
+        let delta = full.zip(export).map(|(a, b)| b - a);
+        let t = r.texture.as_ref();
+        let gain = t.and_then(|t| t.vertex_psnr.map(|v| t.textured_psnr - v));
+        let cells = [
+            r.scene.clone(),
+            r.export_faces.map_or("-".into(), |f| f.to_string()),
+            cell(r.export_bytes.map(|b| b as f64 / 1e6), 2),
+            cell(full, 3),
+            cell(export, 3),
+            cell(delta, 3),
+            t.map_or("-".into(), |t| t.frames.to_string()),
+            cell(t.map(|t| t.textured_psnr), 2),
+            cell(t.and_then(|t| t.vertex_psnr), 2),
+            cell(gain, 2),
+            cell(t.map(|t| t.textured_ssim), 3),
+            cell(t.and_then(|t| t.vertex_ssim), 3),
+        ];
+        table.push(cells.to_vec());
+    }
+    layout(&table, &[0])
 }
 
 #[cfg(test)]
@@ -555,6 +656,20 @@ mod tests {
             ..mesh.clone()
         };
         ply::write_mesh(&result.0.join("mesh.ply"), &res_mesh, true).unwrap();
+        let exported = autorecon_asset::TexturedMesh {
+            positions: res_mesh.vertices.clone(),
+            normals: res_mesh.face_normals_at_vertices(),
+            uvs: vec![[0.5, 0.5]; res_mesh.vertices.len()],
+            faces: res_mesh.faces.clone(),
+            texture: image::RgbImage::new(2, 2),
+        };
+        let glb = autorecon_asset::glb_bytes(
+            &exported,
+            &Placement::on_footprint(&rb, 1.0),
+            autorecon_asset::TextureFormat::Png,
+        )
+        .unwrap();
+        std::fs::write(result.0.join("mesh.glb"), glb).unwrap();
         let pts = [
             Vector3::new(0.0, 0.0, 0.5),
             Vector3::new(0.2, 0.0, 0.25),
@@ -578,6 +693,16 @@ mod tests {
         let c = sc.chamfer.as_ref().unwrap();
         // PLY stores float32 vertices: near zero, not zero.
         assert!(c.chamfer_l2_pct < 1e-3 && c.fscore_1pct == 1.0, "{c:?}");
+        // mesh.glb, read back out of its y-up frame on the box's footprint, is the same mesh.
+        let e = sc.export_chamfer.as_ref().unwrap();
+        assert!(e.chamfer_l2_pct < 1e-3 && e.fscore_1pct == 1.0, "{e:?}");
+        assert_eq!(sc.export_faces, Some(res_mesh.faces.len()));
+        assert!(sc.texture.is_none(), "no frames were held out");
+        let exports = format_export_table(std::slice::from_ref(&sc));
+        assert!(
+            exports.lines().count() == 3 && exports.contains("glb faces"),
+            "{exports}"
+        );
         let l = sc.labels.as_ref().unwrap();
         assert_eq!((l.precision, l.recall, l.iou), (1.0, 1.0, 1.0));
 
@@ -602,7 +727,13 @@ mod tests {
         let sc = score_result(&scene.0, &result.0).unwrap();
         assert_eq!(
             sc.missing,
-            vec!["cameras.json", "masks", "mesh.ply", "points.ply"]
+            vec![
+                "cameras.json",
+                "masks",
+                "mesh.ply",
+                "mesh.glb",
+                "points.ply"
+            ]
         );
         assert!((sc.box_iou.unwrap() - 1.0 / 3.0).abs() < 1e-9);
         assert!(sc.pose.is_none() && sc.chamfer.is_none() && sc.labels.is_none());

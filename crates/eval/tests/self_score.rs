@@ -36,7 +36,7 @@ fn a_scene_scored_against_its_own_ground_truth_is_perfect() {
     assert_eq!(masks, 8);
 
     let sc = score_result(scene, result).unwrap();
-    assert_eq!(sc.missing, vec!["points.ply"]);
+    assert_eq!(sc.missing, vec!["mesh.glb", "points.ply"]);
     let p = sc.pose.unwrap();
     assert_eq!(p.frames_registered, p.frames_total);
     assert!(p.max_rotation_deg < 1e-6 && p.max_translation_pct < 1e-6);

@@ -64,6 +64,16 @@ pub struct FrameEntry {
 }
 
 impl CamerasFile {
+    /// Every length multiplied by `s` (the world scaled about its origin): the poses'
+    /// translations; rotations and intrinsics stay.
+    pub fn scale(&mut self, s: f64) {
+        for frame in &mut self.frames {
+            for row in frame.world_to_camera.iter_mut().take(3) {
+                row[3] *= s;
+            }
+        }
+    }
+
     pub fn new(k: &Intrinsics, frames: Vec<FrameEntry>) -> Self {
         CamerasFile {
             width: k.width,
@@ -233,6 +243,15 @@ pub struct BoxFile {
 }
 
 impl BoxFile {
+    /// The box with every length multiplied by `s` (the world scaled about its origin).
+    pub fn scaled(&self, s: f64) -> Self {
+        let mut obb = self.to_box();
+        obb.center *= s;
+        obb.half_extents *= s;
+        let plane = self.ground_plane.map(|[a, b, c, d]| [a, b, c, d * s]);
+        BoxFile::from_box(&obb, plane)
+    }
+
     pub fn from_box(obb: &OrientedBox, ground_plane: Option<[f64; 4]>) -> Self {
         let mut rotation = [[0.0; 3]; 3];
         for (r, row) in rotation.iter_mut().enumerate() {
@@ -386,6 +405,23 @@ mod tests {
         let mut c = cameras();
         edit(&mut c);
         c.validate().expect_err("validated")
+    }
+
+    #[test]
+    fn scaling_keeps_every_point_where_the_cameras_see_it() {
+        use nalgebra::Vector3;
+        let mut scaled = cameras();
+        scaled.scale(2.5);
+        let p = Vector3::new(0.3, -0.2, 0.4);
+        let before = Pose::from_rows(&cameras().frames[0].world_to_camera).transform(&p);
+        let after = Pose::from_rows(&scaled.frames[0].world_to_camera).transform(&(p * 2.5));
+        assert!((after - before * 2.5).norm() < 1e-12);
+        let obb =
+            OrientedBox::axis_aligned(Vector3::new(1.0, 0.0, 0.0), Vector3::new(3.0, 1.0, 2.0));
+        let file = BoxFile::from_box(&obb, Some([0.0, 0.0, 1.0, -0.5])).scaled(2.0);
+        assert_eq!(file.half_extents, [2.0, 1.0, 2.0]);
+        assert_eq!(file.center, [4.0, 1.0, 2.0]);
+        assert_eq!(file.ground_plane, Some([0.0, 0.0, 1.0, -1.0]));
     }
 
     #[test]

@@ -13,6 +13,13 @@ pub struct TriMesh {
 }
 
 impl TriMesh {
+    /// Every vertex multiplied by `s` (normals stay).
+    pub fn scale(&mut self, s: f64) {
+        for v in &mut self.vertices {
+            *v *= s;
+        }
+    }
+
     /// Smallest and largest coordinates; None for an empty mesh.
     pub fn bounds(&self) -> Option<(Vector3<f64>, Vector3<f64>)> {
         let first = *self.vertices.first()?;

@@ -25,7 +25,7 @@ use autorecon_api::{ErrorCode, InputKind, JobOptions, Stage};
 use serde::{Deserialize, Serialize};
 
 pub use files::{REPORT_FILE, link_or_copy};
-pub use package::{MASKS_ZIP, PREVIEW_FILE, StageTiming};
+pub use package::{MASKS_ZIP, StageTiming};
 
 /// The stages of a job, in order.
 pub const STAGES: &[Stage] = &[
@@ -191,6 +191,9 @@ pub struct StageContext<'a> {
     pub models_dir: &'a Path,
     /// Wall time between a long stage's checkpoints.
     pub checkpoint_interval: Duration,
+    /// For measuring (`autorecon eval`): every n-th frame is left out of the texture
+    /// ([`asset::ExportOptions::hold_out_every`]); 0 for jobs.
+    pub hold_out_every: usize,
 }
 
 impl StageContext<'_> {

@@ -1,7 +1,7 @@
 //! `package`: the job's final artifacts: the result folder's files from the `extract` folder
-//! (`box.json`, `cameras.json`, `points.ply`), `masks.zip` (holding `masks/NNN.png`),
-//! `preview.png` (the mesh from four sides with its box, rendered with wgpu) and
-//! `report.json` (stages, timings, settings, feature backend, warnings).
+//! (`box.json`, `cameras.json`, `points.ply`, and `mesh.ply` when the job gives a known
+//! size: all four scaled to metres then), `masks.zip` (holding `masks/NNN.png`) and
+//! `report.json` (stages, timings, settings, feature backend, axes, units, warnings).
 
 use std::io::Write;
 use std::path::Path;
@@ -10,17 +10,32 @@ use autorecon_api::Stage;
 use autorecon_geometry::{BoxFile, CamerasFile, ply};
 use serde::{Deserialize, Serialize};
 
+use crate::asset::{MESH_GLB, MESH_OBJ, MESH_USDZ, Units};
 use crate::decompose::BOX_FILE;
 use crate::files::{DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy};
-use crate::reconstruct::{MASKS_DIR, MESH_PLY};
+use crate::reconstruct::{MASKS_DIR, MESH_PLY, ReconstructReport};
 use crate::{Published, STAGES, StageContext, StageError, StageOutput, StageProgress};
 
 pub const MASKS_ZIP: &str = "masks.zip";
-pub const PREVIEW_FILE: &str = "preview.png";
 
 /// Files of the extract folder that the package folder publishes again, as the job's final
 /// versions (earlier stages published coarser ones under the same names).
 const FINAL_FILES: &[&str] = &[BOX_FILE, "cameras.json", "points.ply"];
+
+/// Which files are in which frame, in `report.json`.
+#[derive(Debug, Serialize)]
+struct Axes {
+    /// The object frame: z up, the ground at z = 0, x along the box's long side.
+    z_up: &'static [&'static str],
+    /// The exports' frame: y up, standing on y = 0, the footprint centred on the origin and
+    /// the box's sides along x and z.
+    y_up: &'static [&'static str],
+}
+
+const AXES: Axes = Axes {
+    z_up: &[MESH_PLY, BOX_FILE, "cameras.json", "points.ply"],
+    y_up: &[MESH_GLB, MESH_OBJ, MESH_USDZ],
+};
 
 /// Wall time of one completed stage.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -50,6 +65,9 @@ struct Report<'a> {
     /// The graphics adapter that rendered `preview.png`.
     #[serde(skip_serializing_if = "Option::is_none")]
     preview_adapter: Option<String>,
+    axes: Axes,
+    /// `metres` when the job gave a known size, else `arbitrary`.
+    units: Units,
     artifacts: Vec<String>,
     warnings: Vec<String>,
 }
@@ -82,26 +100,40 @@ fn zip_masks(dir: &Path, zip_path: &Path) -> Result<usize, StageError> {
     Ok(names.len())
 }
 
-/// Renders `preview.png` of the mesh and box in `dir` into `out`; returns the adapter's name.
-fn render_preview(dir: &Path, out: &Path) -> Result<String, String> {
-    let mesh = ply::read_mesh(&dir.join(MESH_PLY)).map_err(|e| format!("{MESH_PLY}: {e}"))?;
-    let obox = BoxFile::read(&dir.join(BOX_FILE))
-        .map(|b| b.to_box())
-        .map_err(|e| format!("{BOX_FILE}: {e}"))?;
-    let renderer = autorecon_render::Renderer::new().map_err(|e| e.to_string())?;
-    let image = renderer
-        .preview(
-            &mesh,
-            Some(&obox),
-            &autorecon_render::PreviewOptions::default(),
-        )
-        .map_err(|e| e.to_string())?;
-    let partial = out.with_extension("png.partial");
-    image
-        .save_with_format(&partial, image::ImageFormat::Png)
-        .map_err(|e| format!("{PREVIEW_FILE}: {e}"))?;
-    std::fs::rename(&partial, out).map_err(|e| format!("{PREVIEW_FILE}: {e}"))?;
-    Ok(renderer.adapter().to_string())
+/// Writes `name` of `from` into `to`, every length multiplied by `scale` (linked as it is
+/// when `scale` is 1).
+fn write_scaled(from: &Path, to: &Path, name: &str, scale: f64) -> Result<(), StageError> {
+    let (src, dst) = (from.join(name), to.join(name));
+    if scale == 1.0 {
+        return link_or_copy(&src, &dst).map_err(StageError::from);
+    }
+    let failed = |e: autorecon_geometry::FormatError| StageError::internal(name, e);
+    let failed_ply = |e: ply::PlyError| StageError::internal(name, e);
+    match name {
+        BOX_FILE => BoxFile::read(&src)
+            .map_err(failed)?
+            .scaled(scale)
+            .write(&dst)
+            .map_err(failed),
+        "cameras.json" => {
+            let mut cameras = CamerasFile::read(&src).map_err(failed)?;
+            cameras.scale(scale);
+            cameras.write(&dst).map_err(failed)
+        }
+        "points.ply" => {
+            let mut cloud = ply::read_points(&src).map_err(failed_ply)?;
+            for p in &mut cloud.positions {
+                *p *= scale;
+            }
+            ply::write_points(&dst, &cloud, true).map_err(failed_ply)
+        }
+        MESH_PLY => {
+            let mut mesh = ply::read_mesh(&src).map_err(failed_ply)?;
+            mesh.scale(scale);
+            ply::write_mesh(&dst, &mesh, true).map_err(failed_ply)
+        }
+        _ => Err(StageError::unexpected(format!("{name} cannot be scaled"))),
+    }
 }
 
 pub(crate) fn run(
@@ -124,10 +156,21 @@ pub(crate) fn run(
     };
     let mut published = Vec::new();
     let mut warnings = Vec::new();
-    for name in FINAL_FILES {
-        let from = previous.join(name);
-        if from.is_file() {
-            link_or_copy(&from, &dir.join(name))?;
+    let reconstruct = read(REPORT_FILE);
+    let asset = reconstruct
+        .clone()
+        .and_then(|r| serde_json::from_value::<ReconstructReport>(r).ok())
+        .and_then(|r| r.asset)
+        .unwrap_or_default();
+    let scale = if asset.units == Units::Metres {
+        asset.scale
+    } else {
+        1.0
+    };
+    let scaled: &[&str] = if scale == 1.0 { &[] } else { &[MESH_PLY] };
+    for name in FINAL_FILES.iter().chain(scaled) {
+        if previous.join(name).is_file() {
+            write_scaled(&previous, dir, name, scale)?;
             published.push(publish(name));
         } else {
             warnings.push(format!("{name} is missing from the extract stage"));
@@ -141,25 +184,13 @@ pub(crate) fn run(
     {
         warnings.push("some registered frames have no mask".into());
     }
-    progress.report(
-        0.3,
-        &format!("package: {masks} masks zipped, rendering the preview"),
-    );
-    let preview_adapter = match render_preview(&previous, &dir.join(PREVIEW_FILE)) {
-        Ok(adapter) => {
-            published.push(publish(PREVIEW_FILE));
-            Some(adapter)
-        }
-        Err(err) => {
-            tracing::warn!(job_id = ctx.job_id, error = %err, "no preview rendered");
-            warnings.push(format!("no {PREVIEW_FILE}: {err}"));
-            None
-        }
-    };
+    progress.report(0.5, &format!("package: {masks} masks zipped"));
+    if let Some(error) = &asset.preview_error {
+        warnings.push(format!("no {}: {error}", crate::asset::PREVIEW_FILE));
+    }
     let ingest = read(crate::ingest::INGEST_FILE);
     let sfm = read(SFM_REPORT_FILE);
     let decompose = read(DECOMPOSE_REPORT_FILE);
-    let reconstruct = read(REPORT_FILE);
     if ingest.is_none() {
         warnings.push("ingest.json is missing from the stage before package".to_string());
     }
@@ -182,7 +213,9 @@ pub(crate) fn run(
         sfm,
         decompose,
         reconstruct,
-        preview_adapter,
+        preview_adapter: asset.preview_adapter.clone(),
+        axes: AXES,
+        units: asset.units,
         artifacts,
         warnings,
     };

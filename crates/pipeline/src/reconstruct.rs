@@ -30,7 +30,7 @@ use autorecon_neus::{
 };
 use serde::{Deserialize, Serialize};
 
-use crate::asset::{ASSET_FILES, AssetReport, DEFAULT_TARGET_FACES, write_assets};
+use crate::asset::{ALL_ASSET_FILES, AssetReport, ExportOptions, write_assets};
 use crate::decompose::{BOX_FILE, REGION_FILE};
 use crate::files::{
     DECOMPOSE_REPORT_FILE, REPORT_FILE, SFM_REPORT_FILE, link_or_copy, read_box, read_cameras,
@@ -72,8 +72,8 @@ pub struct ReconstructOptions {
     pub checkpoint_dir: Option<PathBuf>,
     /// Wall time between checkpoints.
     pub checkpoint_interval: Duration,
-    /// Most faces of the exported models.
-    pub target_faces: usize,
+    /// How the textured models are made.
+    pub export: ExportOptions,
 }
 
 impl Default for ReconstructOptions {
@@ -85,7 +85,7 @@ impl Default for ReconstructOptions {
             train_config: None,
             checkpoint_dir: None,
             checkpoint_interval: crate::DEFAULT_CHECKPOINT_INTERVAL,
-            target_faces: DEFAULT_TARGET_FACES,
+            export: ExportOptions::default(),
         }
     }
 }
@@ -572,7 +572,7 @@ pub fn run_extract(
     input: &Path,
     out_dir: &Path,
     refinement: Option<MaskRefinement>,
-    target_faces: usize,
+    export: &ExportOptions,
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
@@ -649,7 +649,7 @@ pub fn run_extract(
         &cameras,
         &mesh,
         &obox,
-        target_faces,
+        export,
         progress,
         (0.7, 1.0),
     )?);
@@ -706,11 +706,11 @@ pub fn run_reconstruct(
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let result = run_train(input, out_dir, options, progress)
-        .and_then(|_| run_extract(out_dir, out_dir, None, options.target_faces, progress));
+        .and_then(|_| run_extract(out_dir, out_dir, None, &options.export, progress));
     if result.is_err() {
         for name in [MODEL_FILE, "model.json", MESH_PLY, REPORT_FILE]
             .iter()
-            .chain(ASSET_FILES)
+            .chain(ALL_ASSET_FILES)
         {
             let _ = std::fs::remove_file(out_dir.join(name));
         }
@@ -752,15 +752,15 @@ pub(crate) fn run_extract_stage(
     dir: &Path,
     progress: &mut dyn StageProgress,
 ) -> Result<StageOutput, StageError> {
-    let target_faces = ctx
-        .options
-        .target_faces
-        .map_or(DEFAULT_TARGET_FACES, |n| n as usize);
+    let export = ExportOptions {
+        hold_out_every: ctx.hold_out_every,
+        ..ExportOptions::for_job(ctx.options)?
+    };
     let report = run_extract(
         &ctx.stage_dir(Stage::Reconstruct),
         dir,
         None,
-        target_faces,
+        &export,
         progress,
     )?;
     let cameras = read_cameras(&dir.join("cameras.json"))?;
@@ -776,7 +776,10 @@ pub(crate) fn run_extract_stage(
         .map(publish)
         .collect();
     published.push(publish(MESH_PLY));
-    published.extend(ASSET_FILES.iter().map(|name| publish(name)));
+    published.extend(export.files().iter().map(|name| publish(name)));
+    if dir.join(crate::asset::PREVIEW_FILE).is_file() {
+        published.push(publish(crate::asset::PREVIEW_FILE));
+    }
     tracing::info!(
         job_id = ctx.job_id,
         masks = report.masks,

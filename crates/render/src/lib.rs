@@ -1,5 +1,6 @@
-//! Headless rendering with wgpu: the job's `preview.png`, a picture of the mesh from a few
-//! viewpoints around it with its oriented box drawn as lines.
+//! Headless rendering with wgpu: the job's `preview.png`, a picture of the model from a few
+//! viewpoints around it (textured, or with its vertex colours) with its oriented box drawn as
+//! lines.
 //!
 //! Any adapter wgpu finds will do, a GPU or a CPU one (Mesa's lavapipe Vulkan driver on
 //! machines without a GPU). Each view renders into its own offscreen texture with a depth
@@ -21,6 +22,8 @@ pub enum RenderError {
     Readback(String),
     #[error("nothing to render: {0}")]
     Empty(&'static str),
+    #[error("the surface cannot be drawn: {0}")]
+    InvalidSurface(&'static str),
 }
 
 /// How the preview is laid out.
@@ -52,6 +55,33 @@ const MESH_GREY: [f32; 3] = [0.7, 0.7, 0.7];
 const COLOR_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Rgba8Unorm;
 const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
+/// What is drawn of the mesh.
+#[derive(Debug, Clone, Copy)]
+pub enum Surface<'a> {
+    /// Its vertex colours (grey without them), flat-shaded.
+    Coloured(&'a TriMesh),
+    /// A base-colour texture over texture coordinates (one per vertex, v down), shaded with
+    /// the mesh's normals.
+    Textured {
+        mesh: &'a TriMesh,
+        uvs: &'a [[f32; 2]],
+        texture: &'a RgbImage,
+    },
+}
+
+impl Surface<'_> {
+    fn mesh(&self) -> &TriMesh {
+        match self {
+            Surface::Coloured(mesh) | Surface::Textured { mesh, .. } => mesh,
+        }
+    }
+}
+
+/// Light that reaches faces turned away from it; baked textures hold their own shading,
+/// so they get more.
+const AMBIENT_COLOURED: f32 = 0.35;
+const AMBIENT_TEXTURED: f32 = 0.7;
+
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct Vertex {
@@ -59,6 +89,7 @@ struct Vertex {
     /// Zero for lines, which are drawn unlit.
     normal: [f32; 3],
     color: [f32; 3],
+    uv: [f32; 2],
 }
 
 const SHADER: &str = r#"
@@ -67,20 +98,24 @@ struct View {
     light: vec4<f32>,
 };
 @group(0) @binding(0) var<uniform> view: View;
+@group(0) @binding(1) var base_color: texture_2d<f32>;
+@group(0) @binding(2) var base_sampler: sampler;
 
 struct Out {
     @builtin(position) clip: vec4<f32>,
     @location(0) normal: vec3<f32>,
     @location(1) color: vec3<f32>,
+    @location(2) uv: vec2<f32>,
 };
 
 @vertex
 fn vs_main(@location(0) position: vec3<f32>, @location(1) normal: vec3<f32>,
-           @location(2) color: vec3<f32>) -> Out {
+           @location(2) color: vec3<f32>, @location(3) uv: vec2<f32>) -> Out {
     var out: Out;
     out.clip = view.view_proj * vec4<f32>(position, 1.0);
     out.normal = normal;
     out.color = color;
+    out.uv = uv;
     return out;
 }
 
@@ -89,9 +124,11 @@ fn fs_main(in: Out) -> @location(0) vec4<f32> {
     if (length(in.normal) < 0.5) {
         return vec4<f32>(in.color, 1.0);
     }
+    let base = in.color * textureSample(base_color, base_sampler, in.uv).rgb;
     let n = normalize(in.normal);
     let diffuse = abs(dot(n, normalize(view.light.xyz)));
-    return vec4<f32>(in.color * (0.35 + 0.65 * diffuse), 1.0);
+    let ambient = view.light.w;
+    return vec4<f32>(base * (ambient + (1.0 - ambient) * diffuse), 1.0);
 }
 "#;
 
@@ -103,6 +140,7 @@ pub struct Renderer {
     triangles: wgpu::RenderPipeline,
     lines: wgpu::RenderPipeline,
     layout: wgpu::BindGroupLayout,
+    sampler: wgpu::Sampler,
     adapter: String,
 }
 
@@ -131,16 +169,34 @@ impl Renderer {
         });
         let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
             label: Some("view"),
-            entries: &[wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: None,
+            entries: &[
+                wgpu::BindGroupLayoutEntry {
+                    binding: 0,
+                    visibility: wgpu::ShaderStages::VERTEX_FRAGMENT,
+                    ty: wgpu::BindingType::Buffer {
+                        ty: wgpu::BufferBindingType::Uniform,
+                        has_dynamic_offset: false,
+                        min_binding_size: None,
+                    },
+                    count: None,
                 },
-                count: None,
-            }],
+                wgpu::BindGroupLayoutEntry {
+                    binding: 1,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Texture {
+                        sample_type: wgpu::TextureSampleType::Float { filterable: true },
+                        view_dimension: wgpu::TextureViewDimension::D2,
+                        multisampled: false,
+                    },
+                    count: None,
+                },
+                wgpu::BindGroupLayoutEntry {
+                    binding: 2,
+                    visibility: wgpu::ShaderStages::FRAGMENT,
+                    ty: wgpu::BindingType::Sampler(wgpu::SamplerBindingType::Filtering),
+                    count: None,
+                },
+            ],
         });
         let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
             label: Some("preview"),
@@ -158,7 +214,7 @@ impl Renderer {
                     buffers: &[Some(wgpu::VertexBufferLayout {
                         array_stride: std::mem::size_of::<Vertex>() as u64,
                         step_mode: wgpu::VertexStepMode::Vertex,
-                        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3],
+                        attributes: &wgpu::vertex_attr_array![0 => Float32x3, 1 => Float32x3, 2 => Float32x3, 3 => Float32x2],
                     })],
                 },
                 primitive: wgpu::PrimitiveState {
@@ -189,6 +245,12 @@ impl Renderer {
         };
         let triangles = pipeline(wgpu::PrimitiveTopology::TriangleList, 0);
         let lines = pipeline(wgpu::PrimitiveTopology::LineList, 0);
+        let sampler = device.create_sampler(&wgpu::SamplerDescriptor {
+            label: Some("base colour"),
+            mag_filter: wgpu::FilterMode::Linear,
+            min_filter: wgpu::FilterMode::Linear,
+            ..Default::default()
+        });
         tracing::debug!(adapter = %name, "renderer ready");
         Ok(Self {
             device,
@@ -196,6 +258,7 @@ impl Renderer {
             triangles,
             lines,
             layout,
+            sampler,
             adapter: name,
         })
     }
@@ -205,14 +268,15 @@ impl Renderer {
         &self.adapter
     }
 
-    /// The mesh (vertex colours when it has them, grey otherwise) and the box from
-    /// `options.views` directions around the vertical axis, tiled two views per row.
+    /// The surface and the box from `options.views` directions around the vertical axis,
+    /// tiled two views per row.
     pub fn preview(
         &self,
-        mesh: &TriMesh,
+        surface: Surface<'_>,
         obox: Option<&OrientedBox>,
         options: &PreviewOptions,
     ) -> Result<RgbImage, RenderError> {
+        let mesh = surface.mesh();
         if mesh.faces.is_empty() && obox.is_none() {
             return Err(RenderError::Empty(
                 "the mesh has no faces and there is no box",
@@ -223,7 +287,23 @@ impl Renderer {
         let columns = views.min(2);
         let rows = views.div_ceil(columns);
         let mut out = RgbImage::new(w * columns, h * rows);
-        let triangles = mesh_vertices(mesh);
+        let (triangles, ambient) = match surface {
+            Surface::Coloured(mesh) => (mesh_vertices(mesh), AMBIENT_COLOURED),
+            Surface::Textured { mesh, uvs, .. } => {
+                if uvs.len() != mesh.vertices.len() {
+                    return Err(RenderError::InvalidSurface(
+                        "one texture coordinate per vertex is needed",
+                    ));
+                }
+                (textured_vertices(mesh, uvs), AMBIENT_TEXTURED)
+            }
+        };
+        let texture = match surface {
+            Surface::Coloured(_) => {
+                self.upload_texture(&RgbImage::from_pixel(1, 1, image::Rgb([255, 255, 255])))
+            }
+            Surface::Textured { texture, .. } => self.upload_texture(texture),
+        };
         let lines = obox.map(box_lines).unwrap_or_default();
         let (center, radius) = framing(mesh, obox);
         let buffer = |data: &[Vertex]| {
@@ -240,9 +320,11 @@ impl Renderer {
         let line_buffer = buffer(&lines);
         for view in 0..views {
             let azimuth = PI / 4.0 + 2.0 * PI * f64::from(view) / f64::from(views);
-            let camera = orbit_camera(center, radius, azimuth, options.elevation_deg, w, h);
+            let mut camera = orbit_camera(center, radius, azimuth, options.elevation_deg, w, h);
+            camera.light[3] = ambient;
             let pixels = self.render_view(
                 &camera,
+                &texture,
                 w,
                 h,
                 triangle_buffer
@@ -265,9 +347,39 @@ impl Renderer {
         Ok(out)
     }
 
+    /// The image as a filtered texture (its sRGB bytes as they are, as vertex colours are).
+    fn upload_texture(&self, image: &RgbImage) -> wgpu::TextureView {
+        let size = wgpu::Extent3d {
+            width: image.width(),
+            height: image.height(),
+            depth_or_array_layers: 1,
+        };
+        let rgba: Vec<u8> = image
+            .pixels()
+            .flat_map(|p| [p[0], p[1], p[2], 255])
+            .collect();
+        let texture = self.device.create_texture_with_data(
+            &self.queue,
+            &wgpu::TextureDescriptor {
+                label: Some("base colour"),
+                size,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format: wgpu::TextureFormat::Rgba8Unorm,
+                usage: wgpu::TextureUsages::TEXTURE_BINDING | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            },
+            wgpu::util::TextureDataOrder::LayerMajor,
+            &rgba,
+        );
+        texture.create_view(&Default::default())
+    }
+
     fn render_view(
         &self,
         camera: &ViewUniform,
+        texture: &wgpu::TextureView,
         w: u32,
         h: u32,
         triangles: Option<(&wgpu::Buffer, u32)>,
@@ -307,10 +419,20 @@ impl Renderer {
         let bind_group = self.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("view"),
             layout: &self.layout,
-            entries: &[wgpu::BindGroupEntry {
-                binding: 0,
-                resource: uniform.as_entire_binding(),
-            }],
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: uniform.as_entire_binding(),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 1,
+                    resource: wgpu::BindingResource::TextureView(texture),
+                },
+                wgpu::BindGroupEntry {
+                    binding: 2,
+                    resource: wgpu::BindingResource::Sampler(&self.sampler),
+                },
+            ],
         });
         let row_bytes = (w * 4).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT)
             * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
@@ -434,10 +556,29 @@ fn mesh_vertices(mesh: &TriMesh) -> Vec<Vertex> {
                 position: to_f32(&p[k]),
                 normal: to_f32(&n),
                 color,
+                uv: [0.0; 2],
             });
         }
     }
     out
+}
+
+/// Textured triangles, smooth-shaded with the mesh's normals (the faces' where it has none).
+fn textured_vertices(mesh: &TriMesh, uvs: &[[f32; 2]]) -> Vec<Vertex> {
+    let normals = mesh
+        .normals
+        .clone()
+        .unwrap_or_else(|| mesh.face_normals_at_vertices());
+    mesh.faces
+        .iter()
+        .flat_map(|face| face.map(|v| v as usize))
+        .map(|v| Vertex {
+            position: to_f32(&mesh.vertices[v]),
+            normal: to_f32(&normals[v]),
+            color: [1.0; 3],
+            uv: uvs[v],
+        })
+        .collect()
 }
 
 fn box_lines(b: &OrientedBox) -> Vec<Vertex> {
@@ -463,6 +604,7 @@ fn box_lines(b: &OrientedBox) -> Vec<Vertex> {
             position: to_f32(&p),
             normal: [0.0; 3],
             color: BOX_COLOR,
+            uv: [0.0; 2],
         })
         .collect()
 }
@@ -604,7 +746,9 @@ mod tests {
             view_height: 120,
             ..Default::default()
         };
-        let image = renderer.preview(&mesh, Some(&obox), &options).unwrap();
+        let image = renderer
+            .preview(Surface::Coloured(&mesh), Some(&obox), &options)
+            .unwrap();
         assert_eq!(image.dimensions(), (320, 240));
         for (x0, y0) in [(0, 0), (160, 0), (0, 120), (160, 120)] {
             let centre = image.get_pixel(x0 + 80, y0 + 60);
@@ -626,5 +770,49 @@ mod tests {
                 .count();
             assert!(red > 50, "box edges drawn: {red} red pixels");
         }
+    }
+
+    #[test]
+    fn a_textured_cube_shows_its_texture() {
+        let renderer =
+            Renderer::new().expect("a graphics adapter (scripts/setup.sh installs lavapipe)");
+        let mut mesh = cube();
+        mesh.colors = None;
+        mesh.normals = Some(mesh.face_normals_at_vertices());
+        // Left half of the texture green, right half blue; every vertex looks at the left.
+        let texture = RgbImage::from_fn(8, 8, |x, _| {
+            if x < 4 {
+                image::Rgb([20, 200, 40])
+            } else {
+                image::Rgb([20, 40, 200])
+            }
+        });
+        let uvs = vec![[0.2, 0.5]; mesh.vertices.len()];
+        let options = PreviewOptions {
+            view_width: 160,
+            view_height: 120,
+            views: 2,
+            ..Default::default()
+        };
+        let surface = Surface::Textured {
+            mesh: &mesh,
+            uvs: &uvs,
+            texture: &texture,
+        };
+        let image = renderer.preview(surface, None, &options).unwrap();
+        for x0 in [0, 160] {
+            let centre = image.get_pixel(x0 + 80, 60);
+            assert!(
+                centre[1] > centre[0] + 60 && centre[1] > centre[2] + 60,
+                "the texture's green at the centre of a view, got {centre:?}"
+            );
+        }
+        let short = vec![[0.0, 0.0]; 3];
+        let wrong = Surface::Textured {
+            mesh: &mesh,
+            uvs: &short,
+            texture: &texture,
+        };
+        assert!(renderer.preview(wrong, None, &options).is_err());
     }
 }
