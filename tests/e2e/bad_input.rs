@@ -175,6 +175,29 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
         "iterations",
     )
     .await;
+    for (options, field) in [
+        (r#"{"target_faces":10}"#, "target_faces"),
+        (r#"{"texture_format":"webp"}"#, "texture_format"),
+        (r#"{"scale":{"height_m":0}}"#, "scale.height_m"),
+        (r#"{"scale":{"height_m":-0.3}}"#, "scale.height_m"),
+        (
+            r#"{"scale":{"longest_side_m":1e6}}"#,
+            "scale.longest_side_m",
+        ),
+        (
+            r#"{"scale":{"height_m":0.3,"longest_side_m":0.5}}"#,
+            "exactly one",
+        ),
+        (r#"{"scale":{"depth_m":0.3}}"#, "depth_m"),
+    ] {
+        expect_error(
+            service.upload("video", &good, Some(options)).await,
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "invalid_input",
+            field,
+        )
+        .await;
+    }
     expect_error(
         service
             .upload(

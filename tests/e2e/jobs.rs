@@ -508,7 +508,15 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
         .iter()
         .map(|a| a["name"].as_str().unwrap())
         .collect();
-    for name in ["mesh.glb", "masks.zip", "preview.png", "box.json"] {
+    for name in [
+        "mesh.glb",
+        "mesh.usdz",
+        "mesh.obj.zip",
+        "mesh.png",
+        "masks.zip",
+        "preview.png",
+        "box.json",
+    ] {
         assert!(
             listed.contains(&name),
             "the webhook lists {name}: {listed:?}"

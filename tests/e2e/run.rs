@@ -286,15 +286,14 @@ fn everything_is_in_metres(result: &Path, height: f64) {
         let k = k.scaled(mask.width(), mask.height());
         let pose = Pose::from_rows(&frame.world_to_camera);
         for v in mesh.vertices.iter().step_by(97) {
-            if let Some((x, y)) = k.project(&pose.transform(v)) {
-                if x >= 0.0
-                    && y >= 0.0
-                    && x < f64::from(mask.width())
-                    && y < f64::from(mask.height())
-                {
-                    seen += 1;
-                    on_mask += usize::from(mask.get_pixel(x as u32, y as u32)[0] > 127);
-                }
+            if let Some((x, y)) = k.project(&pose.transform(v))
+                && x >= 0.0
+                && y >= 0.0
+                && x < f64::from(mask.width())
+                && y < f64::from(mask.height())
+            {
+                seen += 1;
+                on_mask += usize::from(mask.get_pixel(x as u32, y as u32)[0] > 127);
             }
         }
     }

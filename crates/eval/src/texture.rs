@@ -141,10 +141,7 @@ pub fn score_texture(
         &result_dir.join("mesh.glb"),
         &Placement::on_footprint(&obox, 1.0),
     )?;
-    let coloured = match read_mesh(&result_dir.join("mesh.ply")) {
-        Ok(mesh) => Some(mesh),
-        Err(_) => None,
-    };
+    let coloured = read_mesh(&result_dir.join("mesh.ply")).ok();
     let gt_of: HashMap<usize, usize> = match_frames(&scene_cams, &cams)
         .into_iter()
         .map(|(gt, est)| (est, gt))

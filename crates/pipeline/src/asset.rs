@@ -123,7 +123,7 @@ impl ExportOptions {
     /// Whether the registered frame at `index` (in `cameras.json`'s order) is left out of
     /// the texture.
     pub fn holds_out(&self, index: usize) -> bool {
-        self.hold_out_every > 0 && index % self.hold_out_every == 0
+        self.hold_out_every > 0 && index.is_multiple_of(self.hold_out_every)
     }
 }
 
@@ -351,4 +351,56 @@ fn load_frames(
         frames.push((Pose::from_rows(&frame.world_to_camera), image));
     }
     Ok((frames, held_out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use autorecon_api::KnownSize;
+    use autorecon_geometry::Vector3;
+
+    #[test]
+    fn a_known_side_gives_metres_per_object_unit() {
+        let obox =
+            OrientedBox::axis_aligned(Vector3::new(-2.0, -1.0, 0.0), Vector3::new(2.0, 1.0, 0.5));
+        assert_eq!(scale_to(&obox, None).unwrap(), 1.0);
+        assert_eq!(scale_to(&obox, Some(KnownSide::Height(0.25))).unwrap(), 0.5);
+        assert_eq!(
+            scale_to(&obox, Some(KnownSide::LongestSide(2.0))).unwrap(),
+            0.5
+        );
+        let flat = OrientedBox::axis_aligned(Vector3::zeros(), Vector3::new(1.0, 1.0, 0.0));
+        let err = scale_to(&flat, Some(KnownSide::Height(0.3))).unwrap_err();
+        assert!(err.to_string().contains("no height"), "{err}");
+    }
+
+    #[test]
+    fn a_job_s_options_name_the_files_and_the_frames_left_out() {
+        let options = JobOptions {
+            texture_format: autorecon_api::TextureFormat::Jpeg,
+            scale: Some(KnownSize {
+                height_m: Some(0.3),
+                longest_side_m: None,
+            }),
+            target_faces: Some(5000),
+            ..Default::default()
+        };
+        let export = ExportOptions::for_job(&options).unwrap();
+        assert_eq!(export.target_faces, 5000);
+        assert_eq!(export.known_size, Some(KnownSide::Height(0.3)));
+        assert!(export.files().contains(&MESH_JPG) && !export.files().contains(&MESH_PNG));
+        assert!(export.files().iter().all(|f| ALL_ASSET_FILES.contains(f)));
+        assert!((0..12).all(|i| !export.holds_out(i)));
+        let measured = ExportOptions {
+            hold_out_every: 6,
+            ..export
+        };
+        let held: Vec<usize> = (0..13).filter(|&i| measured.holds_out(i)).collect();
+        assert_eq!(held, [0, 6, 12]);
+        let bad = JobOptions {
+            scale: Some(KnownSize::default()),
+            ..Default::default()
+        };
+        assert!(ExportOptions::for_job(&bad).is_err());
+    }
 }

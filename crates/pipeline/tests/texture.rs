@@ -11,8 +11,9 @@ use autorecon_pipeline::asset::{ExportOptions, write_assets};
 use autorecon_pipeline::{StageError, StageProgress};
 
 /// Mean PSNR in dB at the held-out frames inside the object's mask that the texture must
-/// reach.
-const PSNR_BAR: f64 = 24.0;
+/// reach (measured: 32.4; shifted by 3 pixels 16.9, baked from the wrong frames 17.3,
+/// missing 5.4).
+const PSNR_BAR: f64 = 28.0;
 
 struct Quiet;
 
