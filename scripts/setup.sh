@@ -55,7 +55,9 @@ as_root() {
 #   mount                mount/umount: the full-disk test fills a small tmpfs (run as root)
 #   curl, jq             scripts/demo.sh
 #   nodejs, npm          the glTF validator of the export tests (only when npm is missing)
-#   blender              the export tests import mesh.glb and mesh.obj headless
+#   blender, python3-numpy
+#                        the export tests import mesh.glb and mesh.obj headless (Blender's
+#                        glTF importer needs numpy)
 #   pkg-config, build-essential, cmake
 #                        native build needs; aws-lc-sys (rustls' crypto) builds with cc
 #                        on Linux, cmake is kept for its fallback builder
@@ -74,6 +76,7 @@ packages=(
     build-essential
     cmake
     blender
+    python3-numpy
 )
 
 have_pkg() {

@@ -11,7 +11,13 @@ import json
 import sys
 
 import bpy
+import numpy
 from mathutils import Vector
+
+# Debian's Blender 3.4 glTF importer still uses `numpy.bool`, which the NumPy it runs with
+# (1.24) no longer has; the alias is what NumPy itself defined it as.
+if not hasattr(numpy, "bool"):
+    numpy.bool = bool
 
 path = sys.argv[sys.argv.index("--") + 1]
 bpy.ops.wm.read_factory_settings(use_empty=True)

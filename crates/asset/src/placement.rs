@@ -84,18 +84,12 @@ mod tests {
 
     #[test]
     fn a_turned_box_comes_out_along_the_axes() {
-        let yaw = 30f64.to_radians();
-        let rotation = Matrix3::new(
-            yaw.cos(),
-            -yaw.sin(),
-            0.0,
-            yaw.sin(),
-            yaw.cos(),
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-        );
+        let (s, c) = 30f64.to_radians().sin_cos();
+        let rotation = Matrix3::from_columns(&[
+            Vector3::new(c, s, 0.0),
+            Vector3::new(-s, c, 0.0),
+            Vector3::z(),
+        ]);
         let obox = OrientedBox {
             center: Vector3::new(3.0, -1.0, 0.5),
             rotation,
