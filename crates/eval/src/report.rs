@@ -522,6 +522,9 @@ pub fn format_export_table(rows: &[SceneScores]) -> String {
         "dB gain",
         "SSIM tex",
         "SSIM vtx",
+        "missed",
+        "covered: PSNR tex",
+        "PSNR vtx",
     ];
     let mut table: Vec<Vec<String>> = vec![header.iter().map(|h| h.to_string()).collect()];
     for r in rows {
@@ -543,6 +546,9 @@ pub fn format_export_table(rows: &[SceneScores]) -> String {
             cell(gain, 2),
             cell(t.map(|t| t.textured_ssim), 3),
             cell(t.and_then(|t| t.vertex_ssim), 3),
+            cell(t.map(|t| t.uncovered), 3),
+            cell(t.map(|t| t.textured_psnr_covered), 2),
+            cell(t.and_then(|t| t.vertex_psnr_covered), 2),
         ];
         table.push(cells.to_vec());
     }

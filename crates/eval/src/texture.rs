@@ -16,7 +16,9 @@ use crate::masks::read_png;
 use crate::pose::match_frames;
 use crate::{EvalError, Mask};
 
-/// The textured and the vertex-coloured model against the held-out frames (means over them).
+/// The textured and the vertex-coloured model against the held-out frames (means over them),
+/// inside the true mask (where a pixel the model misses counts as black), and inside the part
+/// of it that both models cover (the colours alone, without the shape's errors).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TextureScores {
     pub frames: usize,
@@ -25,6 +27,10 @@ pub struct TextureScores {
     /// None when the result has no `mesh.ply`.
     pub vertex_psnr: Option<f64>,
     pub vertex_ssim: Option<f64>,
+    pub textured_psnr_covered: f64,
+    pub vertex_psnr_covered: Option<f64>,
+    /// The share of the true mask that the textured model does not cover.
+    pub uncovered: f64,
 }
 
 /// A model read back from a binary glTF file into the object frame that `placement` put it
@@ -148,6 +154,7 @@ pub fn score_texture(
         .collect();
     let mut textured = Vec::new();
     let mut vertex = Vec::new();
+    let mut uncovered = Vec::new();
     for (i, frame) in cams.frames.iter().enumerate() {
         if !held_out.contains(&frame.source_index.unwrap_or(i as u64)) {
             continue;
@@ -168,35 +175,60 @@ pub fn score_texture(
         let k = cams.intrinsics().scaled(real.width(), real.height());
         let pose = Pose::from_rows(&frame.world_to_camera);
         let seen = render_textured(&model, &k, &pose);
-        textured.push(scores(&seen.image, &real, &mask));
-        if let Some(mesh) = &coloured {
-            vertex.push(scores(
-                &render_vertex_colours(mesh, &k, &pose).image,
-                &real,
-                &mask,
-            ));
+        let coloured_seen = coloured
+            .as_ref()
+            .map(|mesh| render_vertex_colours(mesh, &k, &pose));
+        let mut covered = mask.clone();
+        for (i, inside) in covered.data.iter_mut().enumerate() {
+            *inside =
+                *inside && seen.covered[i] && coloured_seen.as_ref().is_none_or(|c| c.covered[i]);
+        }
+        let area = mask.data.iter().filter(|m| **m).count().max(1);
+        let missed = mask
+            .data
+            .iter()
+            .zip(&seen.covered)
+            .filter(|(m, c)| **m && !**c)
+            .count();
+        uncovered.push(missed as f64 / area as f64);
+        textured.push(scores(&seen.image, &real, &mask, &covered));
+        if let Some(c) = &coloured_seen {
+            vertex.push(scores(&c.image, &real, &mask, &covered));
         }
     }
     if textured.is_empty() {
         return Ok(None);
     }
-    let mean = |v: &[(f64, f64)], pick: fn(&(f64, f64)) -> f64| {
-        v.iter().map(pick).sum::<f64>() / v.len() as f64
-    };
+    let mean =
+        |v: &[Scores], pick: fn(&Scores) -> f64| v.iter().map(pick).sum::<f64>() / v.len() as f64;
+    let vertex_mean = |pick: fn(&Scores) -> f64| (!vertex.is_empty()).then(|| mean(&vertex, pick));
     Ok(Some(TextureScores {
         frames: textured.len(),
-        textured_psnr: mean(&textured, |s| s.0),
-        textured_ssim: mean(&textured, |s| s.1),
-        vertex_psnr: (!vertex.is_empty()).then(|| mean(&vertex, |s| s.0)),
-        vertex_ssim: (!vertex.is_empty()).then(|| mean(&vertex, |s| s.1)),
+        textured_psnr: mean(&textured, |s| s.psnr),
+        textured_ssim: mean(&textured, |s| s.ssim),
+        vertex_psnr: vertex_mean(|s| s.psnr),
+        vertex_ssim: vertex_mean(|s| s.ssim),
+        textured_psnr_covered: mean(&textured, |s| s.psnr_covered),
+        vertex_psnr_covered: vertex_mean(|s| s.psnr_covered),
+        uncovered: uncovered.iter().sum::<f64>() / uncovered.len() as f64,
     }))
 }
 
-/// PSNR (capped at 100 dB) and SSIM of `rendered` against `real` inside `mask`.
-fn scores(rendered: &RgbImage, real: &RgbImage, mask: &Mask) -> (f64, f64) {
-    let psnr = masked_psnr(rendered, real, mask).unwrap_or(0.0).min(100.0);
-    let ssim = masked_ssim(rendered, real, mask).unwrap_or(0.0);
-    (psnr, ssim)
+struct Scores {
+    psnr: f64,
+    ssim: f64,
+    psnr_covered: f64,
+}
+
+/// PSNR (capped at 100 dB) and SSIM of `rendered` against `real` inside `mask`, and PSNR
+/// inside `covered`.
+fn scores(rendered: &RgbImage, real: &RgbImage, mask: &Mask, covered: &Mask) -> Scores {
+    let psnr = |m: &Mask| masked_psnr(rendered, real, m).unwrap_or(0.0).min(100.0);
+    Scores {
+        psnr: psnr(mask),
+        ssim: masked_ssim(rendered, real, mask).unwrap_or(0.0),
+        psnr_covered: psnr(covered),
+    }
 }
 
 fn read_rgb(path: &Path) -> Result<RgbImage, EvalError> {
