@@ -137,6 +137,7 @@ pub fn decompose_points(
         .flat_map(|&i| features[i * dim..(i + 1) * dim].iter().copied())
         .collect();
     let mut transformer_foreground = None;
+    let mut unsupported_segmentation = None;
     if let Method::Transformer(model) = method {
         if prototype.len() != dim {
             return Err(DecomposeError::InvalidInput(format!(
@@ -151,11 +152,12 @@ pub fn decompose_points(
         // A segmentation that leaves no supported ground plane in the background (or too little
         // object) is not trusted: NCut decides instead, and the result says so.
         match postprocess_with(&pts, &fg, cameras, &params.post) {
-            Ok(mut d) if d.ground_supported() => {
+            Ok(mut d) if d.ground_supported() && !d.is_flat() => {
                 d.method = "transformer";
                 d.transformer_foreground = transformer_foreground;
                 return Ok(expand_labels(n, &kept, d));
             }
+            Ok(d) if !d.is_flat() => unsupported_segmentation = Some(d),
             _ => {}
         }
     }
@@ -203,6 +205,28 @@ pub fn decompose_points(
     } else {
         "ncut"
     };
+    // The object stands on the ground: a cut whose object is a flat patch lying on it took
+    // a piece of the ground. The other side of the cut, or the segmentation that left too
+    // little ground, is then the better answer, when it is not flat itself.
+    if d.is_flat() {
+        let other: Vec<bool> = cut.labels.iter().map(|&l| l != object_side).collect();
+        match (
+            unsupported_segmentation,
+            postprocess_with(&pts, &other, cameras, &params.post),
+        ) {
+            (Some(mut t), _) => {
+                t.method = "transformer (the cut's object was a flat patch of the ground)";
+                t.transformer_foreground = transformer_foreground;
+                d = t;
+            }
+            (None, Ok(mut o)) if !o.is_flat() => {
+                o.ncut_eigenvalue = Some(cut.eigenvalue);
+                o.method = "ncut (the other side: the chosen one was a flat patch of the ground)";
+                d = o;
+            }
+            _ => {}
+        }
+    }
     Ok(expand_labels(n, &kept, d))
 }
 

@@ -11,6 +11,9 @@ use serde::{Deserialize, Serialize};
 use crate::DecomposeError;
 use crate::filter::quantile_sorted;
 
+/// See [`Decomposition::is_flat`].
+pub const FLAT_BOX_RATIO: f64 = 0.05;
+
 /// Post-processing settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct PostParams {
@@ -106,6 +109,14 @@ impl Decomposition {
     pub fn ground_supported(&self) -> bool {
         let object = self.foreground.iter().filter(|f| **f).count();
         !self.ground_fallback && 4 * self.ground_inliers >= object
+    }
+
+    /// Whether the object's box is a flat slab: less tall than [`FLAT_BOX_RATIO`] of its
+    /// footprint's longer side. An object a capture walks around stands up from the ground;
+    /// such a slab is a patch of the ground or of a wall taken for the object.
+    pub fn is_flat(&self) -> bool {
+        let h = &self.tight_box.half_extents;
+        h.z < FLAT_BOX_RATIO * h.x.max(h.y)
     }
 }
 
@@ -579,6 +590,26 @@ mod tests {
             ..d
         };
         assert!(!fallback.ground_supported());
+    }
+
+    #[test]
+    fn a_patch_of_ground_taken_for_the_object_is_flat() {
+        let s = Scene::new(3000, 26);
+        let d = postprocess(&s.xyz, &s.is_object, &s.cameras).unwrap();
+        assert!(
+            !d.is_flat(),
+            "the standing object: {:?}",
+            d.tight_box.half_extents
+        );
+        // A box as wide as a piece of floor and as tall as the ground's noise.
+        let patch = Decomposition {
+            tight_box: OrientedBox {
+                half_extents: Vector3::new(1.0, 0.6, 0.02),
+                ..d.tight_box
+            },
+            ..d
+        };
+        assert!(patch.is_flat());
     }
 
     #[test]
