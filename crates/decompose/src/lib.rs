@@ -217,6 +217,9 @@ pub fn decompose_points(
             (Some(mut t), _) => {
                 t.method = "transformer (the cut's object was a flat patch of the ground)";
                 t.transformer_foreground = transformer_foreground;
+                if t.ground_fallback {
+                    stand_on_patch(&mut t, &pts, &d.foreground, cameras, &params.post);
+                }
                 d = t;
             }
             (None, Ok(mut o)) if !o.is_flat() => {
@@ -228,6 +231,45 @@ pub fn decompose_points(
         }
     }
     Ok(expand_labels(n, &kept, d))
+}
+
+/// `d`, which found no ground plane of its own, stands on the flat patch of the ground that
+/// `patch` marks among `pts`: the plane through the patch (facing the cameras, within 30° of
+/// the object's up, under the object by at most twice its height) becomes its ground, and its
+/// box reaches down to it, so that thin parts under the object (legs, a stem) lie in the
+/// region.
+fn stand_on_patch(
+    d: &mut Decomposition,
+    pts: &[Vector3<f64>],
+    patch: &[bool],
+    cameras: &[Pose],
+    params: &PostParams,
+) {
+    let on_patch: Vec<Vector3<f64>> = pts
+        .iter()
+        .zip(patch)
+        .filter(|(_, on)| **on)
+        .map(|(p, _)| *p)
+        .collect();
+    let Some(plane) = autorecon_geometry::fit_least_squares(&on_patch) else {
+        return;
+    };
+    let eyes = cameras.iter().map(Pose::center).sum::<Vector3<f64>>() / cameras.len().max(1) as f64;
+    let plane = plane.oriented_towards(&eyes);
+    let up = d.ground.normal.normalize();
+    let height = 2.0 * d.tight_box.half_extents.z;
+    let gap = plane.distance(&d.tight_box.center) - height / 2.0;
+    if plane.normal.normalize().dot(&up) < 30f64.to_radians().cos()
+        || gap < -height / 2.0
+        || gap > 2.0 * height
+    {
+        return;
+    }
+    d.tight_box = autorecon_geometry::snap_to_plane(&d.tight_box, &plane);
+    d.region = d.tight_box.scaled(params.region_scale);
+    d.ground = plane;
+    d.ground_fallback = false;
+    d.ground_inliers = on_patch.len();
 }
 
 /// Which input points are the object's: the foreground, and every other point (background or
@@ -524,6 +566,53 @@ mod tests {
             "a point that is no candidate stays out"
         );
         assert_eq!(joined.iter().filter(|o| **o).count(), 101);
+    }
+
+    #[test]
+    fn an_object_without_ground_stands_on_the_patch_of_ground_below_it() {
+        let s = Scene::new(3000, 27);
+        let d = postprocess(&s.xyz, &s.is_object, &s.cameras).unwrap();
+        let top = d.tight_box.center.z + d.tight_box.half_extents.z;
+        // Only the object's upper half was found, and no ground under it.
+        let mut upper = d.clone();
+        upper.tight_box.half_extents.z /= 2.0;
+        upper.tight_box.center.z = top - upper.tight_box.half_extents.z;
+        upper.ground_fallback = true;
+        let patch: Vec<bool> = s
+            .xyz
+            .iter()
+            .zip(&s.is_object)
+            .map(|(p, &object)| !object && p.z.abs() < 0.01)
+            .collect();
+        stand_on_patch(
+            &mut upper,
+            &s.xyz,
+            &patch,
+            &s.cameras,
+            &PostParams::default(),
+        );
+        assert!(!upper.ground_fallback);
+        let b = &upper.tight_box;
+        let bottom = b.center.z - b.half_extents.z;
+        assert!(bottom.abs() < 0.02, "bottom at {bottom}");
+        let new_top = b.center.z + b.half_extents.z;
+        assert!(
+            (new_top - top).abs() < 0.01,
+            "the top moved from {top} to {new_top}"
+        );
+        assert!(upper.ground.normal.z > 0.99, "{:?}", upper.ground.normal);
+        // A patch far below (twice the height and more) is not the object's ground.
+        let mut floating = d.clone();
+        floating.tight_box.center.z += 3.0;
+        floating.ground_fallback = true;
+        stand_on_patch(
+            &mut floating,
+            &s.xyz,
+            &patch,
+            &s.cameras,
+            &PostParams::default(),
+        );
+        assert!(floating.ground_fallback);
     }
 
     #[test]
