@@ -42,6 +42,13 @@ pub struct PointCloud {
 }
 
 impl PointCloud {
+    /// Every position multiplied by `s` (the scalars stay).
+    pub fn scale(&mut self, s: f64) {
+        for p in &mut self.positions {
+            *p *= s;
+        }
+    }
+
     /// A cloud of positions only.
     pub fn new(positions: Vec<Vector3<f64>>) -> Self {
         Self {

@@ -106,10 +106,7 @@ impl ExportOptions {
     /// The files [`write_assets`] writes with these options (the preview only when a
     /// graphics adapter drew it).
     pub fn files(&self) -> [&'static str; 6] {
-        let texture = match self.texture_format {
-            autorecon_api::TextureFormat::Png => MESH_PNG,
-            autorecon_api::TextureFormat::Jpeg => MESH_JPG,
-        };
+        let texture = self.texture_file();
         [
             MESH_GLB,
             MESH_OBJ,
@@ -118,6 +115,14 @@ impl ExportOptions {
             MESH_OBJ_ZIP,
             MESH_USDZ,
         ]
+    }
+
+    /// The texture's file beside `mesh.obj`.
+    pub fn texture_file(&self) -> &'static str {
+        match self.texture_format {
+            autorecon_api::TextureFormat::Png => MESH_PNG,
+            autorecon_api::TextureFormat::Jpeg => MESH_JPG,
+        }
     }
 
     /// Whether the registered frame at `index` (in `cameras.json`'s order) is left out of
@@ -251,7 +256,6 @@ pub fn write_assets(
     };
     let placement = Placement::on_footprint(obox, scale);
     let format = options.texture();
-    let [_, _, _, texture_file, _, _] = options.files();
     progress.report(at(0.85), "extract: writing the model files");
     let glb = autorecon_asset::glb_bytes(&textured, &placement, format)
         .map_err(|e| internal(MESH_GLB, e))?;
@@ -273,7 +277,7 @@ pub fn write_assets(
     Ok(AssetReport {
         faces: textured.faces.len(),
         vertices: textured.positions.len(),
-        texture_file: texture_file.into(),
+        texture_file: options.texture_file().into(),
         texture_width: textured.texture.width(),
         texture_height: textured.texture.height(),
         texels_seen: baked.seen as f64 / baked.texels.max(1) as f64,

@@ -122,9 +122,7 @@ fn write_scaled(from: &Path, to: &Path, name: &str, scale: f64) -> Result<(), St
         }
         "points.ply" => {
             let mut cloud = ply::read_points(&src).map_err(failed_ply)?;
-            for p in &mut cloud.positions {
-                *p *= scale;
-            }
+            cloud.scale(scale);
             ply::write_points(&dst, &cloud, true).map_err(failed_ply)
         }
         MESH_PLY => {
