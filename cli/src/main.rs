@@ -284,7 +284,7 @@ enum Command {
         #[arg(long, conflicts_with = "shape")]
         mesh: Option<PathBuf>,
         /// The procedural object's kind (blob, bottle, stack, knot, legged, biped, pedestal,
-        /// handled); a random compact one by default.
+        /// handled, stool); a random compact one by default.
         #[arg(long)]
         shape: Option<autorecon_synth::ShapeKind>,
         /// Make the object's lower third dark and nearly untextured.
@@ -297,6 +297,10 @@ enum Command {
         /// views) as folders of --out instead of one scene; the other scene flags are ignored.
         #[arg(long)]
         hard_set: bool,
+        /// With --hard-set, write only the scenes of these names (comma-separated, e.g.
+        /// `phone,biped`).
+        #[arg(long, requires = "hard_set", value_delimiter = ',')]
+        only: Vec<String>,
         /// Skip encoding video.mp4.
         #[arg(long, conflicts_with = "phone")]
         no_video: bool,
@@ -630,12 +634,13 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             dark_base,
             edge_views,
             hard_set,
+            only,
             no_video,
             phone,
         } => {
             tokio::task::spawn_blocking(move || {
                 if hard_set {
-                    return science::synth_hard_set(&out, !no_video);
+                    return science::synth_hard_set(&out, &only, !no_video);
                 }
                 let object = match (mesh, shape) {
                     (Some(path), _) => autorecon_synth::ObjectSource::Mesh(path),

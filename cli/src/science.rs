@@ -258,10 +258,24 @@ pub fn synth(out: &Path, spec: &autorecon_synth::SceneSpec) -> anyhow::Result<()
     Ok(())
 }
 
-/// `autorecon synth --hard-set --out DIR`: every scene of [`autorecon_synth::hard_scenes`] in
-/// a folder of `out` named after it.
-pub fn synth_hard_set(out: &Path, video: bool) -> anyhow::Result<()> {
-    for (name, spec) in autorecon_synth::hard_scenes() {
+/// `autorecon synth --hard-set --out DIR [--only NAMES]`: every scene of
+/// [`autorecon_synth::hard_scenes`] (or those `only` names) in a folder of `out` named after it.
+pub fn synth_hard_set(out: &Path, only: &[String], video: bool) -> anyhow::Result<()> {
+    let scenes = autorecon_synth::hard_scenes();
+    if let Some(unknown) = only
+        .iter()
+        .find(|name| !scenes.iter().any(|(known, _)| known == name))
+    {
+        let known: Vec<&str> = scenes.iter().map(|(name, _)| *name).collect();
+        bail!(
+            "--only: no hard scene is named {unknown} (there are {})",
+            known.join(", ")
+        );
+    }
+    for (name, spec) in scenes {
+        if !only.is_empty() && !only.iter().any(|o| o == name) {
+            continue;
+        }
         let spec = autorecon_synth::SceneSpec { video, ..spec };
         synth(&out.join(name), &spec).with_context(|| format!("cannot generate scene {name}"))?;
     }

@@ -218,9 +218,25 @@ fn a_phone_capture_goes_through_frame_selection_and_the_whole_pipeline() {
     let scores = eval_scores(&scene, &result, &dir.path().join("scores.json"));
     let mask = scores["mask_iou"].as_f64().unwrap();
     let boxed = scores["box_iou"].as_f64().unwrap();
+    eprintln!("phone capture: mask IoU {mask:.3}, box IoU {boxed:.3}");
     assert!(mask > 0.75, "mask IoU {mask:.3} on the phone capture");
     assert!(boxed > 0.5, "box IoU {boxed:.3} on the phone capture");
 }
+
+/// Whether a mask pixel lies within [`MASK_SLACK_PX`] of (x, y): the check is that the scaled
+/// mesh and the scaled cameras agree, and a preview mask's contour is a few pixels loose, so a
+/// vertex on the object's rim may fall just outside it. A scale applied to one and not the
+/// other moves the projections by far more.
+fn near_mask(mask: &image::GrayImage, x: u32, y: u32) -> bool {
+    let (w, h) = mask.dimensions();
+    let xs = x.saturating_sub(MASK_SLACK_PX)..=(x + MASK_SLACK_PX).min(w - 1);
+    xs.into_iter().any(|u| {
+        (y.saturating_sub(MASK_SLACK_PX)..=(y + MASK_SLACK_PX).min(h - 1))
+            .any(|v| mask.get_pixel(u, v)[0] > 127)
+    })
+}
+
+const MASK_SLACK_PX: u32 = 2;
 
 /// With a known height, `report.json` says metres, the box is that tall, and the mesh, the
 /// points and the cameras are scaled with it: the mesh's top is the box's, and the scaled
@@ -293,10 +309,11 @@ fn everything_is_in_metres(result: &Path, height: f64) {
                 && y < f64::from(mask.height())
             {
                 seen += 1;
-                on_mask += usize::from(mask.get_pixel(x as u32, y as u32)[0] > 127);
+                on_mask += usize::from(near_mask(&mask, x as u32, y as u32));
             }
         }
     }
+    eprintln!("{on_mask} of {seen} projected mesh vertices within {MASK_SLACK_PX} px of the masks");
     assert!(
         on_mask * 10 >= seen * 9,
         "{on_mask} of {seen} projected mesh vertices on the masks"
