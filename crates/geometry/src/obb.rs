@@ -376,15 +376,16 @@ pub fn tight_upright_box(points: &[Vector3<f64>], ground: &Plane) -> OrientedBox
     })
 }
 
-/// Orientations closer than this belong to one mode of [`tight_upright_box_near`].
+/// A footprint orientation is a mode of [`tight_upright_box_near`] when no rectangle turned
+/// less than this from it is smaller.
 pub const YAW_MODE_WIDTH_DEG: f64 = 10.0;
 
 /// Like [`tight_upright_box`], but stable where several footprint orientations fit almost
-/// equally well (a nearly square footprint): the enclosing rectangles whose area is within
-/// `tolerance` (a fraction, e.g. 0.02) of the minimum are grouped into orientation modes
-/// ([`YAW_MODE_WIDTH_DEG`] wide), each represented by its smallest rectangle, and the mode
-/// nearest `reference`'s orientation wins ([`rect_angle_distance`]). Also returns the modes'
-/// rectangles as candidates, smallest first.
+/// equally well (a nearly square footprint): the modes (enclosing rectangles that are the
+/// smallest within [`YAW_MODE_WIDTH_DEG`] of their orientation, so that the slope of one
+/// broad minimum is not a mode of its own) whose area is within `tolerance` (a fraction, e.g.
+/// 0.05) of the minimum are the candidates, and the one nearest `reference`'s orientation wins
+/// ([`rect_angle_distance`]). Also returns the candidates, smallest first.
 pub fn tight_upright_box_near(
     points: &[Vector3<f64>],
     ground: &Plane,
@@ -413,13 +414,18 @@ pub fn tight_upright_box_near(
             };
         };
         let limit = min_area * (1.0 + tolerance.max(0.0));
-        // One candidate per orientation mode, the smallest of it (the rectangles come
-        // smallest first), so that a mode's own near-ties cannot pull the box off its best fit.
+        let width = YAW_MODE_WIDTH_DEG.to_radians();
+        // The rectangles come smallest first: one is a mode when none before it lies within
+        // the mode width (equal areas: the first wins, so a mode is counted once).
         let mut near: Vec<EnclosingRect> = Vec::new();
-        for r in rects.iter().take_while(|r| r.area() <= limit) {
-            if near
+        for (i, r) in rects
+            .iter()
+            .enumerate()
+            .take_while(|(_, r)| r.area() <= limit)
+        {
+            if rects[..i]
                 .iter()
-                .all(|n| rect_angle_distance(n.angle, r.angle) > YAW_MODE_WIDTH_DEG.to_radians())
+                .all(|smaller| rect_angle_distance(smaller.angle, r.angle) >= width)
             {
                 near.push(*r);
             }
@@ -634,6 +640,55 @@ mod tests {
         // The choice keeps the box tight: same footprint area as that candidate's.
         let area = 4.0 * near.half_extents.x * near.half_extents.y;
         assert!((area / (4.0 * plain.half_extents.x * plain.half_extents.y) - 1.003).abs() < 1e-6);
+    }
+
+    #[test]
+    fn footprints_a_few_percent_apart_follow_the_reference_within_the_tolerance() {
+        let ground = Plane::z_up();
+        let (a, yaw) = (0.2, -5f64.to_radians());
+        let b = a * 1.04f64.sqrt();
+        let points = octagon_prism(a, b, yaw, 0.0, 1);
+        let near_minimum = OrientedBox {
+            center: Vector3::new(0.0, 0.0, 0.15),
+            rotation: rotation_z(0.0),
+            half_extents: Vector3::new(0.2, 0.2, 0.15),
+        };
+        let other = OrientedBox {
+            rotation: rotation_z(yaw + FRAC_PI_4 - 3f64.to_radians()),
+            ..near_minimum
+        };
+        let (chosen, candidates) = tight_upright_box_near(&points, &ground, &other, 0.05);
+        assert_eq!(candidates.len(), 2, "{candidates:?}");
+        assert!((candidates[1].area_ratio - 1.04).abs() < 1e-6);
+        assert!(rect_angle_distance(yaw_of(&chosen), yaw + FRAC_PI_4) < 1e-6);
+        let (chosen, _) = tight_upright_box_near(&points, &ground, &near_minimum, 0.05);
+        assert!(rect_angle_distance(yaw_of(&chosen), yaw) < 1e-6);
+    }
+
+    #[test]
+    fn the_slope_of_one_broad_minimum_is_not_a_candidate() {
+        // An ellipse's enclosing rectangle grows slowly away from its axes (2.5 % at 45° for
+        // axes 1 and 0.8), so every orientation is within 5 % of the minimum; only one is a mode.
+        let ground = Plane::z_up();
+        let yaw = 10f64.to_radians();
+        let points: Vec<Vector3<f64>> = (0..720)
+            .map(|i| {
+                let t = i as f64 * std::f64::consts::TAU / 720.0;
+                rotation_z(yaw) * Vector3::new(t.cos(), 0.8 * t.sin(), (i % 2) as f64)
+            })
+            .collect();
+        let reference = OrientedBox {
+            center: Vector3::new(0.0, 0.0, 0.5),
+            rotation: rotation_z(yaw + 35f64.to_radians()),
+            half_extents: Vector3::new(1.0, 0.8, 0.5),
+        };
+        let (chosen, candidates) = tight_upright_box_near(&points, &ground, &reference, 0.05);
+        assert_eq!(candidates.len(), 1, "{candidates:?}");
+        assert!(
+            rect_angle_distance(yaw_of(&chosen), yaw) < 1f64.to_radians(),
+            "{}°",
+            yaw_of(&chosen).to_degrees()
+        );
     }
 
     #[test]

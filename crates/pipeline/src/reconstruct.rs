@@ -47,11 +47,13 @@ pub const MASKS_DIR: &str = "masks";
 /// The decompose stage's box, beside the mesh's own `box.json`.
 pub const COARSE_BOX_FILE: &str = "coarse-box.json";
 
-/// Files of the decompose folder that travel on.
+/// Files of the decompose folder that travel on (and the coarse box, when the folder is a
+/// reconstruct folder extracted before, whose `box.json` is then the mesh's).
 const CARRIED: &[&str] = &[
     "cameras.json",
     "points.ply",
     BOX_FILE,
+    COARSE_BOX_FILE,
     REGION_FILE,
     INGEST_FILE,
     SFM_REPORT_FILE,
@@ -197,8 +199,10 @@ pub struct BoxYawCandidate {
 }
 
 /// How much larger than the smallest footprint a box may be and still be chosen for being
-/// nearer the coarse box's orientation.
-pub const BOX_YAW_TOLERANCE: f64 = 0.02;
+/// nearer the coarse box's orientation. A trained mesh's hull differs from the object's at its
+/// extremities by enough to move two near-equal footprints' areas apart by a few percent
+/// (armadillo: 1.3 % apart on the true mesh, 3 % the other way on a preview mesh).
+pub const BOX_YAW_TOLERANCE: f64 = 0.05;
 
 fn internal(what: &str, err: impl Into<Box<dyn std::error::Error + Send + Sync>>) -> StageError {
     StageError::internal(what, err)
@@ -230,6 +234,9 @@ fn carry(from: &Path, out_dir: &Path, cameras: &CamerasFile) -> Result<(), Stage
         let src = from.join(name);
         if src.is_file() {
             link_or_copy(&src, &out_dir.join(name))?;
+        } else if *name == COARSE_BOX_FILE && out_dir.join(name).is_file() {
+            // The box carried is the coarse one; an earlier extract's copy would stand for it.
+            std::fs::remove_file(out_dir.join(name))?;
         }
     }
     for frame in &cameras.frames {
@@ -838,6 +845,43 @@ mod tests {
     use autorecon_geometry::FrameEntry;
 
     use super::*;
+
+    #[test]
+    fn extracting_an_extracted_folder_again_keeps_its_coarse_box() {
+        let dir = tempfile::tempdir().unwrap();
+        let (from, out) = (dir.path().join("reconstruct"), dir.path().join("again"));
+        std::fs::create_dir_all(from.join("images")).unwrap();
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(from.join("images/000.png"), b"frame").unwrap();
+        std::fs::write(from.join(BOX_FILE), b"mesh box").unwrap();
+        std::fs::write(from.join(COARSE_BOX_FILE), b"coarse box").unwrap();
+        let cameras = CamerasFile {
+            width: 4,
+            height: 4,
+            fx: 1.0,
+            fy: 1.0,
+            cx: 2.0,
+            cy: 2.0,
+            frames: vec![FrameEntry {
+                file: "images/000.png".into(),
+                mask: None,
+                world_to_camera: [[0.0; 4]; 4],
+                source_index: None,
+            }],
+        };
+        carry(&from, &out, &cameras).unwrap();
+        assert_eq!(
+            std::fs::read(out.join(COARSE_BOX_FILE)).unwrap(),
+            b"coarse box"
+        );
+        assert_eq!(std::fs::read(out.join("images/000.png")).unwrap(), b"frame");
+        // From a folder trained but never extracted, its box is the coarse one: a coarse box
+        // left in `out` by an earlier run must not stand in for it.
+        std::fs::remove_file(from.join(COARSE_BOX_FILE)).unwrap();
+        carry(&from, &out, &cameras).unwrap();
+        assert!(!out.join(COARSE_BOX_FILE).exists());
+        assert_eq!(std::fs::read(out.join(BOX_FILE)).unwrap(), b"mesh box");
+    }
 
     #[test]
     fn ground_next_to_the_object_asks_for_no_more_clearance_than_it_has() {

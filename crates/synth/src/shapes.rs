@@ -28,10 +28,13 @@ pub enum ShapeKind {
     Pedestal,
     /// A lathed cup with a handle, whose opening shows the background through it.
     Handled,
+    /// A seat on four straight legs an eighth to a sixth of its width across, the open space
+    /// under it taking most of its height.
+    Stool,
 }
 
 impl ShapeKind {
-    pub const ALL: [ShapeKind; 8] = [
+    pub const ALL: [ShapeKind; 9] = [
         Self::Blob,
         Self::Bottle,
         Self::Stack,
@@ -40,6 +43,7 @@ impl ShapeKind {
         Self::Biped,
         Self::Pedestal,
         Self::Handled,
+        Self::Stool,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -52,12 +56,16 @@ impl ShapeKind {
             Self::Biped => "biped",
             Self::Pedestal => "pedestal",
             Self::Handled => "handled",
+            Self::Stool => "stool",
         }
     }
 
     /// The kinds whose difficulty lies near the ground: thin legs, stems or feet.
     pub fn has_thin_lower_part(self) -> bool {
-        matches!(self, Self::Legged | Self::Biped | Self::Pedestal)
+        matches!(
+            self,
+            Self::Legged | Self::Biped | Self::Pedestal | Self::Stool
+        )
     }
 }
 
@@ -374,6 +382,24 @@ fn legged(rng: &mut StdRng) -> TriMesh {
     m
 }
 
+/// A seat on four legs 12–16 % of its width across that take 65–80 % of its height: legs
+/// that span several pixels at a test capture's size.
+fn stool(rng: &mut StdRng) -> TriMesh {
+    let w = rng.random_range(0.4..0.5);
+    let d = w * rng.random_range(0.8..1.0);
+    let seat_half_h = rng.random_range(0.05..0.08);
+    let leg_h = rng.random_range(0.5..0.7);
+    let r = w * rng.random_range(0.12..0.16);
+    let inset = rng.random_range(0.7..0.78);
+    let mut m = rounded_box(Vector3::new(w, d, seat_half_h), leg_h + seat_half_h);
+    for x in [-w * inset, w * inset] {
+        for y in [-d * inset, d * inset] {
+            merge(&mut m, rod(x, y, r, 0.9, 0.0, leg_h + seat_half_h));
+        }
+    }
+    m
+}
+
 /// A torso and a head on two thin legs that take about half the figure's height, with small
 /// feet.
 fn biped(rng: &mut StdRng) -> TriMesh {
@@ -671,6 +697,7 @@ pub(crate) fn procedural_object(seed: u64, kind: Option<ShapeKind>) -> (TriMesh,
         ShapeKind::Biped => biped(&mut rng),
         ShapeKind::Pedestal => pedestal(&mut rng),
         ShapeKind::Handled => handled(&mut rng),
+        ShapeKind::Stool => stool(&mut rng),
     };
     let height = rng.random_range(0.3..0.6);
     let yaw = rng.random_range(0.0..360.0f64);
@@ -784,6 +811,7 @@ mod tests {
                 ShapeKind::Biped,
                 ShapeKind::Pedestal,
                 ShapeKind::Handled,
+                ShapeKind::Stool,
             ] {
                 let (m, info) = procedural_object(seed, Some(kind));
                 assert_eq!(info.kind, kind);
@@ -804,6 +832,10 @@ mod tests {
                     ShapeKind::Legged => {
                         let legs = pieces_below(&m, 0.3);
                         assert!(legs >= 4, "{kind:?} seed {seed}: {legs} legs");
+                    }
+                    ShapeKind::Stool => {
+                        let legs = pieces_below(&m, 0.5);
+                        assert_eq!(legs, 4, "{kind:?} seed {seed}");
                     }
                     ShapeKind::Biped => {
                         let legs = pieces_below(&m, 0.3);
