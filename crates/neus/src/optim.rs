@@ -121,6 +121,15 @@ impl Adam {
         Ok(())
     }
 
+    /// Forgets the moments and the step count, as if no step had been taken.
+    pub fn reset(&mut self) {
+        for slot in &mut self.slots {
+            slot.first.fill(0.0);
+            slot.second.fill(0.0);
+        }
+        self.steps = 0;
+    }
+
     /// Steps taken so far (the bias correction's exponent).
     pub fn steps(&self) -> u32 {
         self.steps as u32

@@ -39,6 +39,7 @@ fn tiny_config(iterations: usize) -> TrainConfig {
         warmup: 20,
         eikonal_points: 256,
         prior_points: 256,
+        init_fit_steps: 0,
         occupancy_resolution: 32,
         occupancy_start: 100,
         occupancy_every: 20,
@@ -348,4 +349,72 @@ fn a_line_of_sight_through_the_object_is_carved_and_one_beside_it_costs_nothing(
         last = through.train_step().unwrap().free_space;
     }
     assert!(last < 0.5 * first, "L_free {first} -> {last}");
+}
+
+#[test]
+fn the_initial_fit_moves_the_surface_onto_the_foreground_points() {
+    let size = (32, 24);
+    let domain = domain();
+    let c = [0.35f32, -0.2, -0.25];
+    let radius = 0.2f32;
+    let foreground: Vec<PointPrior> = (0..300)
+        .map(|i| {
+            // A Fibonacci sphere around `c`.
+            let t = (i as f32 + 0.5) / 300.0;
+            let z = 1.0 - 2.0 * t;
+            let phi = i as f32 * 2.399_963;
+            let r = (1.0 - z * z).sqrt();
+            PointPrior {
+                position: [
+                    c[0] + radius * r * phi.cos(),
+                    c[1] + radius * r * phi.sin(),
+                    c[2] + radius * z,
+                ],
+                threshold: 0.03,
+            }
+        })
+        .collect();
+    let priors = Priors {
+        foreground: foreground.clone(),
+        ..Priors::default()
+    };
+    let sdf_after_one_step = |fit_steps: usize| {
+        let config = TrainConfig {
+            init_fit_steps: fit_steps,
+            ..tiny_config(10)
+        };
+        let mut trainer = Trainer::new(
+            images(4, size),
+            domain,
+            priors.clone(),
+            config,
+            &Device::Cpu,
+        )
+        .unwrap();
+        trainer.train_step().unwrap();
+        let probes: Vec<[f32; 3]> = [c, [0.0, 0.0, 0.0]]
+            .into_iter()
+            .chain(foreground.iter().step_by(10).map(|p| p.position))
+            .collect();
+        trainer.model.sdf_values(&probes, 1024).unwrap()
+    };
+    let sphere = sdf_after_one_step(0);
+    assert!(
+        sphere[1] < 0.0,
+        "the region's middle starts inside: {}",
+        sphere[1]
+    );
+    let fitted = sdf_after_one_step(300);
+    assert!(
+        fitted[0] < -0.1,
+        "the balls' middle is inside: {}",
+        fitted[0]
+    );
+    assert!(
+        fitted[1] > 0.05,
+        "the region's middle is outside: {}",
+        fitted[1]
+    );
+    let on_points = fitted[2..].iter().map(|s| s.abs()).sum::<f32>() / (fitted.len() - 2) as f32;
+    assert!(on_points < 0.06, "mean |sdf| {on_points} at the points");
 }

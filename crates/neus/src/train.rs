@@ -18,6 +18,9 @@ use crate::scene::{Domain, OccupancyGrid, View};
 /// Step of the central differences that give the eikonal term's gradient (normalised units).
 const DIFFERENCE_STEP: f32 = 4e-3;
 
+/// Fewest foreground prior points [`TrainConfig::init_fit_steps`] fits a surface to.
+pub const MIN_FIT_POINTS: usize = 16;
+
 /// One view with its image: `rgb` holds `width × height × 3` values in [0, 1], rows top first.
 #[derive(Debug, Clone)]
 pub struct TrainingImage {
@@ -104,6 +107,12 @@ pub struct TrainConfig {
     pub inv_s_cap_end: f64,
     #[serde(default)]
     pub inv_s_cap_ramp: f64,
+    /// Steps that fit the SDF to the union of balls around the foreground prior points (each
+    /// as wide as its threshold) before the first rendering step, so that the surface starts
+    /// where the sparse cloud puts the object instead of as a sphere in the region's middle
+    /// (0: the sphere). A resumed run does not fit again.
+    #[serde(default)]
+    pub init_fit_steps: usize,
     pub occupancy_resolution: usize,
     pub occupancy_every: usize,
     pub occupancy_start: usize,
@@ -141,6 +150,7 @@ impl Default for TrainConfig {
             inv_s_cap_start: 0.0,
             inv_s_cap_end: 0.0,
             inv_s_cap_ramp: 0.0,
+            init_fit_steps: 0,
             occupancy_resolution: 64,
             occupancy_every: 16,
             occupancy_start: 200,
@@ -430,8 +440,65 @@ impl Trainer {
         ))
     }
 
+    /// The SDF fitted to the union of balls around the foreground prior points for
+    /// `init_fit_steps` steps (L1 to that union's distance, with the eikonal term), the
+    /// optimiser's moments forgotten afterwards. Nothing when there are fewer than
+    /// [`MIN_FIT_POINTS`] prior points.
+    fn fit_initial_surface(&mut self) -> Result<(), NeusError> {
+        let balls: Vec<([f32; 3], f32)> = self
+            .priors
+            .foreground
+            .iter()
+            .map(|p| (p.position, p.threshold))
+            .collect();
+        if balls.len() < MIN_FIT_POINTS || self.config.init_fit_steps == 0 {
+            return Ok(());
+        }
+        let n = self.config.eikonal_points;
+        let device = self.model.device.clone();
+        for _ in 0..self.config.init_fit_steps {
+            let host = self.random_domain_points(n);
+            let target: Vec<f32> = host
+                .chunks_exact(3)
+                .map(|x| {
+                    balls
+                        .iter()
+                        .map(|(p, r)| {
+                            let d2 = (0..3).map(|k| (x[k] - p[k]).powi(2)).sum::<f32>();
+                            d2.sqrt() - r
+                        })
+                        .fold(f32::INFINITY, f32::min)
+                })
+                .collect();
+            let points = Tensor::from_vec(host, (n, 3), &device)?;
+            let probes = Tensor::cat(
+                &[
+                    points.clone(),
+                    difference_points(&points, DIFFERENCE_STEP, false)?,
+                ],
+                0,
+            )?;
+            let sdf = self.model.foreground.sdf(&probes)?;
+            let fit = (sdf.narrow(0, 0, n)? - Tensor::from_vec(target, n, &device)?)?
+                .abs()?
+                .mean_all()?;
+            let (grad, _) = derivatives_from(&sdf.narrow(0, n, 6 * n)?, n, DIFFERENCE_STEP, false)?;
+            let eikonal = ((grad.sqr()?.sum(1)? + 1e-10)?.sqrt()? - 1.0)?
+                .sqr()?
+                .mean_all()?;
+            let loss = (fit + (eikonal * self.config.eikonal_weight)?)?;
+            let grads = loss.backward()?;
+            self.adam.step(&grads, self.config.learning_rate)?;
+        }
+        self.adam.reset();
+        Ok(())
+    }
+
     /// One optimisation step.
     pub fn train_step(&mut self) -> Result<StepStats, NeusError> {
+        if self.step == 0 {
+            self.fit_initial_surface()?;
+        }
         let c = self.config.clone();
         let mut seconds = StepSeconds::default();
         let mut clock = std::time::Instant::now();
