@@ -147,7 +147,7 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
 }
 
 /// The fixed set of hard captures beside the dev scenes, by name: thin legs and stems, a
-/// handle, a dark low-texture base and views where the object leaves the frame, each at the
+/// stool's thicker legs, a handle, a dark low-texture base and views where the object leaves the frame, each at the
 /// dev scenes' size (48 frames of 480 × 360), and a phone's capture ([`phone_capture`]).
 pub fn hard_scenes() -> Vec<(&'static str, SceneSpec)> {
     let spec = |seed: u64, kind: ShapeKind| SceneSpec {
@@ -161,6 +161,7 @@ pub fn hard_scenes() -> Vec<(&'static str, SceneSpec)> {
     vec![
         ("legs-table", spec(101, ShapeKind::Legged)),
         ("legs-animal", spec(104, ShapeKind::Legged)),
+        ("legs-stool", spec(109, ShapeKind::Stool)),
         ("biped", spec(102, ShapeKind::Biped)),
         ("pedestal", spec(103, ShapeKind::Pedestal)),
         ("handle", spec(105, ShapeKind::Handled)),
