@@ -147,8 +147,9 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SynthError + '_ {
 }
 
 /// The fixed set of hard captures beside the dev scenes, by name: thin legs and stems, a
-/// stool's thicker legs, a handle, a dark low-texture base and views where the object leaves the frame, each at the
-/// dev scenes' size (48 frames of 480 × 360), and a phone's capture ([`phone_capture`]).
+/// stool's thicker legs, a handle, a dark low-texture base and views where the object leaves
+/// the frame, each at the dev scenes' size (48 frames of 480 × 360), and a phone's capture
+/// ([`phone_capture`]).
 pub fn hard_scenes() -> Vec<(&'static str, SceneSpec)> {
     let spec = |seed: u64, kind: ShapeKind| SceneSpec {
         seed,

@@ -382,7 +382,7 @@ fn legged(rng: &mut StdRng) -> TriMesh {
     m
 }
 
-/// A seat on four legs 12–16 % of its width across that take 65–80 % of its height: legs
+/// A seat on four legs 12–16 % of its width across that take 75–90 % of its height: legs
 /// that span several pixels at a test capture's size.
 fn stool(rng: &mut StdRng) -> TriMesh {
     let w = rng.random_range(0.4..0.5);
