@@ -56,6 +56,12 @@ impl OrientedBox {
         l.x.abs() <= 1.0 && l.y.abs() <= 1.0 && l.z.abs() <= 1.0
     }
 
+    /// Euclidean distance to the box's surface, negative inside.
+    pub fn signed_distance(&self, p: &Vector3<f64>) -> f64 {
+        let q = (self.rotation.transpose() * (p - self.center)).abs() - self.half_extents;
+        q.sup(&Vector3::zeros()).norm() + q.max().min(0.0)
+    }
+
     /// The same box with every half extent multiplied by `factor`.
     pub fn scaled(&self, factor: f64) -> Self {
         Self {
@@ -540,6 +546,25 @@ mod tests {
             rotation: Matrix3::identity(),
             half_extents: Vector3::repeat(half),
         }
+    }
+
+    #[test]
+    fn the_signed_distance_of_a_turned_box_is_negative_inside_and_euclidean_outside() {
+        let b = OrientedBox {
+            center: Vector3::new(1.0, 2.0, 0.5),
+            rotation: rotation_z(FRAC_PI_4),
+            half_extents: Vector3::new(2.0, 1.0, 0.5),
+        };
+        let at = |x: f64, y: f64, z: f64| b.center + b.rotation * Vector3::new(x, y, z);
+        assert!((b.signed_distance(&b.center) + 0.5).abs() < 1e-12);
+        assert!((b.signed_distance(&at(1.8, 0.0, 0.0)) + 0.2).abs() < 1e-12);
+        assert!((b.signed_distance(&at(0.0, 1.5, 0.0)) - 0.5).abs() < 1e-12);
+        let corner = b.signed_distance(&at(2.3, 1.4, 0.5));
+        assert!(
+            (corner - 0.5).abs() < 1e-12,
+            "off a vertical edge: {corner}"
+        );
+        assert!(b.signed_distance(&at(2.0, 0.3, 0.1)).abs() < 1e-12);
     }
 
     /// A prism 0.3 tall over the octagon where an axis-aligned square of half side `a` meets

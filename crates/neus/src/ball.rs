@@ -110,6 +110,7 @@ pub fn priors(domain: &Domain) -> Priors {
         foreground: fg,
         ground,
         free_space: Vec::new(),
+        object_box: None,
     }
 }
 

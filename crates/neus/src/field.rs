@@ -236,6 +236,7 @@ pub struct ForegroundField {
     features: usize,
     active_levels: Option<usize>,
     inv_s_cap: Option<f32>,
+    view_independent: bool,
 }
 
 impl ForegroundField {
@@ -300,6 +301,7 @@ impl ForegroundField {
             features: config.geometry_features,
             active_levels: None,
             inv_s_cap: None,
+            view_independent: false,
         })
     }
 
@@ -325,8 +327,18 @@ impl ForegroundField {
     }
 
     /// Colour `(n, 3)` in [0, 1] from geometry features `(n, F)` and direction encodings `(n, 16)`.
+    /// While [`Self::set_view_independent`] holds, only the constant term of the encoding
+    /// reaches the network.
     pub fn color(&self, feature: &Tensor, directions: &Tensor) -> candle_core::Result<Tensor> {
-        let x = Tensor::cat(&[feature, directions], 1)?;
+        let x = if self.view_independent {
+            let constant = directions.narrow(1, 0, 1)?;
+            let rest = constant
+                .zeros_like()?
+                .broadcast_as((constant.dim(0)?, SH_DIM - 1))?;
+            Tensor::cat(&[feature, &constant, &rest.contiguous()?], 1)?
+        } else {
+            Tensor::cat(&[feature, directions], 1)?
+        };
         candle_nn::ops::sigmoid(&mlp(&self.color_layers, &x)?)
     }
 
@@ -340,6 +352,12 @@ impl ForegroundField {
     /// a capped value passes no gradient to the learned variance.
     pub fn set_inv_s_cap(&mut self, cap: Option<f32>) {
         self.inv_s_cap = cap;
+    }
+
+    /// Colours that do not change with the view direction, so that the surface cannot take
+    /// the look of whatever lies behind it from every view.
+    pub fn set_view_independent(&mut self, on: bool) {
+        self.view_independent = on;
     }
 
     /// The SDF's gradient by central differences of step `h`, `(n, 3)`.
@@ -733,6 +751,34 @@ mod tests {
         field.set_active_levels(Some(field.grid.levels()));
         let again: Vec<f32> = field.sdf(&points).unwrap().to_vec1().unwrap();
         assert_eq!(again, all);
+    }
+
+    #[test]
+    fn a_view_independent_colour_is_the_same_from_every_direction() {
+        let varmap = VarMap::new();
+        let mut rng = init_rng(5);
+        let mut field = ForegroundField::new(&small(), &varmap, &Device::Cpu, &mut rng).unwrap();
+        let features = small().geometry_features;
+        let feature: Vec<f32> = (0..2 * features)
+            .map(|_| rng.random_range(-1f32..1.0))
+            .collect();
+        let feature = Tensor::from_vec(feature, (2, features), &Device::Cpu).unwrap();
+        let directions = [[0.0f32, 0.0, 1.0], [0.6, -0.8, 0.0]];
+        let sh =
+            Tensor::from_vec(spherical_harmonics(&directions), (2, SH_DIM), &Device::Cpu).unwrap();
+        let first = feature.narrow(0, 0, 1).unwrap();
+        let same_point = Tensor::cat(&[&first, &first], 0).unwrap();
+        let colours = |field: &ForegroundField| -> Vec<Vec<f32>> {
+            field.color(&same_point, &sh).unwrap().to_vec2().unwrap()
+        };
+        let dependent = colours(&field);
+        let spread = |c: &[Vec<f32>]| (0..3).map(|k| (c[0][k] - c[1][k]).abs()).sum::<f32>();
+        assert!(spread(&dependent) > 1e-4, "{dependent:?}");
+        field.set_view_independent(true);
+        let independent = colours(&field);
+        assert!(spread(&independent) < 1e-7, "{independent:?}");
+        field.set_view_independent(false);
+        assert_eq!(colours(&field), dependent);
     }
 
     #[test]

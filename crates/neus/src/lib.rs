@@ -88,7 +88,8 @@ pub use model::{RayBatch, RenderConfig, SceneModel};
 pub use refine::MaskRefinement;
 pub use scene::{Domain, OccupancyGrid, View};
 pub use train::{
-    FreeSegment, PointPrior, Priors, StepSeconds, StepStats, TrainConfig, Trainer, TrainingImage,
+    FreeSegment, InitialSurface, PointPrior, Priors, StepSeconds, StepStats, TrainConfig, Trainer,
+    TrainingImage,
 };
 
 #[cfg(test)]

@@ -418,3 +418,57 @@ fn the_initial_fit_moves_the_surface_onto_the_foreground_points() {
     let on_points = fitted[2..].iter().map(|s| s.abs()).sum::<f32>() / (fitted.len() - 2) as f32;
     assert!(on_points < 0.06, "mean |sdf| {on_points} at the points");
 }
+
+#[test]
+fn the_box_fit_starts_the_whole_box_inside_and_nothing_outside_it() {
+    let object_box = autorecon_geometry::OrientedBox {
+        center: Vector3::new(0.1, 0.0, -0.2),
+        rotation: autorecon_geometry::rotation::rotation_z(0.4),
+        half_extents: Vector3::new(0.7, 0.5, 0.6),
+    };
+    let at = |x: f64, y: f64, z: f64| {
+        let p = object_box.center + object_box.rotation * Vector3::new(x, y, z);
+        [p.x as f32, p.y as f32, p.z as f32]
+    };
+    // A leg at a bottom corner, the box's middle, a point beyond a side face, and points on
+    // three faces.
+    let probes = [
+        at(0.6, 0.4, -0.5),
+        at(0.0, 0.0, 0.0),
+        at(0.95, 0.0, 0.0),
+        at(0.7, 0.1, 0.2),
+        at(-0.2, 0.5, -0.3),
+        at(0.3, -0.1, 0.6),
+    ];
+    let sdf_after_one_step = |fit_steps: usize| {
+        let config = TrainConfig {
+            init_fit_steps: fit_steps,
+            init_surface: InitialSurface::ObjectBox,
+            ..tiny_config(10)
+        };
+        let priors = Priors {
+            object_box: Some(object_box),
+            ..Priors::default()
+        };
+        let mut trainer =
+            Trainer::new(images(4, (32, 24)), domain(), priors, config, &Device::Cpu).unwrap();
+        trainer.train_step().unwrap();
+        trainer.model.sdf_values(&probes, 1024).unwrap()
+    };
+    let sphere = sdf_after_one_step(0);
+    assert!(
+        sphere[0] > 0.0,
+        "the corner starts outside the sphere: {}",
+        sphere[0]
+    );
+    let fitted = sdf_after_one_step(300);
+    assert!(fitted[0] < -0.03, "the corner is inside: {}", fitted[0]);
+    assert!(fitted[1] < -0.3, "the middle is inside: {}", fitted[1]);
+    assert!(
+        fitted[2] > 0.15,
+        "beyond the face is outside: {}",
+        fitted[2]
+    );
+    let on_faces = fitted[3..].iter().map(|s| s.abs()).sum::<f32>() / 3.0;
+    assert!(on_faces < 0.06, "mean |sdf| {on_faces} on the faces");
+}

@@ -1,6 +1,8 @@
 //! Training: ray batches from the views, the losses of the paper's eq. 7 and the schedule.
 
+use autorecon_geometry::OrientedBox;
 use candle_core::{Device, Tensor};
+use nalgebra::Vector3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -53,6 +55,20 @@ pub struct Priors {
     pub ground: Vec<PointPrior>,
     /// Where the SDF must be outside the object (`L_free`).
     pub free_space: Vec<FreeSegment>,
+    /// The decomposition's box around the object, in normalised coordinates.
+    pub object_box: Option<OrientedBox>,
+}
+
+/// The surface [`TrainConfig::init_fit_steps`] fits the SDF to before the first step.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InitialSurface {
+    /// The union of balls around the foreground prior points, each as wide as its threshold.
+    #[default]
+    PriorBalls,
+    /// The object's box ([`Priors::object_box`]), so that every part of the object starts
+    /// inside and the training only carves.
+    ObjectBox,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -107,12 +123,17 @@ pub struct TrainConfig {
     pub inv_s_cap_end: f64,
     #[serde(default)]
     pub inv_s_cap_ramp: f64,
-    /// Steps that fit the SDF to the union of balls around the foreground prior points (each
-    /// as wide as its threshold) before the first rendering step, so that the surface starts
-    /// where the sparse cloud puts the object instead of as a sphere in the region's middle
-    /// (0: the sphere). A resumed run does not fit again.
+    /// Steps that fit the SDF to `init_surface` before the first rendering step, so that
+    /// the surface starts where the decomposition puts the object instead of as a sphere in
+    /// the region's middle (0: the sphere). A resumed run does not fit again.
     #[serde(default)]
     pub init_fit_steps: usize,
+    #[serde(default)]
+    pub init_surface: InitialSurface,
+    /// The foreground's colour ignores the view direction for this fraction of training (0:
+    /// never).
+    #[serde(default)]
+    pub view_independent_until: f64,
     pub occupancy_resolution: usize,
     pub occupancy_every: usize,
     pub occupancy_start: usize,
@@ -151,6 +172,8 @@ impl Default for TrainConfig {
             inv_s_cap_end: 0.0,
             inv_s_cap_ramp: 0.0,
             init_fit_steps: 0,
+            init_surface: InitialSurface::default(),
+            view_independent_until: 0.0,
             occupancy_resolution: 64,
             occupancy_every: 16,
             occupancy_start: 200,
@@ -440,27 +463,26 @@ impl Trainer {
         ))
     }
 
-    /// The SDF fitted to the union of balls around the foreground prior points for
-    /// `init_fit_steps` steps (L1 to that union's distance, with the eikonal term), the
-    /// optimiser's moments forgotten afterwards. Nothing when there are fewer than
-    /// [`MIN_FIT_POINTS`] prior points.
+    /// The SDF fitted to [`TrainConfig::init_surface`] for `init_fit_steps` steps (L1 to that
+    /// surface's signed distance, with the eikonal term), the optimiser's moments forgotten
+    /// afterwards. Nothing when the surface is not known: fewer than [`MIN_FIT_POINTS`] prior
+    /// points, or no object box.
     fn fit_initial_surface(&mut self) -> Result<(), NeusError> {
-        let balls: Vec<([f32; 3], f32)> = self
-            .priors
-            .foreground
-            .iter()
-            .map(|p| (p.position, p.threshold))
-            .collect();
-        if balls.len() < MIN_FIT_POINTS || self.config.init_fit_steps == 0 {
+        if self.config.init_fit_steps == 0 {
             return Ok(());
         }
-        let n = self.config.eikonal_points;
-        let device = self.model.device.clone();
-        for _ in 0..self.config.init_fit_steps {
-            let host = self.random_domain_points(n);
-            let target: Vec<f32> = host
-                .chunks_exact(3)
-                .map(|x| {
+        let target: Box<dyn Fn(&[f32]) -> f32> = match self.config.init_surface {
+            InitialSurface::PriorBalls => {
+                let balls: Vec<([f32; 3], f32)> = self
+                    .priors
+                    .foreground
+                    .iter()
+                    .map(|p| (p.position, p.threshold))
+                    .collect();
+                if balls.len() < MIN_FIT_POINTS {
+                    return Ok(());
+                }
+                Box::new(move |x| {
                     balls
                         .iter()
                         .map(|(p, r)| {
@@ -469,7 +491,22 @@ impl Trainer {
                         })
                         .fold(f32::INFINITY, f32::min)
                 })
-                .collect();
+            }
+            InitialSurface::ObjectBox => {
+                let Some(object_box) = self.priors.object_box else {
+                    return Ok(());
+                };
+                Box::new(move |x| {
+                    let p = Vector3::new(f64::from(x[0]), f64::from(x[1]), f64::from(x[2]));
+                    object_box.signed_distance(&p) as f32
+                })
+            }
+        };
+        let n = self.config.eikonal_points;
+        let device = self.model.device.clone();
+        for _ in 0..self.config.init_fit_steps {
+            let host = self.random_domain_points(n);
+            let target: Vec<f32> = host.chunks_exact(3).map(&target).collect();
             let points = Tensor::from_vec(host, (n, 3), &device)?;
             let probes = Tensor::cat(
                 &[
@@ -510,6 +547,8 @@ impl Trainer {
         self.model.foreground.set_active_levels(levels);
         let inv_s_cap = self.inv_s_cap();
         self.model.foreground.set_inv_s_cap(inv_s_cap);
+        let view_independent = (self.step as f64) < c.view_independent_until * c.iterations as f64;
+        self.model.foreground.set_view_independent(view_independent);
         if self.step >= c.occupancy_start && self.step.is_multiple_of(c.occupancy_every) {
             self.update_occupancy()?;
         }
@@ -655,6 +694,7 @@ impl Trainer {
         if self.is_done() {
             self.model.foreground.set_active_levels(None);
             self.model.foreground.set_inv_s_cap(None);
+            self.model.foreground.set_view_independent(false);
         }
         let l1: f32 = color_l1.to_scalar()?;
         Ok(StepStats {

@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 use autorecon_api::{ErrorCode, Preset};
 use autorecon_geometry::knn::PointIndex;
 use autorecon_geometry::{
-    BoxFile, CamerasFile, Plane, PointCloud, Pose, Vector3, ply, snap_to_plane,
+    BoxFile, CamerasFile, OrientedBox, Plane, PointCloud, Pose, Vector3, ply, snap_to_plane,
     tight_upright_box_near,
 };
 use autorecon_neus::{
@@ -386,7 +386,17 @@ fn priors_of(dir: &Path, domain: &Domain, cameras: &CamerasFile) -> Result<Prior
             .filter_map(|(p, t)| t.map(|t| to_prior(p, t)))
             .collect(),
         free_space,
+        object_box: Some(normalized_box(&box_file.to_box(), domain)),
     })
+}
+
+fn normalized_box(b: &OrientedBox, domain: &Domain) -> OrientedBox {
+    let c = domain.to_normalized(&b.center);
+    OrientedBox {
+        center: Vector3::new(f64::from(c[0]), f64::from(c[1]), f64::from(c[2])),
+        rotation: b.rotation,
+        half_extents: b.half_extents / domain.scale,
+    }
 }
 
 /// Points seen by fewer frames, or reprojected worse (pixels), say nothing about free space.
