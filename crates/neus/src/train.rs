@@ -219,6 +219,31 @@ pub struct StepSeconds {
     pub optimizer: f64,
 }
 
+/// The signed distance [`Trainer::fit_initial_surface`] fits the SDF to.
+enum FitTarget {
+    /// Centres and radii.
+    Balls(Vec<([f32; 3], f32)>),
+    Box(OrientedBox),
+}
+
+impl FitTarget {
+    fn distance(&self, x: &[f32]) -> f32 {
+        match self {
+            Self::Balls(balls) => balls
+                .iter()
+                .map(|(p, r)| {
+                    let d2 = (0..3).map(|k| (x[k] - p[k]).powi(2)).sum::<f32>();
+                    d2.sqrt() - r
+                })
+                .fold(f32::INFINITY, f32::min),
+            Self::Box(b) => {
+                let p = Vector3::new(f64::from(x[0]), f64::from(x[1]), f64::from(x[2]));
+                b.signed_distance(&p) as f32
+            }
+        }
+    }
+}
+
 pub struct Trainer {
     pub model: SceneModel,
     pub occupancy: OccupancyGrid,
@@ -471,42 +496,26 @@ impl Trainer {
         if self.config.init_fit_steps == 0 {
             return Ok(());
         }
-        let target: Box<dyn Fn(&[f32]) -> f32> = match self.config.init_surface {
-            InitialSurface::PriorBalls => {
-                let balls: Vec<([f32; 3], f32)> = self
-                    .priors
-                    .foreground
-                    .iter()
-                    .map(|p| (p.position, p.threshold))
-                    .collect();
-                if balls.len() < MIN_FIT_POINTS {
-                    return Ok(());
-                }
-                Box::new(move |x| {
-                    balls
+        let target = match self.config.init_surface {
+            InitialSurface::PriorBalls if self.priors.foreground.len() >= MIN_FIT_POINTS => {
+                FitTarget::Balls(
+                    self.priors
+                        .foreground
                         .iter()
-                        .map(|(p, r)| {
-                            let d2 = (0..3).map(|k| (x[k] - p[k]).powi(2)).sum::<f32>();
-                            d2.sqrt() - r
-                        })
-                        .fold(f32::INFINITY, f32::min)
-                })
+                        .map(|p| (p.position, p.threshold))
+                        .collect(),
+                )
             }
-            InitialSurface::ObjectBox => {
-                let Some(object_box) = self.priors.object_box else {
-                    return Ok(());
-                };
-                Box::new(move |x| {
-                    let p = Vector3::new(f64::from(x[0]), f64::from(x[1]), f64::from(x[2]));
-                    object_box.signed_distance(&p) as f32
-                })
+            InitialSurface::ObjectBox if self.priors.object_box.is_some() => {
+                FitTarget::Box(self.priors.object_box.expect("checked"))
             }
+            _ => return Ok(()),
         };
         let n = self.config.eikonal_points;
         let device = self.model.device.clone();
         for _ in 0..self.config.init_fit_steps {
             let host = self.random_domain_points(n);
-            let target: Vec<f32> = host.chunks_exact(3).map(&target).collect();
+            let target: Vec<f32> = host.chunks_exact(3).map(|x| target.distance(x)).collect();
             let points = Tensor::from_vec(host, (n, 3), &device)?;
             let probes = Tensor::cat(
                 &[
