@@ -506,10 +506,11 @@ impl Trainer {
                         .collect(),
                 )
             }
-            InitialSurface::ObjectBox if self.priors.object_box.is_some() => {
-                FitTarget::Box(self.priors.object_box.expect("checked"))
-            }
-            _ => return Ok(()),
+            InitialSurface::ObjectBox => match self.priors.object_box {
+                Some(object_box) => FitTarget::Box(object_box),
+                None => return Ok(()),
+            },
+            InitialSurface::PriorBalls => return Ok(()),
         };
         let n = self.config.eikonal_points;
         let device = self.model.device.clone();

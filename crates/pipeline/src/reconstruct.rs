@@ -391,9 +391,8 @@ fn priors_of(dir: &Path, domain: &Domain, cameras: &CamerasFile) -> Result<Prior
 }
 
 fn normalized_box(b: &OrientedBox, domain: &Domain) -> OrientedBox {
-    let c = domain.to_normalized(&b.center);
     OrientedBox {
-        center: Vector3::new(f64::from(c[0]), f64::from(c[1]), f64::from(c[2])),
+        center: (b.center - domain.center) / domain.scale,
         rotation: b.rotation,
         half_extents: b.half_extents / domain.scale,
     }
