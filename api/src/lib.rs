@@ -111,9 +111,36 @@ pub enum ErrorCode {
     UnsupportedMediaType,
     RateLimited,
     Unavailable,
+    /// An artifact link whose signature does not match its path and expiry.
+    LinkInvalid,
+    /// An artifact link past its expiry: fetch the job again for a fresh one.
+    LinkExpired,
+    /// An `Idempotency-Key` sent again with a different request.
+    IdempotencyKeyReused,
 }
 
 impl ErrorCode {
+    pub const ALL: [ErrorCode; 18] = [
+        ErrorCode::InvalidInput,
+        ErrorCode::TooFewFrames,
+        ErrorCode::SfmFailed,
+        ErrorCode::NoObjectFound,
+        ErrorCode::ReconstructionDiverged,
+        ErrorCode::TimedOut,
+        ErrorCode::Internal,
+        ErrorCode::InsufficientStorage,
+        ErrorCode::Unauthorized,
+        ErrorCode::NotFound,
+        ErrorCode::Conflict,
+        ErrorCode::PayloadTooLarge,
+        ErrorCode::UnsupportedMediaType,
+        ErrorCode::RateLimited,
+        ErrorCode::Unavailable,
+        ErrorCode::LinkInvalid,
+        ErrorCode::LinkExpired,
+        ErrorCode::IdempotencyKeyReused,
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
             ErrorCode::InvalidInput => "invalid_input",
@@ -131,29 +158,14 @@ impl ErrorCode {
             ErrorCode::UnsupportedMediaType => "unsupported_media_type",
             ErrorCode::RateLimited => "rate_limited",
             ErrorCode::Unavailable => "unavailable",
+            ErrorCode::LinkInvalid => "link_invalid",
+            ErrorCode::LinkExpired => "link_expired",
+            ErrorCode::IdempotencyKeyReused => "idempotency_key_reused",
         }
     }
 
     pub fn parse(s: &str) -> Option<Self> {
-        [
-            ErrorCode::InvalidInput,
-            ErrorCode::TooFewFrames,
-            ErrorCode::SfmFailed,
-            ErrorCode::NoObjectFound,
-            ErrorCode::ReconstructionDiverged,
-            ErrorCode::TimedOut,
-            ErrorCode::Internal,
-            ErrorCode::InsufficientStorage,
-            ErrorCode::Unauthorized,
-            ErrorCode::NotFound,
-            ErrorCode::Conflict,
-            ErrorCode::PayloadTooLarge,
-            ErrorCode::UnsupportedMediaType,
-            ErrorCode::RateLimited,
-            ErrorCode::Unavailable,
-        ]
-        .into_iter()
-        .find(|code| code.as_str() == s)
+        Self::ALL.into_iter().find(|code| code.as_str() == s)
     }
 }
 
@@ -162,9 +174,13 @@ impl ErrorCode {
 pub struct ErrorInfo {
     pub code: ErrorCode,
     pub message: String,
+    /// The `X-Request-Id` of the refused request, to quote when asking about it; absent
+    /// from a job's error.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub request_id: Option<String>,
 }
 
-/// Body of every error response: `{"error": {"code": ..., "message": ...}}`.
+/// Body of every error response: `{"error": {"code": ..., "message": ..., "request_id": ...}}`.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct ErrorBody {
     pub error: ErrorInfo,
@@ -415,6 +431,76 @@ pub struct JobList {
     pub jobs: Vec<Job>,
     /// Pass as `cursor` to get the next page; absent on the last page.
     pub next_cursor: Option<String>,
+}
+
+/// Where a webhook message stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DeliveryState {
+    /// Waiting for its next attempt.
+    Pending,
+    /// A receiver answered 2xx.
+    Delivered,
+    /// The receiver answered 410 Gone: no further attempts.
+    Gone,
+    /// Every attempt of the schedule failed.
+    Failed,
+}
+
+impl DeliveryState {
+    pub const ALL: [DeliveryState; 4] = [
+        DeliveryState::Pending,
+        DeliveryState::Delivered,
+        DeliveryState::Gone,
+        DeliveryState::Failed,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DeliveryState::Pending => "pending",
+            DeliveryState::Delivered => "delivered",
+            DeliveryState::Gone => "gone",
+            DeliveryState::Failed => "failed",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|state| state.as_str() == s)
+    }
+}
+
+/// One attempt at delivering a webhook message.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct DeliveryAttempt {
+    /// 1 for the first attempt.
+    pub attempt: u32,
+    /// RFC 3339 time the attempt started.
+    pub at: String,
+    /// The receiver's HTTP status; absent when there was no answer.
+    pub status_code: Option<u16>,
+    pub duration_ms: u64,
+    /// Why there was no answer, or what was wrong with it.
+    pub error: Option<String>,
+}
+
+/// One webhook message of a job (its `webhook-id`) with every attempt at it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Delivery {
+    pub id: String,
+    #[serde(rename = "type")]
+    pub event_type: String,
+    pub url: String,
+    pub state: DeliveryState,
+    /// RFC 3339 time of the next attempt, while the message is pending.
+    pub next_attempt_at: Option<String>,
+    pub created_at: String,
+    pub attempts: Vec<DeliveryAttempt>,
+}
+
+/// Body of `GET /v1/jobs/{id}/deliveries`, oldest message first.
+#[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
+pub struct DeliveryList {
+    pub deliveries: Vec<Delivery>,
 }
 
 /// Webhook event types.

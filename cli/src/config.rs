@@ -50,6 +50,10 @@ pub struct Config {
     pub max_connections: usize,
     /// When set, `/metrics` answers only scrapes that bring it as a bearer token.
     pub metrics_token: Option<String>,
+    /// Comma-separated origins whose web pages may call the API (`*`: any); empty: none.
+    pub cors_origins: String,
+    /// How long an artifact's signed link stays valid.
+    pub link_seconds: f64,
     /// Local scratch space of workers; default: the data dir's `work/`.
     pub work_dir: Option<PathBuf>,
     /// Model weights (`dinov2_vits14.safetensors`, segmenter checkpoints); default: the data
@@ -92,6 +96,8 @@ const FIELDS: &[&str] = &[
     "min_body_bytes_per_second",
     "max_connections",
     "metrics_token",
+    "cors_origins",
+    "link_seconds",
     "work_dir",
     "models_dir",
     "workers",
@@ -123,6 +129,8 @@ impl Default for Config {
             min_body_bytes_per_second: 1024,
             max_connections: 512,
             metrics_token: None,
+            cors_origins: String::new(),
+            link_seconds: 3600.0,
             work_dir: None,
             models_dir: None,
             workers: 1,
@@ -174,6 +182,7 @@ impl Config {
             ("checkpoint_seconds", self.checkpoint_seconds),
             ("stage_timeout_seconds", self.stage_timeout_seconds),
             ("webhook_timeout_seconds", self.webhook_timeout_seconds),
+            ("link_seconds", self.link_seconds),
         ] {
             if !(value.is_finite() && value > 0.0) {
                 bail!("{name} must be a positive number of seconds, got {value}");

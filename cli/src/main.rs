@@ -849,6 +849,9 @@ fn server_config(config: &Config) -> anyhow::Result<ServerConfig> {
         window: server.body_idle_timeout * 2,
     };
     server.metrics_token = config.metrics_token.clone().filter(|t| !t.is_empty());
+    server.cors_origins = autorecon_server::CorsOrigins::parse(&config.cors_origins)
+        .context("invalid cors_origins")?;
+    server.link_lifetime = Config::seconds(config.link_seconds);
     Ok(server)
 }
 

@@ -13,6 +13,7 @@ use autorecon_jobs::{ApiKey, hash_secret};
 
 use crate::AppState;
 use crate::error::ApiError;
+use crate::request::{RateLimitState, record_rate_limit};
 
 /// The key a request was made with.
 #[derive(Debug, Clone)]
@@ -59,10 +60,11 @@ pub struct RateLimiter {
 }
 
 impl RateLimiter {
-    /// Takes a token, or says how many seconds until one is available.
-    pub fn check(&self, key_id: &str, rate: u32) -> Result<(), u64> {
+    /// Takes a token and says what is left (none for an unlimited key), or says how many
+    /// seconds until one is available.
+    pub fn check(&self, key_id: &str, rate: u32) -> Result<Option<RateLimitState>, u64> {
         if rate == 0 {
-            return Ok(());
+            return Ok(None);
         }
         let rate = f64::from(rate);
         let burst = rate * 2.0;
@@ -73,7 +75,11 @@ impl RateLimiter {
         *last = now;
         if *tokens >= 1.0 {
             *tokens -= 1.0;
-            Ok(())
+            Ok(Some(RateLimitState {
+                limit: burst as u32,
+                remaining: tokens.floor() as u32,
+                reset_seconds: ((burst - *tokens) / rate).ceil() as u64,
+            }))
         } else {
             Err(((1.0 - *tokens) / rate).ceil() as u64)
         }
@@ -88,7 +94,7 @@ impl FromRequestParts<AppState> for Caller {
             Some(anonymous) => anonymous.clone(),
             None => authenticate(parts, state).await?,
         };
-        state
+        let rate_limit = state
             .rate_limiter
             .check(&key.id, key.limits.rate_per_second)
             .map_err(|retry| {
@@ -100,6 +106,9 @@ impl FromRequestParts<AppState> for Caller {
                     retry,
                 )
             })?;
+        if let Some(rate_limit) = rate_limit {
+            record_rate_limit(rate_limit);
+        }
         Ok(Caller { key })
     }
 }
@@ -143,11 +152,16 @@ mod tests {
     #[test]
     fn bucket_allows_a_burst_then_refuses_with_a_wait() {
         let limiter = RateLimiter::default();
-        for _ in 0..4 {
-            assert!(limiter.check("k", 2).is_ok());
+        let first = limiter.check("k", 2).unwrap().unwrap();
+        assert_eq!(
+            (first.limit, first.remaining, first.reset_seconds),
+            (4, 3, 1)
+        );
+        for left in [2, 1, 0] {
+            assert_eq!(limiter.check("k", 2).unwrap().unwrap().remaining, left);
         }
         assert_eq!(limiter.check("k", 2), Err(1));
         assert!(limiter.check("other", 2).is_ok());
-        assert!(limiter.check("unlimited", 0).is_ok());
+        assert_eq!(limiter.check("unlimited", 0), Ok(None));
     }
 }

@@ -128,14 +128,16 @@ async fn attempt(state: &AppState, deliverer: &Deliverer, owner: &str, delivery:
     };
     let at = now_ms();
     let made = delivery.attempts + 1;
+    let body = with_fresh_links(state, &delivery.payload);
     let (outcome, result) = match key {
         Some(key) => {
+            let secrets = key.signing_secrets(at);
             let outcome = deliverer
                 .deliver(DeliveryRequest {
                     url: &delivery.url,
                     msg_id: &delivery.id,
-                    secret: &key.webhook_secret,
-                    body: delivery.payload.as_bytes(),
+                    secrets: &secrets,
+                    body: body.as_bytes(),
                 })
                 .await;
             let result = if outcome.is_success() {
@@ -143,7 +145,11 @@ async fn attempt(state: &AppState, deliverer: &Deliverer, owner: &str, delivery:
             } else if outcome.is_gone() {
                 DeliveryResult::Gone
             } else {
-                match state.config.webhook_backoff.delay_after(made) {
+                match state
+                    .config
+                    .webhook_backoff
+                    .next_delay(made, outcome.retry_after)
+                {
                     Some(delay) => DeliveryResult::RetryAt(now_ms() + delay.as_millis() as i64),
                     None => DeliveryResult::GiveUp,
                 }
@@ -185,6 +191,16 @@ async fn attempt(state: &AppState, deliverer: &Deliverer, owner: &str, delivery:
     {
         tracing::warn!(error = %err, delivery = %delivery.id, "cannot record a webhook attempt");
     }
+}
+
+/// The stored event with its artifacts' links signed now, so that each attempt carries links
+/// that work for the whole lifetime from then.
+fn with_fresh_links(state: &AppState, payload: &str) -> String {
+    let Ok(mut event) = serde_json::from_str::<autorecon_api::WebhookEvent>(payload) else {
+        return payload.to_string();
+    };
+    state.links.sign_job(&mut event.data);
+    serde_json::to_string(&event).unwrap_or_else(|_| payload.to_string())
 }
 
 async fn maintain(state: AppState, shutdown: CancellationToken) {

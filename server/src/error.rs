@@ -115,6 +115,9 @@ impl From<autorecon_jobs::StoreError> for ApiError {
         if err.is_storage_full() {
             return ApiError::disk_full("job store", &err);
         }
+        if let autorecon_jobs::StoreError::Conflict(message) = err {
+            return ApiError::conflict(message);
+        }
         ApiError::internal("job store", err)
     }
 }
@@ -139,6 +142,7 @@ impl IntoResponse for ApiError {
             error: ErrorInfo {
                 code: self.code,
                 message: self.message,
+                request_id: crate::request::current_request_id(),
             },
         };
         let mut response = (self.status, Json(body)).into_response();

@@ -8,11 +8,16 @@
 mod auth;
 mod background;
 mod body_rate;
+mod cors;
+mod deliveries;
 mod error;
+mod events;
 mod extract;
+mod links;
 mod listen;
 mod metrics;
 mod openapi;
+mod request;
 mod routes;
 mod upload;
 
@@ -26,7 +31,6 @@ use axum::routing::{get, post};
 use tokio_util::sync::CancellationToken;
 use tower_http::catch_panic::CatchPanicLayer;
 use tower_http::timeout::RequestBodyTimeoutLayer;
-use tower_http::trace::TraceLayer;
 
 use autorecon_artifacts::ArtifactStore;
 use autorecon_jobs::{ApiKey, JobStore};
@@ -34,6 +38,7 @@ use autorecon_webhooks::{Backoff, UrlPolicy};
 
 pub use auth::{KeyCache, RateLimiter};
 pub use body_rate::MinimumRate;
+pub use cors::{CorsOrigins, InvalidOrigin};
 pub use error::ApiError;
 pub use listen::ConnectionLimits;
 pub use openapi::openapi_json;
@@ -53,6 +58,10 @@ pub struct ServerConfig {
     pub min_body_rate: MinimumRate,
     /// When set, `/metrics` answers only requests bearing it.
     pub metrics_token: Option<String>,
+    /// Web pages on these origins may call the API.
+    pub cors_origins: CorsOrigins,
+    /// How long an artifact's signed link stays valid.
+    pub link_lifetime: Duration,
     /// Largest accepted upload body, in bytes.
     pub max_upload_bytes: u64,
     /// When false every request acts as the built-in `anonymous` key.
@@ -87,6 +96,8 @@ impl ServerConfig {
                 window: Duration::from_secs(60),
             },
             metrics_token: None,
+            cors_origins: CorsOrigins::Off,
+            link_lifetime: Duration::from_secs(3600),
             max_upload_bytes: 2 * 1024 * 1024 * 1024,
             auth: true,
             webhook_allow: Vec::new(),
@@ -114,6 +125,7 @@ pub struct AppState {
     pub(crate) key_cache: Arc<KeyCache>,
     pub(crate) rate_limiter: Arc<RateLimiter>,
     pub(crate) metrics: Arc<metrics::Counters>,
+    pub(crate) links: Arc<links::LinkSigner>,
     /// Why the database cannot be trusted with writes now (none: it can).
     database_fault: Arc<std::sync::RwLock<Option<String>>>,
 }
@@ -136,7 +148,18 @@ impl AppState {
             .await
             .with_context(|| format!("cannot create {}", config.spool_dir.display()))?;
         upload::remove_stale_spool_files(&config.spool_dir, config.stale_spool_age).await;
+        if config.link_lifetime > links::MAX_LINK_LIFETIME || config.link_lifetime.is_zero() {
+            anyhow::bail!(
+                "the artifact links' lifetime must be between 1 second and {} days",
+                links::MAX_LINK_LIFETIME.as_secs() / 86400
+            );
+        }
+        let link_key = store
+            .server_secret(links::LINK_SECRET_NAME)
+            .await
+            .context("cannot read the artifact links' key")?;
         Ok(Self {
+            links: Arc::new(links::LinkSigner::new(link_key, config.link_lifetime)),
             store,
             artifacts,
             key_cache: Arc::new(KeyCache::new(config.key_cache_ttl)),
@@ -158,6 +181,17 @@ impl AppState {
         std::mem::replace(&mut *slot, fault)
     }
 
+    /// A job as the API shows it, its artifacts with signed links.
+    pub(crate) fn api_job(
+        &self,
+        job: &autorecon_jobs::JobRecord,
+        artifacts: &[autorecon_jobs::ArtifactRecord],
+    ) -> autorecon_api::Job {
+        let mut out = job.to_api(artifacts);
+        self.links.sign_job(&mut out);
+        out
+    }
+
     pub(crate) fn database_fault(&self) -> Option<String> {
         self.database_fault
             .read()
@@ -172,6 +206,7 @@ pub fn router(state: AppState) -> Router {
     let upload_limit = usize::try_from(state.config.max_upload_bytes)
         .unwrap_or(usize::MAX)
         .saturating_add(1024 * 1024);
+    let cors = state.config.cors_origins.layer();
     Router::new()
         .route(
             "/v1/jobs",
@@ -184,6 +219,12 @@ pub fn router(state: AppState) -> Router {
             get(routes::get_job).delete(routes::delete_job),
         )
         .route("/v1/jobs/{id}/cancel", post(routes::cancel_job))
+        .route("/v1/jobs/{id}/events", get(events::job_events))
+        .route("/v1/jobs/{id}/deliveries", get(deliveries::list_deliveries))
+        .route(
+            "/v1/jobs/{id}/deliveries/{delivery_id}/redeliver",
+            post(deliveries::redeliver),
+        )
         .route(
             "/v1/jobs/{id}/artifacts/{*name}",
             get(routes::download_artifact),
@@ -204,7 +245,8 @@ pub fn router(state: AppState) -> Router {
         ))
         .layer(RequestBodyTimeoutLayer::new(body_idle))
         .layer(CatchPanicLayer::custom(routes::panic_response))
-        .layer(TraceLayer::new_for_http())
+        .layer(tower::util::option_layer(cors))
+        .layer(axum::middleware::from_fn(request::trace_request))
         .with_state(state)
 }
 

@@ -26,6 +26,9 @@ impl Modify for BearerAuth {
         crate::routes::cancel_job,
         crate::routes::delete_job,
         crate::routes::download_artifact,
+        crate::events::job_events,
+        crate::deliveries::list_deliveries,
+        crate::deliveries::redeliver,
         crate::routes::healthz,
         crate::routes::readyz,
     ),
@@ -40,10 +43,18 @@ impl Modify for BearerAuth {
         autorecon_api::WebhookEvent,
         autorecon_api::EventType,
         autorecon_api::Health,
+        autorecon_api::Delivery,
+        autorecon_api::DeliveryAttempt,
+        autorecon_api::DeliveryList,
+        autorecon_api::DeliveryState,
         crate::upload::UploadForm,
     )),
     modifiers(&BearerAuth),
-    tags((name = "jobs", description = "reconstruction jobs"), (name = "service", description = "health"))
+    tags(
+        (name = "jobs", description = "reconstruction jobs"),
+        (name = "webhooks", description = "a job's webhook deliveries"),
+        (name = "service", description = "health")
+    )
 )]
 struct ApiDoc;
 
@@ -63,7 +74,7 @@ mod tests {
     use serde_json::Value;
 
     #[test]
-    fn the_document_describes_the_export_options() {
+    fn the_document_describes_the_export_options_and_the_browser_routes() {
         let doc: Value = serde_json::from_str(&super::openapi_json()).unwrap();
         let schemas = &doc["components"]["schemas"];
         let options = &schemas["JobOptions"]["properties"];
@@ -72,6 +83,17 @@ mod tests {
         }
         let size = &schemas["KnownSize"]["properties"];
         assert!(size["height_m"].is_object() && size["longest_side_m"].is_object());
+        for path in [
+            "/v1/jobs/{id}/events",
+            "/v1/jobs/{id}/deliveries",
+            "/v1/jobs/{id}/deliveries/{delivery_id}/redeliver",
+        ] {
+            assert!(doc["paths"][path].is_object(), "{path}");
+        }
+        let codes = schemas["ErrorCode"]["enum"].to_string();
+        for code in ["link_invalid", "link_expired", "idempotency_key_reused"] {
+            assert!(codes.contains(code), "{code}: {codes}");
+        }
         let formats = schemas["TextureFormat"]["enum"].to_string();
         assert!(
             formats.contains("png") && formats.contains("jpeg"),

@@ -47,7 +47,7 @@ pub async fn get_job(
         .await?
         .ok_or_else(|| ApiError::not_found("job"))?;
     let artifacts = state.store.artifacts(&id).await?;
-    Ok(Json(job.to_api(&artifacts)))
+    Ok(Json(state.api_job(&job, &artifacts)))
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -104,7 +104,7 @@ pub async fn list_jobs(
     let artifacts = state.store.artifacts_of_jobs(&ids).await?;
     let out = jobs
         .iter()
-        .map(|job| job.to_api(artifacts.get(&job.id).map_or(&[][..], Vec::as_slice)))
+        .map(|job| state.api_job(job, artifacts.get(&job.id).map_or(&[][..], Vec::as_slice)))
         .collect();
     Ok(Json(JobList {
         jobs: out,
@@ -148,7 +148,7 @@ pub async fn cancel_job(
         CancelOutcome::NotFound => return Err(ApiError::not_found("job")),
     };
     let artifacts = state.store.artifacts(&id).await?;
-    Ok((StatusCode::ACCEPTED, Json(job.to_api(&artifacts))).into_response())
+    Ok((StatusCode::ACCEPTED, Json(state.api_job(&job, &artifacts))).into_response())
 }
 
 #[utoipa::path(
@@ -175,38 +175,97 @@ pub async fn delete_job(
     Ok(StatusCode::NO_CONTENT)
 }
 
+/// The query of a signed artifact link.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+pub struct LinkQuery {
+    /// Unix time the link expires at.
+    expires: Option<String>,
+    /// HMAC of the job, the artifact and `expires`, as given in the job's artifact `url`.
+    signature: Option<String>,
+}
+
 #[utoipa::path(
     get, path = "/v1/jobs/{id}/artifacts/{name}", tag = "jobs",
     params(
         ("id" = String, Path, description = "job id"),
         ("name" = String, Path, description = "artifact name, may contain /"),
-        ("Range" = Option<String>, Header, description = "bytes=START-END")
+        LinkQuery,
+        ("Range" = Option<String>, Header, description = "bytes=START-END"),
+        ("If-None-Match" = Option<String>, Header, description = "the ETag of a copy the caller has")
     ),
     responses(
         (status = 200, description = "the file", content_type = "application/octet-stream"),
         (status = 206, description = "the requested range"),
+        (status = 304, description = "the caller's copy is current"),
+        (status = 403, description = "a signed link that is tampered with or expired", body = autorecon_api::ErrorBody),
         (status = 404, body = autorecon_api::ErrorBody),
         (status = 416, description = "range outside the file", body = autorecon_api::ErrorBody)
     ),
-    security(("bearer" = []))
+    security((), ("bearer" = []))
 )]
 pub async fn download_artifact(
     State(state): State<AppState>,
-    caller: Caller,
+    caller: Result<Caller, ApiError>,
     Path((id, name)): Path<(String, String)>,
+    Query(link): Query<LinkQuery>,
     headers: HeaderMap,
 ) -> Result<Response, ApiError> {
     validate_job_id(&id)?;
-    state
-        .store
-        .get_job_for_key(&caller.key.id, &id)
-        .await?
-        .ok_or_else(|| ApiError::not_found("job"))?;
+    let now = crate::links::unix_now();
+    let (job, link_expires) = match (&link.expires, &link.signature) {
+        (Some(expires), Some(signature)) => {
+            let expires = state
+                .links
+                .verify(&id, &name, expires, signature, now)
+                .map_err(link_refused)?;
+            let job = state.store.get_job(&id).await?;
+            (job, Some(expires))
+        }
+        (None, None) => (
+            state.store.get_job_for_key(&caller?.key.id, &id).await?,
+            None,
+        ),
+        _ => {
+            return Err(link_refused(crate::links::LinkError::Invalid));
+        }
+    };
+    let job = job.ok_or_else(|| ApiError::not_found("job"))?;
     let artifact = state
         .store
         .artifact(&id, &name)
         .await?
         .ok_or_else(|| ApiError::not_found("artifact"))?;
+    let cache_control = match link_expires {
+        // Artifacts do not change once their job has finished.
+        Some(expires) if job.state.is_terminal() => format!(
+            "private, max-age={}, immutable",
+            expires.saturating_sub(now)
+        ),
+        None if job.state.is_terminal() => "private, max-age=86400, immutable".to_string(),
+        _ => "private, no-cache".to_string(),
+    };
+    let mut caching = HeaderMap::new();
+    if let Ok(value) = HeaderValue::from_str(&cache_control) {
+        caching.insert(header::CACHE_CONTROL, value);
+    }
+    if let Some(tags) = headers
+        .get(header::IF_NONE_MATCH)
+        .and_then(|v| v.to_str().ok())
+    {
+        let info = state
+            .artifacts
+            .head(&artifact.object_key)
+            .await
+            .map_err(|e| ApiError::internal("reading an artifact", e))?
+            .ok_or_else(|| ApiError::not_found("artifact"))?;
+        let tag = entity_tag(&info);
+        if matches_entity_tag(tags, &tag) {
+            let mut response = StatusCode::NOT_MODIFIED.into_response();
+            response.headers_mut().extend(caching);
+            insert_header(response.headers_mut(), header::ETAG, &tag);
+            return Ok(response);
+        }
+    }
     let size = artifact.size;
     let range = match headers.get(header::RANGE).and_then(|v| v.to_str().ok()) {
         Some(spec) => match parse_range(spec, size) {
@@ -215,7 +274,7 @@ pub async fn download_artifact(
         },
         None => None,
     };
-    let (_, stream) = state
+    let (info, stream) = state
         .artifacts
         .get_stream(&artifact.object_key, range.clone())
         .await
@@ -223,21 +282,29 @@ pub async fn download_artifact(
     let body = Body::from_stream(stream.map_err(std::io::Error::other));
     let mut response = Response::new(body);
     let h = response.headers_mut();
+    h.extend(caching);
     h.insert(
         header::CONTENT_TYPE,
         HeaderValue::from_str(&artifact.content_type)
             .unwrap_or(HeaderValue::from_static("application/octet-stream")),
     );
     h.insert(header::ACCEPT_RANGES, HeaderValue::from_static("bytes"));
+    insert_header(h, header::ETAG, &entity_tag(&info));
+    insert_header(
+        h,
+        header::CONTENT_DISPOSITION,
+        &content_disposition(&artifact.name, &artifact.content_type),
+    );
     match range {
         Some(r) => {
             *response.status_mut() = StatusCode::PARTIAL_CONTENT;
             let h = response.headers_mut();
             h.insert(header::CONTENT_LENGTH, HeaderValue::from(r.end - r.start));
-            if let Ok(v) = HeaderValue::from_str(&format!("bytes {}-{}/{size}", r.start, r.end - 1))
-            {
-                h.insert(header::CONTENT_RANGE, v);
-            }
+            insert_header(
+                h,
+                header::CONTENT_RANGE,
+                &format!("bytes {}-{}/{size}", r.start, r.end - 1),
+            );
         }
         None => {
             response
@@ -246,6 +313,60 @@ pub async fn download_artifact(
         }
     }
     Ok(response)
+}
+
+fn insert_header(headers: &mut HeaderMap, name: header::HeaderName, value: &str) {
+    if let Ok(value) = HeaderValue::from_str(value) {
+        headers.insert(name, value);
+    }
+}
+
+fn link_refused(err: crate::links::LinkError) -> ApiError {
+    let code = match err {
+        crate::links::LinkError::Invalid => ErrorCode::LinkInvalid,
+        crate::links::LinkError::Expired => ErrorCode::LinkExpired,
+    };
+    ApiError::new(StatusCode::FORBIDDEN, code, err.to_string())
+}
+
+/// A strong entity tag of a stored object: its key, size and time of writing.
+fn entity_tag(info: &autorecon_artifacts::ObjectInfo) -> String {
+    use sha2::{Digest, Sha256};
+    let digest = Sha256::digest(format!(
+        "{}\n{}\n{}",
+        info.key, info.size, info.last_modified
+    ));
+    format!("\"{}\"", hex::encode(&digest[..16]))
+}
+
+/// Whether an `If-None-Match` list names `tag` (weak comparison, RFC 9110 §13.1.2).
+fn matches_entity_tag(list: &str, tag: &str) -> bool {
+    list.split(',')
+        .map(str::trim)
+        .any(|candidate| candidate == "*" || candidate.trim_start_matches("W/") == tag)
+}
+
+/// Images open in the browser; models and data download under their own file name.
+fn content_disposition(name: &str, content_type: &str) -> String {
+    let file: String = name
+        .rsplit('/')
+        .next()
+        .unwrap_or(name)
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || matches!(c, '.' | '-' | '_') {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    let kind = if content_type.starts_with("image/") {
+        "inline"
+    } else {
+        "attachment"
+    };
+    format!("{kind}; filename=\"{file}\"")
 }
 
 /// One `bytes=` range as a half-open interval; None means the whole file.
@@ -412,5 +533,46 @@ mod tests {
         let response = unsatisfiable_response("bytes=200-", 100);
         assert_eq!(response.status(), StatusCode::RANGE_NOT_SATISFIABLE);
         assert_eq!(response.headers()[header::CONTENT_RANGE], "bytes */100");
+    }
+
+    #[test]
+    fn entity_tags_match_as_if_none_match_lists_them() {
+        let info = autorecon_artifacts::ObjectInfo {
+            key: "jobs/a/mesh.glb".into(),
+            size: 10,
+            last_modified: 1,
+        };
+        let tag = entity_tag(&info);
+        assert!(
+            tag.starts_with('"') && tag.ends_with('"') && tag.len() == 34,
+            "{tag}"
+        );
+        assert_ne!(
+            tag,
+            entity_tag(&autorecon_artifacts::ObjectInfo {
+                size: 11,
+                ..info.clone()
+            })
+        );
+        assert!(matches_entity_tag(&tag, &tag));
+        assert!(matches_entity_tag(&format!("\"x\", W/{tag}"), &tag));
+        assert!(matches_entity_tag("*", &tag));
+        assert!(!matches_entity_tag("\"other\"", &tag));
+    }
+
+    #[test]
+    fn images_open_inline_and_the_rest_downloads_under_a_safe_name() {
+        assert_eq!(
+            content_disposition("masks/007.png", "image/png"),
+            "inline; filename=\"007.png\""
+        );
+        assert_eq!(
+            content_disposition("mesh.glb", "model/gltf-binary"),
+            "attachment; filename=\"mesh.glb\""
+        );
+        assert_eq!(
+            content_disposition("we\"ird name.json", "application/json"),
+            "attachment; filename=\"we_ird_name.json\""
+        );
     }
 }

@@ -8,6 +8,7 @@ use axum::extract::multipart::{Field, MultipartError, MultipartRejection};
 use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
+use sha2::{Digest, Sha256};
 use tokio::io::AsyncWriteExt;
 use utoipa::ToSchema;
 
@@ -47,6 +48,8 @@ struct Spooled {
     kind: InputKind,
     path: tempfile::TempPath,
     size: u64,
+    /// SHA-256 of the file, when the request needs its fingerprint.
+    digest: Option<[u8; 32]>,
 }
 
 #[utoipa::path(
@@ -73,14 +76,13 @@ pub async fn create_job(
     request: Request,
 ) -> Result<Response, ApiError> {
     let idempotency_key = idempotency_key(&headers)?;
-    if let Some(idem) = &idempotency_key
-        && let Some(job) = state
-            .store
-            .job_for_idempotency_key(&caller.key.id, idem)
-            .await?
-    {
-        return created(&state, job, true).await;
-    }
+    let earlier = match &idempotency_key {
+        Some(idem) => state.store.idempotency_record(&caller.key.id, idem).await?,
+        None => None,
+    };
+    let earlier = earlier
+        .map(autorecon_jobs::IdempotencyRecord::into_created)
+        .transpose()?;
     let limit = state.config.max_upload_bytes;
     if let Some(length) = headers
         .get(header::CONTENT_LENGTH)
@@ -90,12 +92,16 @@ pub async fn create_job(
     {
         return Err(ApiError::too_large(limit));
     }
-    check_active_jobs(&state, &caller).await?;
+    if earlier.is_none() {
+        check_active_jobs(&state, &caller).await?;
+    }
 
     let mut multipart = Multipart::from_request(request, &state)
         .await
         .map_err(multipart_rejection)?;
-    let (options, cameras, spooled) = match read_parts(&state, &mut multipart, limit).await {
+    let digest = idempotency_key.is_some();
+    let (options, cameras, spooled) = match read_parts(&state, &mut multipart, limit, digest).await
+    {
         Ok(parts) => parts,
         Err(err) => {
             drain(&mut multipart).await;
@@ -111,6 +117,12 @@ pub async fn create_job(
         return Err(ApiError::bad_request("the uploaded file is empty"));
     }
     let options = options.unwrap_or_default();
+    let fingerprint = spooled
+        .digest
+        .map(|file| fingerprint(spooled.kind, &file, &options, cameras.as_deref()));
+    if let Some(earlier) = earlier {
+        return replay(&state, earlier, fingerprint.as_deref()).await;
+    }
     options.validate().map_err(ApiError::unprocessable)?;
     if let Some(url) = &options.webhook_url {
         let parsed = state
@@ -154,6 +166,7 @@ pub async fn create_job(
             options,
             max_attempts: state.config.max_attempts,
             idempotency_key,
+            fingerprint: fingerprint.clone(),
         })
         .await;
     let created_job = match created_job {
@@ -168,11 +181,50 @@ pub async fn create_job(
         // A concurrent request with the same idempotency key won: drop this copy.
         let _ = state.artifacts.delete(&input_key).await;
         let _ = state.artifacts.delete(&cameras_key).await;
-    } else {
-        state.metrics.record_upload(size);
-        tracing::info!(job_id = %job_id, key = %caller.key.name, bytes = size, input = kind.as_str(), "job created");
+        return replay(&state, created_job, fingerprint.as_deref()).await;
     }
-    created(&state, created_job.job, created_job.existing).await
+    state.metrics.record_upload(size);
+    tracing::info!(job_id = %job_id, key = %caller.key.name, bytes = size, input = kind.as_str(), "job created");
+    created(&state, created_job.job, false).await
+}
+
+/// The answer to a retry: the first job, unless the key came with a different request.
+async fn replay(
+    state: &AppState,
+    earlier: autorecon_jobs::Created,
+    fingerprint: Option<&str>,
+) -> Result<Response, ApiError> {
+    if let (Some(first), Some(now)) = (earlier.earlier_fingerprint.as_deref(), fingerprint)
+        && first != now
+    {
+        return Err(ApiError::new(
+            StatusCode::UNPROCESSABLE_ENTITY,
+            ErrorCode::IdempotencyKeyReused,
+            "this Idempotency-Key was used for a different request (another file, options or cameras): send a new key for a new job",
+        ));
+    }
+    created(state, earlier.job, true).await
+}
+
+/// A digest of what a request asks for: its file, its options as understood and its cameras.
+fn fingerprint(
+    kind: InputKind,
+    file: &[u8; 32],
+    options: &JobOptions,
+    cameras: Option<&[u8]>,
+) -> String {
+    let mut hasher = Sha256::new();
+    hasher.update(b"autorecon upload v1\n");
+    hasher.update(kind.as_str().as_bytes());
+    hasher.update(b"\n");
+    hasher.update(file);
+    hasher.update(serde_json::to_vec(options).unwrap_or_default());
+    hasher.update(b"\ncameras\n");
+    match cameras {
+        Some(bytes) => hasher.update(Sha256::digest(bytes)),
+        None => hasher.update(b"none"),
+    }
+    hex::encode(hasher.finalize())
 }
 
 async fn created(
@@ -182,7 +234,7 @@ async fn created(
 ) -> Result<Response, ApiError> {
     let artifacts = state.store.artifacts(&job.id).await?;
     let location = format!("/v1/jobs/{}", job.id);
-    let mut response = (StatusCode::CREATED, Json(job.to_api(&artifacts))).into_response();
+    let mut response = (StatusCode::CREATED, Json(state.api_job(&job, &artifacts))).into_response();
     if let Ok(value) = HeaderValue::from_str(&location) {
         response.headers_mut().insert(header::LOCATION, value);
     }
@@ -262,6 +314,7 @@ async fn read_parts(
     state: &AppState,
     multipart: &mut Multipart,
     limit: u64,
+    digest: bool,
 ) -> Result<Parts, ApiError> {
     let mut options: Option<JobOptions> = None;
     let mut cameras: Option<Vec<u8>> = None;
@@ -296,7 +349,7 @@ async fn read_parts(
                 } else {
                     InputKind::Images
                 };
-                spooled = Some(spool(state, field, kind).await?);
+                spooled = Some(spool(state, field, kind, digest).await?);
             }
             other => {
                 return Err(ApiError::bad_request(format!(
@@ -426,6 +479,7 @@ async fn spool(
     state: &AppState,
     mut field: Field<'_>,
     kind: InputKind,
+    digest: bool,
 ) -> Result<Spooled, ApiError> {
     let limit = state.config.max_upload_bytes;
     let temp = tempfile::Builder::new()
@@ -436,10 +490,14 @@ async fn spool(
     let (file, path) = temp.into_parts();
     let mut file = tokio::io::BufWriter::with_capacity(1 << 20, tokio::fs::File::from_std(file));
     let mut size: u64 = 0;
+    let mut hasher = digest.then(Sha256::new);
     while let Some(chunk) = field.chunk().await.map_err(|e| multipart_error(e, limit))? {
         size += chunk.len() as u64;
         if size > limit {
             return Err(ApiError::too_large(limit));
+        }
+        if let Some(hasher) = &mut hasher {
+            hasher.update(&chunk);
         }
         file.write_all(&chunk)
             .await
@@ -448,7 +506,12 @@ async fn spool(
     file.flush()
         .await
         .map_err(|e| ApiError::storage("writing the spool file", e))?;
-    Ok(Spooled { kind, path, size })
+    Ok(Spooled {
+        kind,
+        path,
+        size,
+        digest: hasher.map(|hasher| hasher.finalize().into()),
+    })
 }
 
 /// Probes the spooled file; returns the file name it is stored under.

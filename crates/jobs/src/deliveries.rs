@@ -7,38 +7,7 @@ use sqlx::any::AnyRow;
 use crate::records::format_time;
 use crate::{JobRecord, JobStore, Result, StoreError, duration_ms, now_ms};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum DeliveryState {
-    /// Waiting for its next attempt.
-    Pending,
-    /// A receiver answered 2xx.
-    Delivered,
-    /// The receiver answered 410 Gone: no further attempts.
-    Gone,
-    /// Every attempt of the schedule failed.
-    Failed,
-}
-
-impl DeliveryState {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            DeliveryState::Pending => "pending",
-            DeliveryState::Delivered => "delivered",
-            DeliveryState::Gone => "gone",
-            DeliveryState::Failed => "failed",
-        }
-    }
-
-    fn parse(s: &str) -> Option<Self> {
-        match s {
-            "pending" => Some(DeliveryState::Pending),
-            "delivered" => Some(DeliveryState::Delivered),
-            "gone" => Some(DeliveryState::Gone),
-            "failed" => Some(DeliveryState::Failed),
-            _ => None,
-        }
-    }
-}
+pub use api::DeliveryState;
 
 /// One webhook message; its id is the `webhook-id` of every attempt.
 #[derive(Debug, Clone)]
@@ -208,6 +177,37 @@ impl JobStore {
         .await?;
         tx.commit().await?;
         Ok(())
+    }
+
+    /// Queues one more attempt of a delivery of `job_id` now, whatever its state. None when
+    /// the job has no such delivery; a conflict while an attempt is in flight.
+    pub async fn redeliver(&self, job_id: &str, delivery_id: &str) -> Result<Option<Delivery>> {
+        let now = now_ms();
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "UPDATE webhook_deliveries SET state = 'pending', next_attempt_at = $1, updated_at = $1 \
+             WHERE id = $2 AND job_id = $3 AND (lease_expires_at IS NULL OR lease_expires_at < $1) \
+             RETURNING {DELIVERY_COLUMNS}"
+        )))
+        .bind(now)
+        .bind(delivery_id)
+        .bind(job_id)
+        .fetch_optional(&self.pool)
+        .await?;
+        if let Some(row) = row {
+            return delivery_from_row(&row).map(Some);
+        }
+        let exists = sqlx::query("SELECT id FROM webhook_deliveries WHERE id = $1 AND job_id = $2")
+            .bind(delivery_id)
+            .bind(job_id)
+            .fetch_optional(&self.pool)
+            .await?
+            .is_some();
+        if exists {
+            return Err(StoreError::Conflict(
+                "an attempt of this delivery is in flight: ask again when it has ended".into(),
+            ));
+        }
+        Ok(None)
     }
 
     /// A job's webhook deliveries, oldest first.

@@ -34,10 +34,29 @@ pub struct ApiKey {
     /// First characters of the secret, to recognise a key in listings.
     pub key_prefix: String,
     pub webhook_secret: String,
+    /// The secret before the last rotation and until when (ms) it still signs.
+    pub previous_webhook_secret: Option<(String, i64)>,
     pub limits: KeyLimits,
     pub created_at: i64,
     pub revoked_at: Option<i64>,
 }
+
+impl ApiKey {
+    /// The secrets a webhook is signed with at `now` (ms): the current one, and the one
+    /// before a rotation while its overlap lasts.
+    pub fn signing_secrets(&self, now: i64) -> Vec<&str> {
+        let mut secrets = vec![self.webhook_secret.as_str()];
+        if let Some((previous, until)) = &self.previous_webhook_secret
+            && now < *until
+        {
+            secrets.push(previous);
+        }
+        secrets
+    }
+}
+
+/// How long the secret before a rotation goes on signing beside the new one.
+pub const SECRET_OVERLAP: std::time::Duration = std::time::Duration::from_secs(24 * 3600);
 
 /// A key right after creation: the only moment its secret is known.
 #[derive(Debug, Clone)]
@@ -62,7 +81,8 @@ fn new_webhook_secret() -> String {
 }
 
 const KEY_COLUMNS: &str = "id, name, key_hash, key_prefix, webhook_secret, rate_per_second, \
-                           max_active_jobs, created_at, revoked_at";
+                           max_active_jobs, created_at, revoked_at, previous_webhook_secret, \
+                           previous_secret_until";
 
 fn key_from_row(row: &AnyRow) -> Result<ApiKey> {
     Ok(ApiKey {
@@ -71,6 +91,13 @@ fn key_from_row(row: &AnyRow) -> Result<ApiKey> {
         key_hash: row.try_get("key_hash")?,
         key_prefix: row.try_get("key_prefix")?,
         webhook_secret: row.try_get("webhook_secret")?,
+        previous_webhook_secret: match (
+            row.try_get::<Option<String>, _>("previous_webhook_secret")?,
+            row.try_get::<Option<i64>, _>("previous_secret_until")?,
+        ) {
+            (Some(secret), Some(until)) => Some((secret, until)),
+            _ => None,
+        },
         limits: KeyLimits {
             rate_per_second: row.try_get::<i64, _>("rate_per_second")?.max(0) as u32,
             max_active_jobs: row.try_get::<i64, _>("max_active_jobs")?.max(0) as u32,
@@ -81,6 +108,31 @@ fn key_from_row(row: &AnyRow) -> Result<ApiKey> {
 }
 
 impl JobStore {
+    /// The 32-byte secret called `name` that every server process shares (the key of the
+    /// artifact links, say), made by the first process that asks for it.
+    pub async fn server_secret(&self, name: &str) -> Result<[u8; 32]> {
+        sqlx::query(
+            "INSERT INTO server_secrets (name, secret, created_at) VALUES ($1, $2, $3) \
+             ON CONFLICT (name) DO NOTHING",
+        )
+        .bind(name)
+        .bind(hex::encode(random_bytes::<32>()))
+        .bind(now_ms())
+        .execute(&self.pool)
+        .await?;
+        let row = sqlx::query("SELECT secret FROM server_secrets WHERE name = $1")
+            .bind(name)
+            .fetch_one(&self.pool)
+            .await?;
+        let secret: String = row.try_get("secret")?;
+        hex::decode(&secret)
+            .ok()
+            .and_then(|bytes| <[u8; 32]>::try_from(bytes).ok())
+            .ok_or_else(|| {
+                StoreError::Corrupt(format!("server secret {name:?} is not 32 bytes of hex"))
+            })
+    }
+
     /// Creates a key with a fresh random 32-byte secret and its own webhook signing secret.
     pub async fn create_key(&self, name: &str, limits: KeyLimits) -> Result<CreatedKey> {
         let name = name.trim();
@@ -96,6 +148,7 @@ impl JobStore {
             key_hash: hash_secret(&secret),
             key_prefix: secret[..10].to_string(),
             webhook_secret: new_webhook_secret(),
+            previous_webhook_secret: None,
             limits,
             created_at: now_ms(),
             revoked_at: None,
@@ -169,14 +222,17 @@ impl JobStore {
         }
     }
 
-    /// Replaces the key's webhook signing secret and returns the new one.
+    /// Replaces the key's webhook signing secret and returns the key with the new one; the
+    /// old one goes on signing beside it for [`SECRET_OVERLAP`].
     pub async fn rotate_webhook_secret(&self, id_or_name: &str) -> Result<ApiKey> {
         let row = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "UPDATE api_keys SET webhook_secret = $1 WHERE (id = $2 OR name = $2) \
+            "UPDATE api_keys SET previous_webhook_secret = webhook_secret, \
+             previous_secret_until = $3, webhook_secret = $1 WHERE (id = $2 OR name = $2) \
              AND revoked_at IS NULL RETURNING {KEY_COLUMNS}"
         )))
         .bind(new_webhook_secret())
         .bind(id_or_name)
+        .bind(now_ms() + crate::duration_ms(SECRET_OVERLAP))
         .fetch_optional(&self.pool)
         .await?;
         match row {

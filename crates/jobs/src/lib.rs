@@ -26,9 +26,11 @@ use sqlx::migrate::{Migration, MigrationType, Migrator};
 use sqlx::{AnyPool, Connection, Executor, SqlSafeStr};
 
 pub use deliveries::{Delivery, DeliveryAttempt, DeliveryResult, DeliveryState};
-pub use keys::{ApiKey, CreatedKey, KeyLimits, hash_secret};
+pub use keys::{ApiKey, CreatedKey, KeyLimits, SECRET_OVERLAP, hash_secret};
 pub use queue::{CancelOutcome, ClaimedJob, Finish, HeartbeatOutcome, NewArtifact, StageDuration};
-pub use records::{ArtifactRecord, Created, JobEvent, JobRecord, NewJob, format_time};
+pub use records::{
+    ArtifactRecord, Created, IdempotencyRecord, JobEvent, JobRecord, NewJob, format_time,
+};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -150,12 +152,20 @@ pub fn sqlite_path(url: &str) -> Option<std::path::PathBuf> {
 /// The schema's migrations, `migrations/{sqlite,postgres}/NNNN_NAME.sql`: (version, name,
 /// SQLite text, PostgreSQL text). Version and checksum are what sqlx records in
 /// `_sqlx_migrations`, so a database migrated by any earlier build stays valid.
-const MIGRATIONS: &[(i64, &str, &str, &str)] = &[(
-    1,
-    "init",
-    include_str!("../../../migrations/sqlite/0001_init.sql"),
-    include_str!("../../../migrations/postgres/0001_init.sql"),
-)];
+const MIGRATIONS: &[(i64, &str, &str, &str)] = &[
+    (
+        1,
+        "init",
+        include_str!("../../../migrations/sqlite/0001_init.sql"),
+        include_str!("../../../migrations/postgres/0001_init.sql"),
+    ),
+    (
+        2,
+        "links_and_fingerprints",
+        include_str!("../../../migrations/sqlite/0002_links_and_fingerprints.sql"),
+        include_str!("../../../migrations/postgres/0002_links_and_fingerprints.sql"),
+    ),
+];
 
 fn migrator(backend: Backend) -> Migrator {
     Migrator::with_migrations(

@@ -39,6 +39,17 @@ pub struct NewJob {
     pub options: api::JobOptions,
     pub max_attempts: u32,
     pub idempotency_key: Option<String>,
+    /// What the request that brings the idempotency key looks like (a digest of its parts),
+    /// so that the same key with another request is told apart from a retry.
+    pub fingerprint: Option<String>,
+}
+
+/// What an idempotency key was first used for.
+#[derive(Debug, Clone)]
+pub struct IdempotencyRecord {
+    /// None when that job has been deleted.
+    pub job: Option<JobRecord>,
+    pub fingerprint: Option<String>,
 }
 
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -95,6 +106,7 @@ pub(crate) fn job_from_row(row: &AnyRow) -> Result<JobRecord> {
             (Some(code), message) => Some(api::ErrorInfo {
                 code: api::ErrorCode::parse(&code).unwrap_or(api::ErrorCode::Internal),
                 message: message.unwrap_or_default(),
+                request_id: None,
             }),
             (None, _) => None,
         },
@@ -172,19 +184,37 @@ pub struct Created {
     pub job: JobRecord,
     /// True when an earlier request with the same idempotency key created the job.
     pub existing: bool,
+    /// That earlier request's fingerprint.
+    pub earlier_fingerprint: Option<String>,
+}
+
+impl IdempotencyRecord {
+    /// The answer to a request that brings this key again: the earlier job, or a conflict
+    /// when it was deleted.
+    pub fn into_created(self) -> Result<Created> {
+        let job = self.job.ok_or_else(|| {
+            StoreError::Conflict(
+                "the job created with this Idempotency-Key was deleted: send a new key to create another job"
+                    .into(),
+            )
+        })?;
+        Ok(Created {
+            job,
+            existing: true,
+            earlier_fingerprint: self.fingerprint,
+        })
+    }
 }
 
 impl JobStore {
     /// Inserts a queued job. With an idempotency key already used by the same API key,
-    /// returns the job created the first time and inserts nothing.
+    /// returns the job created the first time and inserts nothing; a conflict when that job
+    /// was deleted or its request is still being processed.
     pub async fn create_job(&self, new: NewJob) -> Result<Created> {
         if let Some(idem) = &new.idempotency_key
-            && let Some(job) = self.job_for_idempotency_key(&new.key_id, idem).await?
+            && let Some(earlier) = self.idempotency_record(&new.key_id, idem).await?
         {
-            return Ok(Created {
-                job,
-                existing: true,
-            });
+            return earlier.into_created();
         }
         let now = now_ms();
         let options = serde_json::to_string(&new.options)
@@ -192,29 +222,27 @@ impl JobStore {
         let mut tx = self.pool.begin().await?;
         if let Some(idem) = &new.idempotency_key {
             let claimed = sqlx::query(
-                "INSERT INTO idempotency (key_id, idem_key, job_id, created_at) \
-                 VALUES ($1, $2, $3, $4) ON CONFLICT (key_id, idem_key) DO NOTHING",
+                "INSERT INTO idempotency (key_id, idem_key, job_id, created_at, fingerprint) \
+                 VALUES ($1, $2, $3, $4, $5) ON CONFLICT (key_id, idem_key) DO NOTHING",
             )
             .bind(&new.key_id)
             .bind(idem)
             .bind(&new.id)
             .bind(now)
+            .bind(&new.fingerprint)
             .execute(&mut *tx)
             .await?;
             if claimed.rows_affected() == 0 {
                 tx.rollback().await?;
-                let job = self
-                    .job_for_idempotency_key(&new.key_id, idem)
+                let earlier = self
+                    .idempotency_record(&new.key_id, idem)
                     .await?
                     .ok_or_else(|| {
                         StoreError::Conflict(
                             "a request with this idempotency key is still being processed".into(),
                         )
                     })?;
-                return Ok(Created {
-                    job,
-                    existing: true,
-                });
+                return earlier.into_created();
             }
         }
         // The row as inserted, not re-read after commit: a worker may claim it at once.
@@ -248,24 +276,31 @@ impl JobStore {
         Ok(Created {
             job,
             existing: false,
+            earlier_fingerprint: None,
         })
     }
 
-    /// The job an earlier request with this idempotency key created, if any.
-    pub async fn job_for_idempotency_key(
+    /// What an earlier request with this idempotency key created, if any.
+    pub async fn idempotency_record(
         &self,
         key_id: &str,
         idem: &str,
-    ) -> Result<Option<JobRecord>> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "SELECT {JOB_COLUMNS} FROM jobs WHERE id = (SELECT job_id FROM idempotency \
-             WHERE key_id = $1 AND idem_key = $2) AND deleted_at IS NULL"
-        )))
+    ) -> Result<Option<IdempotencyRecord>> {
+        let row = sqlx::query(
+            "SELECT job_id, fingerprint FROM idempotency WHERE key_id = $1 AND idem_key = $2",
+        )
         .bind(key_id)
         .bind(idem)
         .fetch_optional(&self.pool)
         .await?;
-        row.as_ref().map(job_from_row).transpose()
+        let Some(row) = row else {
+            return Ok(None);
+        };
+        let job_id: String = row.try_get("job_id")?;
+        Ok(Some(IdempotencyRecord {
+            job: self.get_job(&job_id).await?,
+            fingerprint: row.try_get("fingerprint")?,
+        }))
     }
 
     /// A job that has not been deleted, whoever owns it.

@@ -28,6 +28,7 @@ fn new_job(key_id: &str, webhook: Option<&str>) -> NewJob {
         },
         max_attempts: 3,
         idempotency_key: None,
+        fingerprint: None,
     }
 }
 
@@ -87,6 +88,26 @@ async fn keys_are_stored_hashed_and_revocable(store: JobStore) {
 
     let rotated = store.rotate_webhook_secret("tools").await.unwrap();
     assert_ne!(rotated.webhook_secret, created.key.webhook_secret);
+    let now = autorecon_jobs::now_ms();
+    assert_eq!(
+        rotated.signing_secrets(now),
+        vec![
+            rotated.webhook_secret.as_str(),
+            created.key.webhook_secret.as_str()
+        ]
+    );
+    let overlap = autorecon_jobs::SECRET_OVERLAP.as_millis() as i64;
+    assert_eq!(
+        rotated.signing_secrets(now + overlap + 1000),
+        vec![rotated.webhook_secret.as_str()]
+    );
+    assert_eq!(
+        created.key.signing_secrets(now),
+        vec![created.key.webhook_secret.as_str()]
+    );
+    let secret = store.server_secret("links").await.unwrap();
+    assert_eq!(store.server_secret("links").await.unwrap(), secret);
+    assert_ne!(store.server_secret("other").await.unwrap(), secret);
 
     store.revoke_key("tools").await.unwrap();
     assert!(
@@ -114,6 +135,20 @@ async fn idempotency_key_returns_the_first_job(store: JobStore) {
     assert!(b.existing);
     assert_eq!(a.job.id, b.job.id);
     assert_eq!(store.count_active_jobs(&key.id).await.unwrap(), 1);
+
+    // The job is deleted but not yet purged: the key is neither a replay nor free.
+    store
+        .mark_deleted(&key.id, &a.job.id)
+        .await
+        .unwrap()
+        .unwrap();
+    let mut third = new_job(&key.id, None);
+    third.idempotency_key = Some("upload-1".into());
+    let err = store.create_job(third).await.unwrap_err();
+    assert!(
+        matches!(&err, autorecon_jobs::StoreError::Conflict(m) if m.contains("deleted")),
+        "{err}"
+    );
 }
 
 async fn claim_run_and_finish_with_webhook_outbox(store: JobStore) {

@@ -2,6 +2,9 @@ use std::time::Duration;
 
 use crate::WebhookError;
 
+/// The longest `Retry-After` a receiver may ask for.
+pub const MAX_RETRY_AFTER: Duration = Duration::from_secs(24 * 3600);
+
 /// Delays between delivery attempts; the first attempt goes out at once.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Backoff {
@@ -46,6 +49,21 @@ impl Backoff {
             None => Some(Duration::ZERO),
             Some(i) => self.delays.get(usize::try_from(i).ok()?).copied(),
         }
+    }
+
+    /// When to try again after `attempts_made` failed attempts: the schedule's delay with
+    /// ±10 % of jitter (so that a receiver that comes back is not hit by every retry at
+    /// once), and no sooner than the receiver asked with `Retry-After` (capped at a day).
+    /// None when the schedule is exhausted.
+    pub fn next_delay(
+        &self,
+        attempts_made: u32,
+        retry_after: Option<Duration>,
+    ) -> Option<Duration> {
+        let planned = self.delay_after(attempts_made)?;
+        let jittered = planned.mul_f64(rand::random_range(0.9..=1.1));
+        let asked = retry_after.map_or(Duration::ZERO, |d| d.min(MAX_RETRY_AFTER));
+        Some(jittered.max(asked))
     }
 
     /// Attempts in all: the first plus one after each delay.
@@ -137,6 +155,26 @@ mod tests {
                 "{spec}"
             );
         }
+    }
+
+    #[test]
+    fn the_next_delay_is_jittered_and_waits_for_the_receiver() {
+        let backoff = Backoff::parse("100s,200s").unwrap();
+        let delays: Vec<Duration> = (0..200)
+            .map(|_| backoff.next_delay(1, None).unwrap())
+            .collect();
+        assert!(
+            delays.iter().all(|d| (secs(90)..=secs(110)).contains(d)),
+            "{delays:?}"
+        );
+        assert!(delays.iter().any(|d| *d != delays[0]), "no jitter");
+        assert_eq!(backoff.next_delay(2, Some(secs(600))), Some(secs(600)));
+        assert!(backoff.next_delay(2, Some(secs(1))).unwrap() >= secs(180));
+        assert_eq!(
+            backoff.next_delay(1, Some(secs(30 * 24 * 3600))),
+            Some(MAX_RETRY_AFTER)
+        );
+        assert_eq!(backoff.next_delay(3, Some(secs(5))), None);
     }
 
     #[test]

@@ -15,7 +15,9 @@ const MAX_RESPONSE_BYTES: usize = 4096;
 pub struct DeliveryRequest<'a> {
     pub url: &'a str,
     pub msg_id: &'a str,
-    pub secret: &'a str,
+    /// Every secret the message is signed with (the current one first; the one before a
+    /// rotation while its overlap lasts), one `v1,` entry each.
+    pub secrets: &'a [&'a str],
     pub body: &'a [u8],
 }
 
@@ -24,7 +26,7 @@ impl fmt::Debug for DeliveryRequest<'_> {
         f.debug_struct("DeliveryRequest")
             .field("url", &self.url)
             .field("msg_id", &self.msg_id)
-            .field("secret", &"<redacted>")
+            .field("secrets", &format!("<{} redacted>", self.secrets.len()))
             .field("body_len", &self.body.len())
             .finish()
     }
@@ -38,6 +40,8 @@ pub struct AttemptOutcome {
     pub duration: Duration,
     /// The `webhook-timestamp` this attempt was signed with (unix seconds).
     pub timestamp: i64,
+    /// How long a receiver answering 429 or 503 asked to be left alone (`Retry-After`).
+    pub retry_after: Option<Duration>,
 }
 
 impl AttemptOutcome {
@@ -80,9 +84,9 @@ impl Deliverer {
         let started = Instant::now();
         let result = self.attempt(&req, timestamp, started + self.timeout).await;
         let duration = started.elapsed();
-        let (status, error) = match result {
-            Ok(status) => (Some(status), None),
-            Err(error) => (None, Some(error)),
+        let (status, retry_after, error) = match result {
+            Ok((status, retry_after)) => (Some(status), retry_after, None),
+            Err(error) => (None, None, Some(error)),
         };
         tracing::debug!(
             msg_id = req.msg_id,
@@ -96,6 +100,7 @@ impl Deliverer {
             error,
             duration,
             timestamp,
+            retry_after,
         }
     }
 
@@ -104,7 +109,7 @@ impl Deliverer {
         req: &DeliveryRequest<'_>,
         timestamp: i64,
         deadline: Instant,
-    ) -> Result<u16, String> {
+    ) -> Result<(u16, Option<Duration>), String> {
         let url = self
             .policy
             .check_syntax(req.url)
@@ -113,8 +118,13 @@ impl Deliverer {
             .await
             .map_err(|_| self.timed_out())?
             .map_err(|e| e.to_string())?;
-        let signature =
-            sign(req.secret, req.msg_id, timestamp, req.body).map_err(|e| e.to_string())?;
+        let signature = req
+            .secrets
+            .iter()
+            .map(|secret| sign(secret, req.msg_id, timestamp, req.body))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| e.to_string())?
+            .join(" ");
         let remaining = deadline
             .checked_duration_since(Instant::now())
             .filter(|d| !d.is_zero())
@@ -144,6 +154,15 @@ impl Deliverer {
             .await
             .map_err(|e| describe(&e))?;
         let status = response.status().as_u16();
+        let retry_after = if matches!(status, 429 | 503) {
+            response
+                .headers()
+                .get(reqwest::header::RETRY_AFTER)
+                .and_then(|v| v.to_str().ok())
+                .and_then(|v| parse_retry_after(v, SystemTime::now()))
+        } else {
+            None
+        };
         let mut read = 0;
         while read < MAX_RESPONSE_BYTES {
             match response.chunk().await {
@@ -151,7 +170,7 @@ impl Deliverer {
                 Ok(None) | Err(_) => break,
             }
         }
-        Ok(status)
+        Ok((status, retry_after))
     }
 
     fn timed_out(&self) -> String {
@@ -181,10 +200,43 @@ fn describe(err: &reqwest::Error) -> String {
     }
 }
 
+/// A `Retry-After` value: seconds, or an HTTP date (RFC 9110 §10.2.3).
+fn parse_retry_after(value: &str, now: SystemTime) -> Option<Duration> {
+    let value = value.trim();
+    if let Ok(seconds) = value.parse::<u64>() {
+        return Some(Duration::from_secs(seconds));
+    }
+    let at = httpdate::parse_http_date(value).ok()?;
+    Some(at.duration_since(now).unwrap_or(Duration::ZERO))
+}
+
 fn unix_now() -> i64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .ok()
         .and_then(|d| i64::try_from(d.as_secs()).ok())
         .unwrap_or(0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retry_after_is_read_as_seconds_or_as_a_date() {
+        let now = UNIX_EPOCH + Duration::from_secs(1_700_000_000);
+        assert_eq!(
+            parse_retry_after("120", now),
+            Some(Duration::from_secs(120))
+        );
+        let later = httpdate::fmt_http_date(now + Duration::from_secs(90));
+        assert_eq!(
+            parse_retry_after(&later, now),
+            Some(Duration::from_secs(90))
+        );
+        let earlier = httpdate::fmt_http_date(now - Duration::from_secs(90));
+        assert_eq!(parse_retry_after(&earlier, now), Some(Duration::ZERO));
+        assert_eq!(parse_retry_after("soon", now), None);
+        assert_eq!(parse_retry_after("-5", now), None);
+    }
 }

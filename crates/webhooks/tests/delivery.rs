@@ -37,6 +37,14 @@ impl Received {
 
 /// Accepts connections on 127.0.0.1, answers each request with `status`, and reports it.
 async fn receiver(status: u16) -> (SocketAddr, mpsc::UnboundedReceiver<Received>) {
+    receiver_with(status, "").await
+}
+
+/// [`receiver`] whose answers carry `extra` header lines (each ending in CRLF).
+async fn receiver_with(
+    status: u16,
+    extra: &'static str,
+) -> (SocketAddr, mpsc::UnboundedReceiver<Received>) {
     let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = mpsc::unbounded_channel();
@@ -44,7 +52,7 @@ async fn receiver(status: u16) -> (SocketAddr, mpsc::UnboundedReceiver<Received>
         while let Ok((stream, _)) = listener.accept().await {
             let tx = tx.clone();
             tokio::spawn(async move {
-                if let Some(received) = serve(stream, status).await {
+                if let Some(received) = serve(stream, status, extra).await {
                     let _ = tx.send(received);
                 }
             });
@@ -53,7 +61,7 @@ async fn receiver(status: u16) -> (SocketAddr, mpsc::UnboundedReceiver<Received>
     (addr, rx)
 }
 
-async fn serve(mut stream: TcpStream, status: u16) -> Option<Received> {
+async fn serve(mut stream: TcpStream, status: u16, extra: &str) -> Option<Received> {
     let mut buf = Vec::new();
     let head_end = loop {
         if let Some(i) = buf.windows(4).position(|w| w == b"\r\n\r\n") {
@@ -89,7 +97,7 @@ async fn serve(mut stream: TcpStream, status: u16) -> Option<Received> {
     }
     let reply = "a".repeat(100_000);
     let response = format!(
-        "HTTP/1.1 {status} Whatever\r\ncontent-length: {}\r\nconnection: close\r\n\r\n{reply}",
+        "HTTP/1.1 {status} Whatever\r\ncontent-length: {}\r\nconnection: close\r\n{extra}\r\n{reply}",
         reply.len()
     );
     let _ = stream.write_all(response.as_bytes()).await;
@@ -115,7 +123,7 @@ async fn deliver(deliverer: &Deliverer, url: &str, secret: &str) -> AttemptOutco
         .deliver(DeliveryRequest {
             url,
             msg_id: "msg_2bXh4Q9yTzW",
-            secret,
+            secrets: &[secret],
             body: BODY,
         })
         .await
@@ -184,6 +192,77 @@ async fn delivers_signed_request() {
         300,
     )
     .unwrap();
+}
+
+#[tokio::test]
+async fn during_a_rotation_both_secrets_sign_and_either_verifies() {
+    let (addr, mut rx) = receiver(200).await;
+    let (new, old) = (generate_secret(), generate_secret());
+    let outcome = deliverer(&["127.0.0.1"])
+        .deliver(DeliveryRequest {
+            url: &format!("http://{addr}/"),
+            msg_id: "msg_rotation",
+            secrets: &[&new, &old],
+            body: BODY,
+        })
+        .await;
+    assert_eq!(outcome.status, Some(200), "{outcome:?}");
+    let got = rx.recv().await.unwrap();
+    let timestamp = got.header("webhook-timestamp");
+    let signature = got.header("webhook-signature");
+    assert_eq!(
+        signature,
+        format!(
+            "{} {}",
+            expected_signature(&new, "msg_rotation", timestamp, BODY),
+            expected_signature(&old, "msg_rotation", timestamp, BODY)
+        )
+    );
+    for secret in [&new, &old] {
+        verify(
+            secret,
+            "msg_rotation",
+            outcome.timestamp,
+            BODY,
+            signature,
+            unix_now(),
+            300,
+        )
+        .unwrap();
+    }
+    assert!(
+        verify(
+            &generate_secret(),
+            "msg_rotation",
+            outcome.timestamp,
+            BODY,
+            signature,
+            unix_now(),
+            300
+        )
+        .is_err()
+    );
+}
+
+#[tokio::test]
+async fn a_busy_receiver_s_retry_after_is_reported() {
+    let (addr, _rx) = receiver_with(429, "retry-after: 120\r\n").await;
+    let outcome = deliver(
+        &deliverer(&["127.0.0.1"]),
+        &format!("http://{addr}/"),
+        &generate_secret(),
+    )
+    .await;
+    assert_eq!(outcome.status, Some(429));
+    assert_eq!(outcome.retry_after, Some(Duration::from_secs(120)));
+    let (addr, _rx) = receiver_with(500, "retry-after: 120\r\n").await;
+    let outcome = deliver(
+        &deliverer(&["127.0.0.1"]),
+        &format!("http://{addr}/"),
+        &generate_secret(),
+    )
+    .await;
+    assert_eq!(outcome.retry_after, None, "only 429 and 503 ask to wait");
 }
 
 #[tokio::test]
@@ -284,7 +363,7 @@ async fn invalid_inputs_become_errors() {
         .deliver(DeliveryRequest {
             url: "http://127.0.0.1:1/",
             msg_id: "bad\nid",
-            secret: &generate_secret(),
+            secrets: &[&generate_secret()],
             body: BODY,
         })
         .await;

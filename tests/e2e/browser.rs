@@ -1,0 +1,402 @@
+//! What a web page meets: CORS, request ids and the one error body, links that work without
+//! a header, live progress as Server-Sent Events, the webhook delivery log, and idempotency
+//! keys as the IETF draft has them.
+
+use std::time::{Duration, Instant};
+
+use reqwest::StatusCode;
+use serde_json::Value;
+
+use crate::common::{Receiver, Service, make_blank_video, make_video};
+
+const PAGE: &str = "http://tools.test:3000";
+
+fn header<'a>(response: &'a reqwest::Response, name: &str) -> &'a str {
+    response
+        .headers()
+        .get(name)
+        .unwrap_or_else(|| panic!("no {name} header: {:?}", response.headers()))
+        .to_str()
+        .unwrap()
+}
+
+#[tokio::test]
+async fn a_page_on_a_listed_origin_can_call_the_api_and_every_answer_names_its_request() {
+    let service = Service::start("server", &[("AUTORECON_CORS_ORIGINS", PAGE)]);
+    let client = &service.client;
+
+    let preflight = client
+        .request(reqwest::Method::OPTIONS, service.url("/v1/jobs"))
+        .header("origin", PAGE)
+        .header("access-control-request-method", "POST")
+        .header(
+            "access-control-request-headers",
+            "authorization,idempotency-key,content-type",
+        )
+        .send()
+        .await
+        .unwrap();
+    assert!(preflight.status().is_success(), "{}", preflight.status());
+    assert_eq!(header(&preflight, "access-control-allow-origin"), PAGE);
+    let allowed = header(&preflight, "access-control-allow-headers").to_lowercase();
+    for name in ["authorization", "idempotency-key", "content-type"] {
+        assert!(allowed.contains(name), "{name} not in {allowed}");
+    }
+    assert!(header(&preflight, "access-control-allow-methods").contains("POST"));
+    assert_eq!(header(&preflight, "access-control-max-age"), "3600");
+
+    let listing = client
+        .get(service.url("/v1/jobs"))
+        .bearer_auth(&service.key)
+        .header("origin", PAGE)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(listing.status(), StatusCode::OK);
+    assert_eq!(header(&listing, "access-control-allow-origin"), PAGE);
+    let exposed = header(&listing, "access-control-expose-headers").to_lowercase();
+    for name in [
+        "location",
+        "idempotent-replayed",
+        "retry-after",
+        "x-request-id",
+        "ratelimit-remaining",
+    ] {
+        assert!(exposed.contains(name), "{name} not in {exposed}");
+    }
+    assert_eq!(header(&listing, "ratelimit-limit"), "100");
+    let remaining: u32 = header(&listing, "ratelimit-remaining").parse().unwrap();
+    assert!(remaining < 100, "{remaining}");
+    let generated = header(&listing, "x-request-id");
+    assert!(uuid::Uuid::parse_str(generated).is_ok(), "{generated}");
+
+    let elsewhere = client
+        .get(service.url("/v1/jobs"))
+        .bearer_auth(&service.key)
+        .header("origin", "http://elsewhere.test")
+        .send()
+        .await
+        .unwrap();
+    assert!(
+        !elsewhere
+            .headers()
+            .contains_key("access-control-allow-origin")
+    );
+
+    // Every refusal, axum's own included, is the one error body with the request's id.
+    let refusals = [
+        (reqwest::Method::GET, "/v1/nowhere", StatusCode::NOT_FOUND),
+        (
+            reqwest::Method::DELETE,
+            "/v1/jobs",
+            StatusCode::METHOD_NOT_ALLOWED,
+        ),
+        (
+            reqwest::Method::GET,
+            "/v1/jobs?limit=many",
+            StatusCode::BAD_REQUEST,
+        ),
+        (
+            reqwest::Method::GET,
+            "/v1/jobs/not-a-job",
+            StatusCode::NOT_FOUND,
+        ),
+    ];
+    for (i, (method, path, status)) in refusals.into_iter().enumerate() {
+        let id = format!("page-trace-{i}");
+        let response = client
+            .request(method.clone(), service.url(path))
+            .bearer_auth(&service.key)
+            .header("x-request-id", &id)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(response.status(), status, "{method} {path}");
+        assert_eq!(header(&response, "x-request-id"), id);
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["request_id"], id, "{method} {path}: {body}");
+        assert!(body["error"]["code"].is_string() && body["error"]["message"].is_string());
+    }
+    let unusable = client
+        .get(service.url("/healthz"))
+        .header("x-request-id", "x".repeat(500))
+        .send()
+        .await
+        .unwrap();
+    assert!(uuid::Uuid::parse_str(header(&unusable, "x-request-id")).is_ok());
+
+    // One access line per request, in the request's span.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let log = service.process.log_text();
+        let line = log
+            .lines()
+            .find(|line| line.contains("page-trace-1") && line.contains("status=405"));
+        if line.is_some() {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no access line:\n{log}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// The events of a job's stream, as (event, id, data), until the server closes it.
+async fn read_events(mut response: reqwest::Response) -> Vec<(String, String, Value)> {
+    assert_eq!(response.status(), StatusCode::OK);
+    assert!(header(&response, "content-type").starts_with("text/event-stream"));
+    let mut text = String::new();
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while let Some(chunk) = tokio::time::timeout_at(deadline.into(), response.chunk())
+        .await
+        .expect("the stream ends with the job")
+        .unwrap()
+    {
+        text.push_str(&String::from_utf8_lossy(&chunk));
+    }
+    text.split("\n\n")
+        .filter_map(|block| {
+            let field = |name: &str| {
+                block
+                    .lines()
+                    .find_map(|line| line.strip_prefix(&format!("{name}:")))
+                    .map(|value| value.trim().to_string())
+            };
+            let event = field("event")?;
+            let id = field("id").unwrap_or_default();
+            let data = serde_json::from_str(&field("data")?).unwrap();
+            Some((event, id, data))
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_deliveries_are_logged()
+ {
+    let receiver = Receiver::start(&[500, 204]).await;
+    let service = Service::start(
+        "serve",
+        &[
+            ("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1"),
+            ("AUTORECON_LINK_SECONDS", "4"),
+        ],
+    );
+    let clip = make_blank_video(service.data());
+    let id = service
+        .submit(&clip, &format!(r#"{{"webhook_url":"{}"}}"#, receiver.url))
+        .await;
+
+    let events = service
+        .client
+        .get(service.url(&format!("/v1/jobs/{id}/events")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    let events = read_events(events).await;
+    let (last, last_id, job) = events.last().expect("events").clone();
+    assert_eq!(last, "end", "{events:?}");
+    assert_eq!(job["state"], "failed", "{job}");
+    assert!(events[..events.len() - 1].iter().all(|(e, ..)| e == "job"));
+    let ids: Vec<i64> = events
+        .iter()
+        .map(|(_, id, _)| id.parse().unwrap())
+        .collect();
+    assert!(ids.windows(2).all(|w| w[0] < w[1]), "{ids:?}");
+    let states: Vec<&str> = events
+        .iter()
+        .map(|(_, _, job)| job["state"].as_str().unwrap())
+        .collect();
+    assert!(
+        events.len() >= 2 && states.contains(&"running"),
+        "the stream saw the job run: {states:?}"
+    );
+    let resumed = service
+        .client
+        .get(service.url(&format!("/v1/jobs/{id}/events")))
+        .bearer_auth(&service.key)
+        .header("last-event-id", &last_id)
+        .send()
+        .await
+        .unwrap();
+    let resumed = read_events(resumed).await;
+    assert_eq!(resumed.len(), 1, "only the end again: {resumed:?}");
+    assert_eq!(resumed[0].0, "end");
+
+    // Links a browser can follow without a header.
+    let job = service.get_json(&format!("/v1/jobs/{id}")).await;
+    let log = job["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["name"].as_str().unwrap().starts_with("logs/"))
+        .unwrap_or_else(|| panic!("a failed job keeps its logs: {job}"))
+        .clone();
+    let url = log["url"].as_str().unwrap();
+    assert!(
+        url.contains("expires=") && url.contains("signature="),
+        "{url}"
+    );
+    let plain = reqwest::Client::new();
+    let fetched = plain.get(service.url(url)).send().await.unwrap();
+    assert_eq!(fetched.status(), StatusCode::OK);
+    let etag = header(&fetched, "etag").to_string();
+    assert!(header(&fetched, "cache-control").contains("immutable"));
+    assert!(header(&fetched, "content-disposition").starts_with("attachment; filename="));
+    assert_eq!(
+        fetched.bytes().await.unwrap().len() as u64,
+        log["size"].as_u64().unwrap()
+    );
+    let again = plain
+        .get(service.url(url))
+        .header("if-none-match", &etag)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(again.status(), StatusCode::NOT_MODIFIED);
+    assert_eq!(header(&again, "etag"), etag);
+
+    let (path, query) = url.split_once('?').unwrap();
+    let signature = query.split("signature=").nth(1).unwrap();
+    let flipped = format!(
+        "{path}?{}{}",
+        &query[..query.len() - 1],
+        if signature.ends_with('A') { 'B' } else { 'A' }
+    );
+    let other_name = format!("/v1/jobs/{id}/artifacts/logs/other.log?{query}");
+    let other_job = format!(
+        "/v1/jobs/{}/artifacts/{}?{query}",
+        uuid::Uuid::now_v7(),
+        log["name"].as_str().unwrap()
+    );
+    let expires_only = format!("{path}?{}", query.split('&').next().unwrap());
+    for tampered in [&flipped, &other_name, &other_job, &expires_only] {
+        let response = plain.get(service.url(tampered)).send().await.unwrap();
+        assert_eq!(response.status(), StatusCode::FORBIDDEN, "{tampered}");
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "link_invalid", "{tampered}: {body}");
+    }
+    assert_eq!(
+        plain.get(service.url(path)).send().await.unwrap().status(),
+        StatusCode::UNAUTHORIZED,
+        "without a signature the key is needed"
+    );
+
+    // The delivery log: the first attempt failed, the retry went through.
+    let hooks = receiver.wait_for(2, Duration::from_secs(30)).await;
+    let body: Value = serde_json::from_slice(&hooks[1].body).unwrap();
+    let hooked_url = body["data"]["artifacts"][0]["url"].as_str().unwrap();
+    assert!(hooked_url.contains("signature="), "{hooked_url}");
+    let deliveries = service.get_json(&format!("/v1/jobs/{id}/deliveries")).await;
+    let delivery = &deliveries["deliveries"][0];
+    assert_eq!(delivery["type"], "job.failed", "{deliveries}");
+    assert_eq!(delivery["state"], "delivered", "{deliveries}");
+    let attempts = delivery["attempts"].as_array().unwrap();
+    let statuses: Vec<u64> = attempts
+        .iter()
+        .map(|a| a["status_code"].as_u64().unwrap())
+        .collect();
+    assert_eq!(statuses, [500, 204], "{deliveries}");
+    assert_eq!(attempts[1]["attempt"], 2);
+    assert!(
+        attempts
+            .iter()
+            .all(|a| a["duration_ms"].is_u64() && a["at"].is_string())
+    );
+
+    let delivery_id = delivery["id"].as_str().unwrap();
+    let redelivered = service
+        .client
+        .post(service.url(&format!("/v1/jobs/{id}/deliveries/{delivery_id}/redeliver")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(redelivered.status(), StatusCode::ACCEPTED);
+    let hooks = receiver.wait_for(3, Duration::from_secs(30)).await;
+    assert_eq!(hooks[2].headers["webhook-id"], delivery_id);
+    let unknown = service
+        .client
+        .post(service.url(&format!("/v1/jobs/{id}/deliveries/msg_unknown/redeliver")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
+
+    // And the link runs out.
+    let expires: u64 = query
+        .split('&')
+        .find_map(|pair| pair.strip_prefix("expires="))
+        .unwrap()
+        .parse()
+        .unwrap();
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs();
+    tokio::time::sleep(Duration::from_secs(expires.saturating_sub(now) + 2)).await;
+    let expired = plain.get(service.url(url)).send().await.unwrap();
+    assert_eq!(expired.status(), StatusCode::FORBIDDEN);
+    let body: Value = expired.json().await.unwrap();
+    assert_eq!(body["error"]["code"], "link_expired", "{body}");
+}
+
+#[tokio::test]
+async fn an_idempotency_key_sent_again_with_another_request_is_refused() {
+    let service = Service::start("server", &[]);
+    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
+    let other_clip = make_video(service.data(), "other.mp4", "160x120", 2);
+    let first = service
+        .upload_with("video", &clip, None, &service.key, Some("page-upload-1"))
+        .await;
+    assert_eq!(first.status(), StatusCode::CREATED);
+    let first: Value = first.json().await.unwrap();
+
+    let same_options = service
+        .upload_with(
+            "video",
+            &clip,
+            Some("{}"),
+            &service.key,
+            Some("page-upload-1"),
+        )
+        .await;
+    assert_eq!(
+        same_options.status(),
+        StatusCode::CREATED,
+        "{{}} is no options"
+    );
+    assert_eq!(header(&same_options, "idempotent-replayed"), "true");
+    let replayed: Value = same_options.json().await.unwrap();
+    assert_eq!(replayed["id"], first["id"]);
+
+    for (file, options) in [
+        (&other_clip, None),
+        (&clip, Some(r#"{"preset": "preview"}"#)),
+    ] {
+        let response = service
+            .upload_with("video", file, options, &service.key, Some("page-upload-1"))
+            .await;
+        assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "idempotency_key_reused", "{body}");
+    }
+
+    let id = first["id"].as_str().unwrap();
+    let deleted = service
+        .client
+        .delete(service.url(&format!("/v1/jobs/{id}")))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
+    // A queued job is removed at once, its key with it: the same key makes a new job.
+    let after_delete = service
+        .upload_with("video", &clip, None, &service.key, Some("page-upload-1"))
+        .await;
+    assert_eq!(after_delete.status(), StatusCode::CREATED);
+    assert!(!after_delete.headers().contains_key("idempotent-replayed"));
+    let fresh: Value = after_delete.json().await.unwrap();
+    assert_ne!(fresh["id"], first["id"]);
+}
