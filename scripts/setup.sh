@@ -55,6 +55,7 @@ as_root() {
 #   mount                mount/umount: the full-disk test fills a small tmpfs (run as root)
 #   curl, jq             scripts/demo.sh
 #   nodejs, npm          the glTF validator of the export tests (only when npm is missing)
+#   chromium             the viewer page's test drives it headless (puppeteer-core from npm)
 #   blender, python3-numpy
 #                        the export tests import mesh.glb and mesh.obj headless (Blender's
 #                        glTF importer needs numpy)
@@ -77,6 +78,7 @@ packages=(
     cmake
     blender
     python3-numpy
+    chromium
 )
 
 have_pkg() {
@@ -142,12 +144,14 @@ else
 fi
 
 # The validators the export tests run: Khronos glTF-Validator (npm, pinned in
-# tests/tools/package.json) and Pixar's USD validators (PyPI usd-core).
-if [ ! -f tests/tools/node_modules/gltf-validator/package.json ]; then
-    say "installing gltf-validator with npm"
+# tests/tools/package.json, beside puppeteer-core for the viewer's test) and Pixar's USD
+# validators (PyPI usd-core).
+if [ ! -f tests/tools/node_modules/gltf-validator/package.json ] ||
+    [ ! -f tests/tools/node_modules/puppeteer-core/package.json ]; then
+    say "installing gltf-validator and puppeteer-core with npm"
     npm ci --prefix tests/tools --no-audit --no-fund --loglevel=error
 else
-    say "gltf-validator present"
+    say "gltf-validator and puppeteer-core present"
 fi
 if ! python3 -c 'from pxr import UsdValidation' >/dev/null 2>&1; then
     say "installing usd-core with pip"

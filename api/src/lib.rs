@@ -268,6 +268,10 @@ pub struct JobOptions {
     /// points) then comes out in metres. Without it the units are arbitrary (SfM's).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scale: Option<KnownSize>,
+    /// Events sent to `webhook_url` besides the terminal ones, which always are:
+    /// `job.stage_completed` after each stage.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub webhook_events: Vec<EventType>,
 }
 
 /// The texture's image format.
@@ -356,6 +360,9 @@ impl JobOptions {
         }
         if let Some(size) = &self.scale {
             size.side()?;
+        }
+        if !self.webhook_events.is_empty() && self.webhook_url.is_none() {
+            return Err("webhook_events needs a webhook_url to send them to".into());
         }
         Ok(())
     }
@@ -512,6 +519,9 @@ pub enum EventType {
     JobFailed,
     #[serde(rename = "job.canceled")]
     JobCanceled,
+    /// A stage finished and published its artifacts (sent when `webhook_events` asks).
+    #[serde(rename = "job.stage_completed")]
+    JobStageCompleted,
 }
 
 impl EventType {
@@ -520,6 +530,7 @@ impl EventType {
             EventType::JobSucceeded => "job.succeeded",
             EventType::JobFailed => "job.failed",
             EventType::JobCanceled => "job.canceled",
+            EventType::JobStageCompleted => "job.stage_completed",
         }
     }
 
@@ -540,6 +551,9 @@ pub struct WebhookEvent {
     pub event_type: EventType,
     /// RFC 3339 time of the event.
     pub timestamp: String,
+    /// The stage a `job.stage_completed` event announces.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage: Option<Stage>,
     pub data: Job,
 }
 

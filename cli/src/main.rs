@@ -364,6 +364,7 @@ impl PipelineArgs {
             texture_format: self.texture_format,
             scale,
             webhook_url: None,
+            webhook_events: Vec::new(),
         };
         options.validate().map_err(anyhow::Error::msg)?;
         Ok(options)

@@ -20,6 +20,7 @@ mod openapi;
 mod request;
 mod routes;
 mod upload;
+mod viewer;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -229,6 +230,8 @@ pub fn router(state: AppState) -> Router {
             "/v1/jobs/{id}/artifacts/{*name}",
             get(routes::download_artifact),
         )
+        .route("/", get(viewer::index))
+        .route("/viewer/{*path}", get(viewer::file))
         .route("/v1/openapi.json", get(openapi::serve))
         .route("/healthz", get(routes::healthz))
         .route("/readyz", get(routes::readyz))

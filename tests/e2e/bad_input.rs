@@ -189,6 +189,14 @@ async fn bad_uploads_are_refused_and_leave_nothing_behind() {
             "exactly one",
         ),
         (r#"{"scale":{"depth_m":0.3}}"#, "depth_m"),
+        (
+            r#"{"webhook_events":["job.stage_completed"]}"#,
+            "webhook_url",
+        ),
+        (
+            r#"{"webhook_url":"https://example.com/h","webhook_events":["job.started"]}"#,
+            "webhook_events",
+        ),
     ] {
         expect_error(
             service.upload("video", &good, Some(options)).await,

@@ -141,11 +141,11 @@ async fn a_page_on_a_listed_origin_can_call_the_api_and_every_answer_names_its_r
 }
 
 /// The events of a job's stream, as (event, id, data), until the server closes it.
-async fn read_events(mut response: reqwest::Response) -> Vec<(String, String, Value)> {
+pub(crate) async fn read_events(mut response: reqwest::Response) -> Vec<(String, String, Value)> {
     assert_eq!(response.status(), StatusCode::OK);
     assert!(header(&response, "content-type").starts_with("text/event-stream"));
     let mut text = String::new();
-    let deadline = Instant::now() + Duration::from_secs(120);
+    let deadline = Instant::now() + Duration::from_secs(600);
     while let Some(chunk) = tokio::time::timeout_at(deadline.into(), response.chunk())
         .await
         .expect("the stream ends with the job")
@@ -182,7 +182,13 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
     );
     let clip = make_blank_video(service.data());
     let id = service
-        .submit(&clip, &format!(r#"{{"webhook_url":"{}"}}"#, receiver.url))
+        .submit(
+            &clip,
+            &format!(
+                r#"{{"webhook_url":"{}","webhook_events":["job.stage_completed"]}}"#,
+                receiver.url
+            ),
+        )
         .await;
 
     let events = service
@@ -281,28 +287,64 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
         "without a signature the key is needed"
     );
 
-    // The delivery log: the first attempt failed, the retry went through.
-    let hooks = receiver.wait_for(2, Duration::from_secs(30)).await;
-    let body: Value = serde_json::from_slice(&hooks[1].body).unwrap();
-    let hooked_url = body["data"]["artifacts"][0]["url"].as_str().unwrap();
-    assert!(hooked_url.contains("signature="), "{hooked_url}");
-    let deliveries = service.get_json(&format!("/v1/jobs/{id}/deliveries")).await;
-    let delivery = &deliveries["deliveries"][0];
-    assert_eq!(delivery["type"], "job.failed", "{deliveries}");
-    assert_eq!(delivery["state"], "delivered", "{deliveries}");
-    let attempts = delivery["attempts"].as_array().unwrap();
-    let statuses: Vec<u64> = attempts
-        .iter()
-        .map(|a| a["status_code"].as_u64().unwrap())
-        .collect();
-    assert_eq!(statuses, [500, 204], "{deliveries}");
-    assert_eq!(attempts[1]["attempt"], 2);
+    // The delivery log: a stage's event and the end, the first attempt failed and its retry
+    // went through.
+    let deadline = Instant::now() + Duration::from_secs(30);
+    let deliveries = loop {
+        let deliveries = service.get_json(&format!("/v1/jobs/{id}/deliveries")).await;
+        let all = deliveries["deliveries"].as_array().unwrap();
+        if all.len() >= 2 && all.iter().all(|d| d["state"] == "delivered") {
+            break deliveries;
+        }
+        assert!(Instant::now() < deadline, "deliveries: {deliveries}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let all = deliveries["deliveries"].as_array().unwrap();
+    assert_eq!(all.last().unwrap()["type"], "job.failed", "{deliveries}");
     assert!(
-        attempts
+        all[..all.len() - 1]
             .iter()
-            .all(|a| a["duration_ms"].is_u64() && a["at"].is_string())
+            .all(|d| d["type"] == "job.stage_completed")
     );
-
+    let statuses: Vec<Vec<u64>> = all
+        .iter()
+        .map(|d| {
+            d["attempts"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|a| a["status_code"].as_u64().unwrap())
+                .collect()
+        })
+        .collect();
+    assert_eq!(
+        statuses.iter().filter(|s| **s == [500, 204]).count(),
+        1,
+        "{statuses:?}"
+    );
+    assert_eq!(
+        statuses.iter().filter(|s| **s == [204]).count(),
+        all.len() - 1
+    );
+    for attempt in all.iter().flat_map(|d| d["attempts"].as_array().unwrap()) {
+        assert!(attempt["duration_ms"].is_u64() && attempt["at"].is_string());
+    }
+    let hooks = receiver.all();
+    let bodies: Vec<Value> = hooks
+        .iter()
+        .map(|h| serde_json::from_slice(&h.body).unwrap())
+        .collect();
+    assert!(
+        bodies
+            .iter()
+            .any(|b| b["type"] == "job.stage_completed" && b["stage"] == "ingest"),
+        "no event for the ingest stage"
+    );
+    let ended = bodies.iter().find(|b| b["type"] == "job.failed").unwrap();
+    let hooked_url = ended["data"]["artifacts"][0]["url"].as_str().unwrap();
+    assert!(hooked_url.contains("signature="), "{hooked_url}");
+    let delivery = all.last().unwrap();
+    let sent = hooks.len();
     let delivery_id = delivery["id"].as_str().unwrap();
     let redelivered = service
         .client
@@ -312,8 +354,8 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
         .await
         .unwrap();
     assert_eq!(redelivered.status(), StatusCode::ACCEPTED);
-    let hooks = receiver.wait_for(3, Duration::from_secs(30)).await;
-    assert_eq!(hooks[2].headers["webhook-id"], delivery_id);
+    let hooks = receiver.wait_for(sent + 1, Duration::from_secs(30)).await;
+    assert_eq!(hooks[sent].headers["webhook-id"], delivery_id);
     let unknown = service
         .client
         .post(service.url(&format!("/v1/jobs/{id}/deliveries/msg_unknown/redeliver")))

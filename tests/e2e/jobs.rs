@@ -522,6 +522,53 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
             "the webhook lists {name}: {listed:?}"
         );
     }
+
+    the_viewer_page_shows_the_job(&service, &id, &scene.join("video.mp4"));
+}
+
+/// The page at `/` driven in headless Chromium (`tests/tools/viewer-check.mjs`): the key
+/// pasted, the job's model shown with its box and ground toggles, the mask strip scrubbed,
+/// signed download links, and an upload with its progress.
+fn the_viewer_page_shows_the_job(service: &Service, id: &str, video: &std::path::Path) {
+    let tools = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/tools");
+    let out = service.data().join("viewer");
+    std::fs::create_dir_all(&out).unwrap();
+    let output = std::process::Command::new("node")
+        .arg(tools.join("viewer-check.mjs"))
+        .args([&service.base, &service.key, id])
+        .arg(video)
+        .arg(&out)
+        .output()
+        .unwrap_or_else(|e| panic!("cannot run node ({e}): run scripts/setup.sh"));
+    let summary: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|_| {
+        panic!(
+            "the viewer check printed no summary (run scripts/setup.sh for chromium and puppeteer-core):\n{}{}",
+            String::from_utf8_lossy(&output.stdout),
+            String::from_utf8_lossy(&output.stderr)
+        )
+    });
+    println!("viewer: {summary}");
+    assert!(output.status.success(), "viewer check: {summary}");
+    assert_eq!(summary["problems"], serde_json::json!([]), "{summary}");
+    assert_eq!(summary["model"], "true", "{summary}");
+    assert!(summary["triangles"].as_u64().unwrap() > 1000, "{summary}");
+    assert!(summary["model_pixels"].as_u64().unwrap() > 500, "{summary}");
+    assert_eq!(summary["toggles_change_the_view"], true, "{summary}");
+    assert_eq!(summary["state"], "succeeded", "{summary}");
+    assert!(summary["masks"].as_u64().unwrap() >= 20, "{summary}");
+    assert_eq!(summary["glb_link_signed"], true, "{summary}");
+    assert_eq!(summary["key_kept"], true, "{summary}");
+    assert_eq!(summary["key_field_cleared"], true, "{summary}");
+    assert_eq!(summary["upload_progress"], 1.0, "{summary}");
+    assert!(
+        summary["downloads"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|d| d == "mesh.usdz"),
+        "{summary}"
+    );
+    assert!(out.join("viewer.png").is_file());
 }
 
 #[tokio::test]

@@ -2,9 +2,11 @@
 //! PostgreSQL and an S3-compatible store, named by `AUTORECON_TEST_POSTGRES_URL` and
 //! `AUTORECON_TEST_S3_ENDPOINT` (`scripts/test.sh` starts both); fails without them.
 
+use std::collections::HashSet;
 use std::time::Duration;
 
 use reqwest::StatusCode;
+use serde_json::Value;
 
 use crate::common::{
     Process, Service, child_processes, make_blank_video, make_scene_video, process_gone,
@@ -95,9 +97,53 @@ async fn server_and_workers_on_postgres_and_s3() {
             .await,
         service.submit(&blank, "{}").await,
     ];
+    // The server follows a job that another process runs, through the job store.
+    let events = service
+        .client
+        .get(service.url(&format!("/v1/jobs/{}/events", ids[0])))
+        .bearer_auth(&service.key)
+        .send()
+        .await
+        .unwrap();
+    let events = tokio::spawn(crate::browser::read_events(events));
     let good = service
         .wait_state(&ids[0], "succeeded", Duration::from_secs(540))
         .await;
+    let events = events.await.unwrap();
+    let (last, _, ended) = events.last().unwrap();
+    assert_eq!(
+        (last.as_str(), &ended["state"]),
+        ("end", &Value::from("succeeded"))
+    );
+    let stages: HashSet<&str> = events
+        .iter()
+        .filter_map(|(_, _, job)| job["stage"].as_str())
+        .collect();
+    assert!(
+        stages.len() >= 4,
+        "the stream saw the stages go by: {stages:?}"
+    );
+    let preview = good["artifacts"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|a| a["name"] == "preview.png")
+        .unwrap_or_else(|| panic!("no preview: {good}"));
+    let image = reqwest::get(service.url(preview["url"].as_str().unwrap()))
+        .await
+        .unwrap();
+    assert_eq!(image.status(), StatusCode::OK, "a signed link from S3");
+    assert_eq!(image.headers()["content-type"], "image/png");
+    assert!(
+        image.headers()["content-disposition"]
+            .to_str()
+            .unwrap()
+            .starts_with("inline")
+    );
+    assert_eq!(
+        image.bytes().await.unwrap().len() as u64,
+        preview["size"].as_u64().unwrap()
+    );
     let bad = service
         .wait_state(&ids[1], "failed", Duration::from_secs(540))
         .await;

@@ -68,10 +68,34 @@ pub(crate) async fn enqueue_event(
     job: &JobRecord,
     now: i64,
 ) -> Result<()> {
-    let (Some(url), Some(event_type)) = (
-        job.options.webhook_url.as_deref(),
-        api::EventType::for_state(job.state),
-    ) else {
+    match api::EventType::for_state(job.state) {
+        Some(event_type) => enqueue(tx, job, event_type, None, now).await,
+        None => Ok(()),
+    }
+}
+
+/// Queues `job.stage_completed` for `stage` when the job's webhook asks for it.
+pub(crate) async fn enqueue_stage_event(
+    tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+    job: &JobRecord,
+    stage: api::Stage,
+    now: i64,
+) -> Result<()> {
+    let event_type = api::EventType::JobStageCompleted;
+    if !job.options.webhook_events.contains(&event_type) {
+        return Ok(());
+    }
+    enqueue(tx, job, event_type, Some(stage), now).await
+}
+
+async fn enqueue(
+    tx: &mut sqlx::Transaction<'_, sqlx::Any>,
+    job: &JobRecord,
+    event_type: api::EventType,
+    stage: Option<api::Stage>,
+    now: i64,
+) -> Result<()> {
+    let Some(url) = job.options.webhook_url.as_deref() else {
         return Ok(());
     };
     let rows = sqlx::query(
@@ -88,6 +112,7 @@ pub(crate) async fn enqueue_event(
     let event = api::WebhookEvent {
         event_type,
         timestamp: format_time(now),
+        stage,
         data: job.to_api(&artifacts),
     };
     let payload = serde_json::to_string(&event)

@@ -3,7 +3,7 @@ use std::time::Duration;
 use autorecon_api as api;
 use sqlx::Row;
 
-use crate::deliveries::enqueue_event;
+use crate::deliveries::{enqueue_event, enqueue_stage_event};
 use crate::records::{JOB_COLUMNS, insert_event, job_from_row};
 use crate::{JobRecord, JobStore, Result, StoreError, duration_ms, now_ms};
 
@@ -322,6 +322,13 @@ impl JobStore {
             Some(worker),
         )
         .await?;
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1"
+        )))
+        .bind(job_id)
+        .fetch_one(&mut *tx)
+        .await?;
+        enqueue_stage_event(&mut tx, &job_from_row(&row)?, stage, now).await?;
         tx.commit().await?;
         Ok(())
     }
