@@ -1,24 +1,30 @@
-# AutoRecon at scale: PostgreSQL for jobs, MinIO for artifacts, one API server and N workers.
+# AutoRecon at scale: PostgreSQL for jobs, SeaweedFS (S3) for artifacts, one API server and
+# N workers.
 #
-#   docker compose up -d --build                      API on http://localhost:8080, 2 workers
+#   docker compose up -d --build                      API and viewer on http://localhost:8080
 #   docker compose up -d --scale worker=4             more workers (any number)
 #   docker compose exec server autorecon keys create --name me
 #   docker compose logs -f server worker
 #
-# The server and the workers share nothing but the database and the bucket, so each can be
-# scaled on its own. The credentials below are for a local trial: change them (here and in
-# AWS_*) before exposing anything.
+# SeaweedFS stands in for MinIO, whose community images are gone: it is actively released
+# (Apache-2.0, a release every few weeks), serves S3 from one container, and needs no cluster
+# layout step before the first bucket. The server and the workers share nothing but the
+# database and the bucket, so each can be scaled on its own. Model weights go in ./models
+# (`autorecon models import` there, or copy dinov2_vits14.safetensors in); the workers read
+# them. The credentials below are for a local trial: change them (here, in seaweedfs/s3.json
+# and in AWS_*) before exposing anything.
 name: autorecon
 
 x-autorecon-env: &autorecon-env
   AUTORECON_DATABASE_URL: postgres://autorecon:autorecon@postgres:5432/autorecon
   AUTORECON_STORE_URL: s3://autorecon/artifacts
   AUTORECON_DATA_DIR: /var/lib/autorecon
+  AUTORECON_MODELS_DIR: /models
   AUTORECON_LOG_FORMAT: json
   AWS_ACCESS_KEY_ID: autorecon
   AWS_SECRET_ACCESS_KEY: autorecon-secret
   AWS_REGION: us-east-1
-  AWS_ENDPOINT_URL: http://minio:9000
+  AWS_ENDPOINT_URL: http://seaweedfs:8333
   AWS_ALLOW_HTTP: "true"
 
 x-autorecon-depends: &autorecon-depends
@@ -43,34 +49,35 @@ services:
       retries: 30
     restart: unless-stopped
 
-  minio:
-    image: minio/minio:latest
-    command: ["server", "/data", "--console-address", ":9001"]
-    environment:
-      MINIO_ROOT_USER: autorecon
-      MINIO_ROOT_PASSWORD: autorecon-secret
+  seaweedfs:
+    image: chrislusf/seaweedfs:3.97
+    command: ["server", "-dir=/data", "-s3", "-s3.port=8333", "-s3.config=/etc/seaweedfs/s3.json"]
     volumes:
-      - minio:/data
-    ports:
-      - "127.0.0.1:9001:9001" # web console, loopback only
+      - seaweedfs:/data
+      - ./seaweedfs/s3.json:/etc/seaweedfs/s3.json:ro
+    healthcheck:
+      test: ["CMD-SHELL", "wget -q -O /dev/null http://127.0.0.1:8333/healthz"]
+      interval: 2s
+      timeout: 5s
+      retries: 60
     restart: unless-stopped
 
-  # One-shot: waits for MinIO, creates the bucket if it is missing, exits 0.
+  # One-shot: creates the bucket if it is missing, exits 0.
   createbucket:
-    image: minio/mc:latest
+    image: amazon/aws-cli:2.27.50
     depends_on:
-      - minio
+      seaweedfs:
+        condition: service_healthy
+    environment:
+      AWS_ACCESS_KEY_ID: autorecon
+      AWS_SECRET_ACCESS_KEY: autorecon-secret
+      AWS_REGION: us-east-1
     entrypoint: ["/bin/sh", "-c"]
     command:
       - |
         set -e
-        tries=0
-        until mc alias set store http://minio:9000 autorecon autorecon-secret >/dev/null 2>&1; do
-          tries=$$((tries + 1))
-          if [ "$$tries" -ge 60 ]; then echo "minio did not answer" >&2; exit 1; fi
-          sleep 1
-        done
-        mc mb --ignore-existing store/autorecon
+        aws --endpoint-url http://seaweedfs:8333 s3api head-bucket --bucket autorecon 2>/dev/null \
+          || aws --endpoint-url http://seaweedfs:8333 s3api create-bucket --bucket autorecon
     restart: "no"
 
   server:
@@ -81,9 +88,16 @@ services:
     command: ["server", "--bind", "0.0.0.0:8080"]
     environment:
       <<: *autorecon-env
+      # Web pages on these origins may call the API (comma-separated; empty: none).
+      AUTORECON_CORS_ORIGINS: ""
     ports:
       - "8080:8080"
     depends_on: *autorecon-depends
+    healthcheck:
+      test: ["CMD", "curl", "-fsS", "-o", "/dev/null", "http://127.0.0.1:8080/readyz"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
     restart: unless-stopped
 
   worker:
@@ -94,7 +108,15 @@ services:
     command: ["worker"]
     environment:
       <<: *autorecon-env
+    volumes:
+      - ./models:/models:ro
     depends_on: *autorecon-depends
+    # A worker that cannot reach its database cannot take jobs.
+    healthcheck:
+      test: ["CMD", "autorecon", "keys", "list"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
     deploy:
       replicas: 2
     # A worker told to stop hands its job back to the queue at the next check.
@@ -103,4 +125,4 @@ services:
 
 volumes:
   postgres:
-  minio:
+  seaweedfs:

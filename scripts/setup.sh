@@ -56,6 +56,8 @@ as_root() {
 #   curl, jq             scripts/demo.sh
 #   nodejs, npm          the glTF validator of the export tests (only when npm is missing)
 #   chromium             the viewer page's test drives it headless (puppeteer-core from npm)
+#   docker-compose       its copy of the Compose schema checks docker-compose.yml (with
+#                        python3-yaml and python3-jsonschema, which it brings)
 #   blender, python3-numpy
 #                        the export tests import mesh.glb and mesh.obj headless (Blender's
 #                        glTF importer needs numpy)
@@ -79,6 +81,7 @@ packages=(
     blender
     python3-numpy
     chromium
+    docker-compose
 )
 
 have_pkg() {
@@ -152,6 +155,12 @@ if [ ! -f tests/tools/node_modules/gltf-validator/package.json ] ||
     npm ci --prefix tests/tools --no-audit --no-fund --loglevel=error
 else
     say "gltf-validator and puppeteer-core present"
+fi
+if ! python3 -c 'import openapi_spec_validator' >/dev/null 2>&1; then
+    say "installing openapi-spec-validator with pip"
+    pip_install 'openapi-spec-validator==0.9.0'
+else
+    say "openapi-spec-validator present"
 fi
 if ! python3 -c 'from pxr import UsdValidation' >/dev/null 2>&1; then
     say "installing usd-core with pip"

@@ -127,6 +127,7 @@ pub struct AppState {
     pub(crate) rate_limiter: Arc<RateLimiter>,
     pub(crate) metrics: Arc<metrics::Counters>,
     pub(crate) links: Arc<links::LinkSigner>,
+    pub(crate) watchers: Arc<events::JobWatchers>,
     /// Why the database cannot be trusted with writes now (none: it can).
     database_fault: Arc<std::sync::RwLock<Option<String>>>,
 }
@@ -161,6 +162,7 @@ impl AppState {
             .context("cannot read the artifact links' key")?;
         Ok(Self {
             links: Arc::new(links::LinkSigner::new(link_key, config.link_lifetime)),
+            watchers: Arc::default(),
             store,
             artifacts,
             key_cache: Arc::new(KeyCache::new(config.key_cache_ttl)),

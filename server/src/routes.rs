@@ -51,6 +51,7 @@ pub async fn get_job(
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct ListQuery {
     /// Only jobs in this state.
     state: Option<String>,
@@ -177,6 +178,7 @@ pub async fn delete_job(
 
 /// The query of a signed artifact link.
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct LinkQuery {
     /// Unix time the link expires at.
     expires: Option<String>,

@@ -442,3 +442,38 @@ async fn an_idempotency_key_sent_again_with_another_request_is_refused() {
     let fresh: Value = after_delete.json().await.unwrap();
     assert_ne!(fresh["id"], first["id"]);
 }
+
+#[test]
+fn the_openapi_document_passes_a_real_validator() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("openapi.json");
+    std::fs::write(&path, crate::common::autorecon_ok(&["openapi"])).unwrap();
+    let output = std::process::Command::new("python3")
+        .args(["-m", "openapi_spec_validator"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "openapi-spec-validator (run scripts/setup.sh if it is missing):\n{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let doc: Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(doc["openapi"], "3.1.0");
+    for event in [
+        "job.succeeded",
+        "job.failed",
+        "job.canceled",
+        "job.stage_completed",
+    ] {
+        assert!(doc["webhooks"][event]["post"].is_object(), "{event}");
+    }
+    let responses = &doc["paths"]["/v1/jobs/{id}"]["get"]["responses"];
+    for status in ["200", "401", "404", "429", "500"] {
+        assert!(
+            responses[status]["headers"]["X-Request-Id"].is_object(),
+            "{status}: {responses}"
+        );
+    }
+}

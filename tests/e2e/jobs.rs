@@ -531,7 +531,7 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
 /// signed download links, and an upload with its progress.
 fn the_viewer_page_shows_the_job(service: &Service, id: &str, video: &std::path::Path) {
     let tools = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/tools");
-    let out = service.data().join("viewer");
+    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("viewer");
     std::fs::create_dir_all(&out).unwrap();
     let output = std::process::Command::new("node")
         .arg(tools.join("viewer-check.mjs"))
@@ -568,7 +568,11 @@ fn the_viewer_page_shows_the_job(service: &Service, id: &str, video: &std::path:
             .any(|d| d == "mesh.usdz"),
         "{summary}"
     );
-    assert!(out.join("viewer.png").is_file());
+    assert!(summary["live_progress"].as_f64().unwrap() > 0.0, "{summary}");
+    for shot in ["viewer.png", "viewer-progress.png"] {
+        assert!(out.join(shot).is_file(), "{shot}");
+    }
+    println!("viewer screenshots in {}", out.display());
 }
 
 #[tokio::test]

@@ -116,3 +116,19 @@ fn the_profile_scan_reads_quoted_and_bare_names() {
     assert!(locked_packages(lock).contains("gemm-f32"));
     assert!(!locked_packages(lock).contains("candle-core"));
 }
+
+#[test]
+fn the_compose_file_follows_the_compose_schema_and_starts_what_it_names() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let output = std::process::Command::new("python3")
+        .arg(root.join("tests/tools/compose-check.py"))
+        .arg(root.join("docker-compose.yml"))
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "docker-compose.yml (run scripts/setup.sh if the schema is missing):\n{}{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+}

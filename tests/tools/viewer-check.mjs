@@ -108,6 +108,12 @@ try {
   }, { timeout: 20000 }, jobId);
   summary.new_job_state = await page.$eval('#job-state', (e) => e.textContent);
   summary.jobs_listed = await page.$$eval('#jobs li', (lis) => lis.length);
+  // Its live progress moves as the worker takes it on.
+  await page.waitForFunction(() => Number(document.getElementById('job-progress').value) > 0
+    && document.getElementById('job-stage').textContent !== '', { timeout: 90000 });
+  summary.live_stage = await page.$eval('#job-stage', (e) => e.textContent);
+  summary.live_progress = await page.$eval('#job-progress', (e) => Number(e.value));
+  await page.screenshot({ path: join(out, 'viewer-progress.png') });
 } catch (err) {
   problems.push(`${err.message}`);
 } finally {
