@@ -477,3 +477,40 @@ fn the_openapi_document_passes_a_real_validator() {
         );
     }
 }
+
+#[tokio::test]
+async fn a_page_on_another_origin_in_chromium_reaches_the_api_only_when_listed() {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let allowed = format!("http://localhost:{port}");
+    let service = Service::start("server", &[("AUTORECON_CORS_ORIGINS", &allowed)]);
+    let tools = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/tools");
+    let output = tokio::process::Command::new("node")
+        .arg(tools.join("cors-check.mjs"))
+        .args([&service.base, &service.key, &port.to_string()])
+        .output()
+        .await
+        .unwrap_or_else(|e| panic!("cannot run node ({e}): run scripts/setup.sh"));
+    let result: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|_| {
+        panic!(
+            "the CORS check printed nothing (run scripts/setup.sh for chromium and puppeteer-core):\n{}",
+            String::from_utf8_lossy(&output.stderr)
+        )
+    });
+    assert_eq!(result["allowed"]["origin"], allowed.as_str(), "{result}");
+    assert_eq!(result["allowed"]["status"], 200, "{result}");
+    assert_eq!(result["allowed"]["jobs"], true, "{result}");
+    assert!(
+        result["allowed"]["request_id"].is_string(),
+        "exposed: {result}"
+    );
+    assert!(
+        result["other"]["error"]
+            .as_str()
+            .is_some_and(|e| e.contains("TypeError")),
+        "a page on an unlisted origin is blocked: {result}"
+    );
+}

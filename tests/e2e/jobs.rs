@@ -568,7 +568,10 @@ fn the_viewer_page_shows_the_job(service: &Service, id: &str, video: &std::path:
             .any(|d| d == "mesh.usdz"),
         "{summary}"
     );
-    assert!(summary["live_progress"].as_f64().unwrap() > 0.0, "{summary}");
+    assert!(
+        summary["live_progress"].as_f64().unwrap() > 0.0,
+        "{summary}"
+    );
     for shot in ["viewer.png", "viewer-progress.png"] {
         assert!(out.join(shot).is_file(), "{shot}");
     }
