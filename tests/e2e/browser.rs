@@ -347,22 +347,14 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
     let sent = hooks.len();
     let delivery_id = delivery["id"].as_str().unwrap();
     let redelivered = service
-        .client
-        .post(service.url(&format!("/v1/jobs/{id}/deliveries/{delivery_id}/redeliver")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+        .post(&format!("/v1/jobs/{id}/deliveries/{delivery_id}/redeliver"))
+        .await;
     assert_eq!(redelivered.status(), StatusCode::ACCEPTED);
     let hooks = receiver.wait_for(sent + 1, Duration::from_secs(30)).await;
     assert_eq!(hooks[sent].headers["webhook-id"], delivery_id);
     let unknown = service
-        .client
-        .post(service.url(&format!("/v1/jobs/{id}/deliveries/msg_unknown/redeliver")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+        .post(&format!("/v1/jobs/{id}/deliveries/msg_unknown/redeliver"))
+        .await;
     assert_eq!(unknown.status(), StatusCode::NOT_FOUND);
 
     // And the link runs out.
@@ -425,13 +417,7 @@ async fn an_idempotency_key_sent_again_with_another_request_is_refused() {
     }
 
     let id = first["id"].as_str().unwrap();
-    let deleted = service
-        .client
-        .delete(service.url(&format!("/v1/jobs/{id}")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+    let deleted = service.delete(&format!("/v1/jobs/{id}")).await;
     assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
     // A queued job is removed at once, its key with it: the same key makes a new job.
     let after_delete = service
