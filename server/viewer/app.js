@@ -99,6 +99,8 @@ function showJob(job) {
   $('job-error').hidden = !job.error;
   $('job-error').textContent = job.error ? `${job.error.code}: ${job.error.message}` : '';
   document.body.dataset.jobState = job.state;
+  const listed = document.querySelector(`#jobs li[data-id="${job.id}"] .state`);
+  if (listed) { listed.textContent = job.state; listed.className = `state ${job.state}`; }
 }
 
 // Server-Sent Events over fetch, since EventSource cannot send the Authorization header.
