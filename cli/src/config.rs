@@ -71,6 +71,12 @@ pub enum LogFormat {
     Json,
 }
 
+/// The longest time any `*_seconds` setting may give (about 31 years); more is a typo.
+const MAX_SECONDS: f64 = 1e9;
+
+/// The longest lifetime of a signed artifact link.
+const MAX_LINK_SECONDS: f64 = 7.0 * 24.0 * 3600.0;
+
 /// Settings read from `AUTORECON_<NAME>`; other `AUTORECON_*` variables (`AUTORECON_LOG`,
 /// `AUTORECON_CONFIG`, the tests' own) are not settings.
 const FIELDS: &[&str] = &[
@@ -184,9 +190,17 @@ impl Config {
             ("webhook_timeout_seconds", self.webhook_timeout_seconds),
             ("link_seconds", self.link_seconds),
         ] {
-            if !(value.is_finite() && value > 0.0) {
-                bail!("{name} must be a positive number of seconds, got {value}");
+            if !(value.is_finite() && value > 0.0 && value <= MAX_SECONDS) {
+                bail!(
+                    "{name} must be a positive number of seconds up to {MAX_SECONDS}, got {value}"
+                );
             }
+        }
+        if self.link_seconds > MAX_LINK_SECONDS {
+            bail!(
+                "link_seconds must be at most {MAX_LINK_SECONDS} (7 days), got {}",
+                self.link_seconds
+            );
         }
         if self.heartbeat_seconds >= self.lease_seconds {
             bail!(
@@ -266,6 +280,44 @@ mod tests {
         let mut listed: Vec<_> = FIELDS.iter().map(|s| s.to_string()).collect();
         listed.sort();
         assert_eq!(names, listed);
+    }
+
+    #[test]
+    fn durations_out_of_range_are_refused_before_they_are_used() {
+        for (config, field) in [
+            (
+                Config {
+                    link_seconds: 1e30,
+                    ..Config::default()
+                },
+                "link_seconds",
+            ),
+            (
+                Config {
+                    link_seconds: 8.0 * 24.0 * 3600.0,
+                    ..Config::default()
+                },
+                "7 days",
+            ),
+            (
+                Config {
+                    lease_seconds: f64::INFINITY,
+                    ..Config::default()
+                },
+                "lease_seconds",
+            ),
+            (
+                Config {
+                    checkpoint_seconds: 2e9,
+                    ..Config::default()
+                },
+                "checkpoint_seconds",
+            ),
+        ] {
+            let err = config.check().unwrap_err().to_string();
+            assert!(err.contains(field), "{err}");
+        }
+        assert!(Config::default().check().is_ok());
     }
 
     #[test]

@@ -1,13 +1,13 @@
 //! What a web page meets: CORS, request ids and the one error body, links that work without
-//! a header, live progress as Server-Sent Events, the webhook delivery log, and idempotency
-//! keys as the IETF draft has them.
+//! a header, live progress as Server-Sent Events, the webhook delivery log, and the OpenAPI
+//! document as a validator reads it (idempotency keys are in `jobs`).
 
 use std::time::{Duration, Instant};
 
 use reqwest::StatusCode;
 use serde_json::Value;
 
-use crate::common::{Receiver, Service, make_blank_video, make_video};
+use crate::common::{Receiver, Service, make_blank_video};
 
 const PAGE: &str = "http://tools.test:3000";
 
@@ -373,60 +373,6 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
     assert_eq!(expired.status(), StatusCode::FORBIDDEN);
     let body: Value = expired.json().await.unwrap();
     assert_eq!(body["error"]["code"], "link_expired", "{body}");
-}
-
-#[tokio::test]
-async fn an_idempotency_key_sent_again_with_another_request_is_refused() {
-    let service = Service::start("server", &[]);
-    let clip = make_video(service.data(), "clip.mp4", "160x120", 1);
-    let other_clip = make_video(service.data(), "other.mp4", "160x120", 2);
-    let first = service
-        .upload_with("video", &clip, None, &service.key, Some("page-upload-1"))
-        .await;
-    assert_eq!(first.status(), StatusCode::CREATED);
-    let first: Value = first.json().await.unwrap();
-
-    let same_options = service
-        .upload_with(
-            "video",
-            &clip,
-            Some("{}"),
-            &service.key,
-            Some("page-upload-1"),
-        )
-        .await;
-    assert_eq!(
-        same_options.status(),
-        StatusCode::CREATED,
-        "{{}} is no options"
-    );
-    assert_eq!(header(&same_options, "idempotent-replayed"), "true");
-    let replayed: Value = same_options.json().await.unwrap();
-    assert_eq!(replayed["id"], first["id"]);
-
-    for (file, options) in [
-        (&other_clip, None),
-        (&clip, Some(r#"{"preset": "preview"}"#)),
-    ] {
-        let response = service
-            .upload_with("video", file, options, &service.key, Some("page-upload-1"))
-            .await;
-        assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY);
-        let body: Value = response.json().await.unwrap();
-        assert_eq!(body["error"]["code"], "idempotency_key_reused", "{body}");
-    }
-
-    let id = first["id"].as_str().unwrap();
-    let deleted = service.delete(&format!("/v1/jobs/{id}")).await;
-    assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
-    // A queued job is removed at once, its key with it: the same key makes a new job.
-    let after_delete = service
-        .upload_with("video", &clip, None, &service.key, Some("page-upload-1"))
-        .await;
-    assert_eq!(after_delete.status(), StatusCode::CREATED);
-    assert!(!after_delete.headers().contains_key("idempotent-replayed"));
-    let fresh: Value = after_delete.json().await.unwrap();
-    assert_ne!(fresh["id"], first["id"]);
 }
 
 #[test]

@@ -235,33 +235,26 @@ impl Service {
         format!("{}{path}", self.base)
     }
 
+    /// `method path` without a body, under the service's key.
+    async fn request(&self, method: reqwest::Method, path: &str) -> reqwest::Response {
+        self.client
+            .request(method, self.url(path))
+            .bearer_auth(&self.key)
+            .send()
+            .await
+            .expect("request")
+    }
+
     pub async fn get(&self, path: &str) -> reqwest::Response {
-        self.client
-            .get(self.url(path))
-            .bearer_auth(&self.key)
-            .send()
-            .await
-            .expect("request")
+        self.request(reqwest::Method::GET, path).await
     }
 
-    /// `POST path` without a body, under the service's key.
     pub async fn post(&self, path: &str) -> reqwest::Response {
-        self.client
-            .post(self.url(path))
-            .bearer_auth(&self.key)
-            .send()
-            .await
-            .expect("request")
+        self.request(reqwest::Method::POST, path).await
     }
 
-    /// `DELETE path` under the service's key.
     pub async fn delete(&self, path: &str) -> reqwest::Response {
-        self.client
-            .delete(self.url(path))
-            .bearer_auth(&self.key)
-            .send()
-            .await
-            .expect("request")
+        self.request(reqwest::Method::DELETE, path).await
     }
 
     pub async fn get_json(&self, path: &str) -> Value {
@@ -308,14 +301,8 @@ impl Service {
         request.send().await.expect("upload")
     }
 
-    /// `POST /v1/jobs` with `form` as it is, under the service's key.
     pub async fn cancel(&self, id: &str) -> reqwest::Response {
-        self.client
-            .post(self.url(&format!("/v1/jobs/{id}/cancel")))
-            .bearer_auth(&self.key)
-            .send()
-            .await
-            .unwrap()
+        self.post(&format!("/v1/jobs/{id}/cancel")).await
     }
 
     /// `host:port` of the API, for tests that speak raw TCP.
@@ -326,6 +313,7 @@ impl Service {
             .to_string()
     }
 
+    /// `POST /v1/jobs` with `form` as it is, under the service's key.
     pub async fn post_form(&self, form: reqwest::multipart::Form) -> reqwest::Response {
         self.client
             .post(self.url("/v1/jobs"))

@@ -778,6 +778,41 @@ async fn idempotency_key_returns_the_first_job() {
     assert_eq!(count_rows(service.data(), "jobs").await, 1);
     let inputs = files_under(&service.data().join("artifacts/jobs"));
     assert_eq!(inputs.len(), 1, "one stored upload: {inputs:?}");
+
+    // `{}` is no options: the same request again.
+    let same_options = service
+        .upload_with("video", &clip, Some("{}"), &service.key, Some("retry-42"))
+        .await;
+    assert_eq!(same_options.status(), StatusCode::CREATED);
+    assert_eq!(same_options.headers()["idempotent-replayed"], "true");
+    let replayed: Value = same_options.json().await.unwrap();
+    assert_eq!(replayed["id"], first["id"]);
+
+    // The same key with another request is refused, as the IETF draft has it.
+    let other_clip = make_video(service.data(), "other.mp4", "160x120", 2);
+    for (file, options) in [
+        (&other_clip, None),
+        (&clip, Some(r#"{"preset": "preview"}"#)),
+    ] {
+        let response = service
+            .upload_with("video", file, options, &service.key, Some("retry-42"))
+            .await;
+        assert_eq!(response.status(), StatusCode::UNPROCESSABLE_ENTITY);
+        let body: Value = response.json().await.unwrap();
+        assert_eq!(body["error"]["code"], "idempotency_key_reused", "{body}");
+    }
+
+    let id = first["id"].as_str().unwrap();
+    let deleted = service.delete(&format!("/v1/jobs/{id}")).await;
+    assert_eq!(deleted.status(), StatusCode::NO_CONTENT);
+    // A queued job is removed at once, its key with it: the same key makes a new job.
+    let after_delete = service
+        .upload_with("video", &clip, None, &service.key, Some("retry-42"))
+        .await;
+    assert_eq!(after_delete.status(), StatusCode::CREATED);
+    assert!(!after_delete.headers().contains_key("idempotent-replayed"));
+    let fresh: Value = after_delete.json().await.unwrap();
+    assert_ne!(fresh["id"], first["id"]);
 }
 
 #[tokio::test]
@@ -833,13 +868,7 @@ async fn delete_removes_the_job_and_its_objects() {
     let id = service.submit(&clip, "{}").await;
     service.wait_finished(&id, Duration::from_secs(60)).await;
     assert!(!files_under(&service.data().join("artifacts/jobs").join(&id)).is_empty());
-    let response = service
-        .client
-        .delete(service.url(&format!("/v1/jobs/{id}")))
-        .bearer_auth(&service.key)
-        .send()
-        .await
-        .unwrap();
+    let response = service.delete(&format!("/v1/jobs/{id}")).await;
     assert_eq!(response.status(), StatusCode::NO_CONTENT);
     assert_eq!(
         service.get(&format!("/v1/jobs/{id}")).await.status(),
