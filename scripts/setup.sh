@@ -55,7 +55,8 @@ as_root() {
 #   mount                mount/umount: the full-disk test fills a small tmpfs (run as root)
 #   curl, jq             scripts/demo.sh
 #   nodejs, npm          the glTF validator of the export tests (only when npm is missing)
-#   chromium             the viewer page's test drives it headless (puppeteer-core from npm)
+#   chromium, chromium-driver
+#                        the viewer page's and the CORS tests drive it headless over WebDriver
 #   docker-compose       its copy of the Compose schema checks docker-compose.yml (with
 #                        python3-yaml and python3-jsonschema, which it brings)
 #   blender, python3-numpy
@@ -81,6 +82,7 @@ packages=(
     blender
     python3-numpy
     chromium
+    chromium-driver
     docker-compose
 )
 
@@ -147,14 +149,12 @@ else
 fi
 
 # The validators the export tests run: Khronos glTF-Validator (npm, pinned in
-# tests/tools/package.json, beside puppeteer-core for the viewer's test) and Pixar's USD
-# validators (PyPI usd-core).
-if [ ! -f tests/tools/node_modules/gltf-validator/package.json ] ||
-    [ ! -f tests/tools/node_modules/puppeteer-core/package.json ]; then
-    say "installing gltf-validator and puppeteer-core with npm"
+# tests/tools/package.json) and Pixar's USD validators (PyPI usd-core).
+if [ ! -f tests/tools/node_modules/gltf-validator/package.json ]; then
+    say "installing gltf-validator with npm"
     npm ci --prefix tests/tools --no-audit --no-fund --loglevel=error
 else
-    say "gltf-validator and puppeteer-core present"
+    say "gltf-validator present"
 fi
 if ! python3 -c 'import openapi_spec_validator' >/dev/null 2>&1; then
     say "installing openapi-spec-validator with pip"

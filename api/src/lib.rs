@@ -432,6 +432,18 @@ pub struct Job {
     pub artifacts: Vec<Artifact>,
 }
 
+/// One step of a job's history, as the events stream's `transition` events carry it: the job
+/// claimed by a worker, a stage started or completed, the job finished.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobTransition {
+    /// RFC 3339 time of the step.
+    pub at: String,
+    /// The job's state after it.
+    pub state: JobState,
+    pub stage: Option<Stage>,
+    pub message: String,
+}
+
 /// A page of `GET /v1/jobs`.
 #[derive(Debug, Clone, Serialize, Deserialize, ToSchema)]
 pub struct JobList {

@@ -54,6 +54,8 @@ pub struct Config {
     pub cors_origins: String,
     /// How long an artifact's signed link stays valid.
     pub link_seconds: f64,
+    /// With an S3 store, artifact links are S3 presigned URLs (downloads bypass the server).
+    pub presigned_links: bool,
     /// Local scratch space of workers; default: the data dir's `work/`.
     pub work_dir: Option<PathBuf>,
     /// Model weights (`dinov2_vits14.safetensors`, segmenter checkpoints); default: the data
@@ -104,6 +106,7 @@ const FIELDS: &[&str] = &[
     "metrics_token",
     "cors_origins",
     "link_seconds",
+    "presigned_links",
     "work_dir",
     "models_dir",
     "workers",
@@ -137,6 +140,7 @@ impl Default for Config {
             metrics_token: None,
             cors_origins: String::new(),
             link_seconds: 3600.0,
+            presigned_links: false,
             work_dir: None,
             models_dir: None,
             workers: 1,

@@ -853,6 +853,7 @@ fn server_config(config: &Config) -> anyhow::Result<ServerConfig> {
     server.cors_origins = autorecon_server::CorsOrigins::parse(&config.cors_origins)
         .context("invalid cors_origins")?;
     server.link_lifetime = Config::seconds(config.link_seconds);
+    server.presigned_links = config.presigned_links;
     Ok(server)
 }
 

@@ -1,8 +1,9 @@
-//! `GET /v1/jobs/{id}/events`: a job's progress as Server-Sent Events, read from the job store
-//! so that it follows a job run by any worker process. However many pages watch a job, one
-//! task per job polls the store and hands each change to all of them.
+//! `GET /v1/jobs/{id}/events`: a job's progress and the steps of its history as Server-Sent
+//! Events, read from the job store so that it follows a job run by any worker process.
+//! However many pages watch a job, one task per job polls the store and hands each change to
+//! all of them.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::convert::Infallible;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -31,10 +32,43 @@ const WATCH_PERIOD: Duration = Duration::from_millis(250);
 enum Snapshot {
     /// Nothing read yet.
     Unread,
-    /// The job as the API shows it, and its `updated_at` (ms).
-    Job(Arc<api::Job>, i64),
+    /// The job as the API shows it, its `updated_at` (ms), and its history so far.
+    Job {
+        job: Arc<api::Job>,
+        updated_ms: i64,
+        history: Arc<Vec<Step>>,
+    },
     /// The job was deleted.
     Gone,
+}
+
+/// One entry of a job's history, with its time in ms (the id of its event).
+#[derive(Debug, Clone, PartialEq)]
+struct Step {
+    at_ms: i64,
+    transition: api::JobTransition,
+}
+
+impl Step {
+    fn of(event: autorecon_jobs::JobEvent) -> Self {
+        Self {
+            at_ms: event.at,
+            transition: api::JobTransition {
+                at: autorecon_jobs::format_time(event.at),
+                state: event.state,
+                stage: event.stage,
+                message: event.message,
+            },
+        }
+    }
+
+    fn event(&self) -> Event {
+        Event::default()
+            .event("transition")
+            .id(self.at_ms.to_string())
+            .json_data(&self.transition)
+            .unwrap_or_else(|_| Event::default().event("transition").data("{}"))
+    }
 }
 
 /// What a change is: the parts of a job a page shows while it runs.
@@ -86,12 +120,15 @@ impl JobWatchers {
     }
 }
 
-/// Polls the job while anyone listens, and publishes each change; ends after the job's last
-/// state or its deletion.
+/// Polls the job and the new entries of its history while anyone listens, and publishes
+/// each change; ends after the job's last state or its deletion. The job is read before its
+/// history, so that the history holds every step the job's state shows.
 async fn watch_job(state: AppState, job_id: String, sender: watch::Sender<Snapshot>) {
     let mut ticker = tokio::time::interval(WATCH_PERIOD);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut seen: Option<Seen> = None;
+    let mut history: Arc<Vec<Step>> = Arc::default();
+    let mut last_entry = 0;
     loop {
         ticker.tick().await;
         if sender.receiver_count() == 0 {
@@ -108,19 +145,33 @@ async fn watch_job(state: AppState, job_id: String, sender: watch::Sender<Snapsh
             sender.send_replace(Snapshot::Gone);
             break;
         };
-        let artifacts = match state.store.artifacts(&job_id).await {
-            Ok(artifacts) => artifacts,
+        let (artifacts, entries) = match tokio::try_join!(
+            state.store.artifacts(&job_id),
+            state.store.events_after(&job_id, last_entry)
+        ) {
+            Ok(read) => read,
             Err(err) => {
-                tracing::warn!(job_id = %job_id, error = %err, "cannot read a job's artifacts for its events");
+                tracing::warn!(job_id = %job_id, error = %err, "cannot read a job's artifacts or history for its events");
                 continue;
             }
         };
-        let job = state.api_job(&record, &artifacts);
+        let grew = !entries.is_empty();
+        if let Some(last) = entries.last() {
+            last_entry = last.id;
+        }
+        if grew {
+            Arc::make_mut(&mut history).extend(entries.into_iter().map(Step::of));
+        }
+        let job = state.api_job(&record, &artifacts).await;
         let now = Seen::of(&job);
         let terminal = job.state.is_terminal();
-        if seen.as_ref() != Some(&now) {
+        if grew || seen.as_ref() != Some(&now) {
             seen = Some(now);
-            sender.send_replace(Snapshot::Job(Arc::new(job), record.updated_at));
+            sender.send_replace(Snapshot::Job {
+                job: Arc::new(job),
+                updated_ms: record.updated_at,
+                history: history.clone(),
+            });
         }
         if terminal {
             break;
@@ -129,8 +180,8 @@ async fn watch_job(state: AppState, job_id: String, sender: watch::Sender<Snapsh
     state.watchers.remove(&job_id, &sender);
 }
 
-/// An event id: the job's `updated_at` in milliseconds, so that a client that reconnects
-/// with `Last-Event-ID` is not told again what it already knows.
+/// A job's event: its id is the job's `updated_at` in milliseconds, so that a client that
+/// reconnects with `Last-Event-ID` is not told again what it already knows.
 fn event_of(job: &api::Job, updated_ms: i64) -> Event {
     let name = if job.state.is_terminal() {
         "end"
@@ -144,31 +195,75 @@ fn event_of(job: &api::Job, updated_ms: i64) -> Event {
         .unwrap_or_else(|_| Event::default().event(name).data("{}"))
 }
 
-/// One stream's place in its job's snapshots.
+/// One stream's place in its job's snapshots and history.
 struct ClientStream {
     receiver: watch::Receiver<Snapshot>,
-    /// The `updated_at` of the last event this client has (its `Last-Event-ID`).
-    last_sent: Option<i64>,
+    /// The client's `Last-Event-ID`: the steps after it are sent again.
+    resume_after: Option<i64>,
+    /// The `updated_at` of the last job event this client has.
+    job_sent: Option<i64>,
+    /// How many of the history's steps this client has had (or, on a fresh stream, had
+    /// happened before it).
+    steps_sent: Option<usize>,
+    due: VecDeque<Due>,
     done: bool,
 }
 
+/// An event queued for a client.
+#[derive(Debug, Clone, PartialEq)]
+enum Due {
+    Step(Step),
+    Job(Arc<api::Job>, i64),
+    Gone,
+}
+
+impl Due {
+    fn event(&self) -> Event {
+        match self {
+            Due::Step(step) => step.event(),
+            Due::Job(job, updated_ms) => event_of(job, *updated_ms),
+            Due::Gone => Event::default().event("gone").data("{}"),
+        }
+    }
+}
+
 impl ClientStream {
+    fn new(receiver: watch::Receiver<Snapshot>, last_event_id: Option<i64>) -> Self {
+        Self {
+            receiver,
+            resume_after: last_event_id,
+            job_sent: last_event_id,
+            steps_sent: None,
+            due: VecDeque::new(),
+            done: false,
+        }
+    }
+
     /// The next event for this client; None once the last one has been sent.
     async fn next_event(&mut self) -> Option<Event> {
-        while !self.done {
+        loop {
+            if let Some(due) = self.due.pop_front() {
+                return Some(due.event());
+            }
+            if self.done {
+                return None;
+            }
             let snapshot = self.receiver.borrow_and_update().clone();
             match snapshot {
                 Snapshot::Unread => {}
                 Snapshot::Gone => {
                     self.done = true;
-                    return Some(Event::default().event("gone").data("{}"));
+                    self.due.push_back(Due::Gone);
+                    continue;
                 }
-                Snapshot::Job(job, updated) => {
-                    self.done = job.state.is_terminal();
-                    let known = self.last_sent.is_some_and(|last| updated <= last);
-                    if self.done || !known {
-                        self.last_sent = Some(updated);
-                        return Some(event_of(&job, updated));
+                Snapshot::Job {
+                    job,
+                    updated_ms,
+                    history,
+                } => {
+                    self.queue(&job, updated_ms, &history);
+                    if !self.due.is_empty() {
+                        continue;
                     }
                 }
             }
@@ -178,7 +273,38 @@ impl ClientStream {
                 return None;
             }
         }
-        None
+    }
+
+    /// Queues, in time order, the steps this client has not had and the job's event when it
+    /// is new to the client; the last state's event comes last of all.
+    fn queue(&mut self, job: &Arc<api::Job>, updated_ms: i64, history: &[Step]) {
+        let first_new = *self
+            .steps_sent
+            .get_or_insert_with(|| match self.resume_after {
+                Some(after) => history
+                    .iter()
+                    .position(|step| step.at_ms > after)
+                    .unwrap_or(history.len()),
+                None => history.len(),
+            });
+        let steps = history.get(first_new..).unwrap_or_default();
+        self.steps_sent = Some(history.len());
+        let terminal = job.state.is_terminal();
+        let job_is_new = terminal || self.job_sent.is_none_or(|sent| updated_ms > sent);
+        let split = if terminal {
+            steps.len()
+        } else {
+            steps.partition_point(|step| step.at_ms <= updated_ms)
+        };
+        self.due
+            .extend(steps[..split].iter().cloned().map(Due::Step));
+        if job_is_new {
+            self.job_sent = Some(updated_ms);
+            self.due.push_back(Due::Job(job.clone(), updated_ms));
+        }
+        self.due
+            .extend(steps[split..].iter().cloned().map(Due::Step));
+        self.done = terminal;
     }
 }
 
@@ -186,10 +312,10 @@ impl ClientStream {
     get, path = "/v1/jobs/{id}/events", tag = "jobs",
     params(
         ("id" = String, Path, description = "job id"),
-        ("Last-Event-ID" = Option<String>, Header, description = "the id of the last event received, to resume")
+        ("Last-Event-ID" = Option<String>, Header, description = "the id of the last event received, to resume after it; 0 replays the whole history")
     ),
     responses(
-        (status = 200, description = "text/event-stream: an event `job` (data: the job) whenever its state, stage, progress or message changes, and a last event `end` once it has finished (or `gone` when it is deleted); comments as heartbeats", content_type = "text/event-stream"),
+        (status = 200, description = "text/event-stream: an event `job` (data: the job) whenever its state, stage, progress or message changes, an event `transition` (data: a JobTransition) for every step of its history from the time the stream starts (with `Last-Event-ID`, every step after that event, so that a reconnect loses none), and a last event `end` once it has finished (or `gone` when it is deleted); event ids are times in milliseconds; comments as heartbeats", content_type = "text/event-stream"),
         (status = 404, description = "no such job for this key", body = api::ErrorBody)
     ),
     security(("bearer" = []))
@@ -210,14 +336,122 @@ pub async fn job_events(
         .get("last-event-id")
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.trim().parse().ok());
-    let stream = ClientStream {
-        receiver: state.watchers.subscribe(&state, &id),
-        last_sent,
-        done: false,
-    };
+    let stream = ClientStream::new(state.watchers.subscribe(&state, &id), last_sent);
     let events = futures::stream::unfold(stream, |mut stream| async move {
         let event = stream.next_event().await?;
         Some((Ok(event), stream))
     });
     Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(HEARTBEAT)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn job(state: api::JobState, stage: Option<api::Stage>) -> Arc<api::Job> {
+        Arc::new(api::Job {
+            id: "j".into(),
+            state,
+            stage,
+            progress: 0.5,
+            message: String::new(),
+            input: api::InputKind::Video,
+            options: api::JobOptions::default(),
+            created_at: String::new(),
+            updated_at: String::new(),
+            started_at: None,
+            finished_at: None,
+            attempts: 1,
+            error: None,
+            artifacts: Vec::new(),
+        })
+    }
+
+    fn step(at_ms: i64, stage: api::Stage) -> Step {
+        Step {
+            at_ms,
+            transition: api::JobTransition {
+                at: autorecon_jobs::format_time(at_ms),
+                state: api::JobState::Running,
+                stage: Some(stage),
+                message: "stage started".into(),
+            },
+        }
+    }
+
+    /// The kind and id of every event queued, in order.
+    fn drain(stream: &mut ClientStream) -> Vec<String> {
+        stream
+            .due
+            .drain(..)
+            .map(|due| match due {
+                Due::Step(step) => format!("transition@{}", step.at_ms),
+                Due::Job(job, at) if job.state.is_terminal() => format!("end@{at}"),
+                Due::Job(_, at) => format!("job@{at}"),
+                Due::Gone => "gone".into(),
+            })
+            .collect()
+    }
+
+    fn stream(last_event_id: Option<i64>) -> ClientStream {
+        let (_, receiver) = watch::channel(Snapshot::Unread);
+        ClientStream::new(receiver, last_event_id)
+    }
+
+    #[test]
+    fn a_fresh_stream_starts_with_the_job_and_then_gets_every_new_step_in_time_order() {
+        let mut client = stream(None);
+        let running = job(api::JobState::Running, Some(api::Stage::Sfm));
+        let mut history = vec![step(10, api::Stage::Ingest), step(20, api::Stage::Sfm)];
+        client.queue(&running, 25, &history);
+        assert_eq!(
+            drain(&mut client),
+            ["job@25"],
+            "no history before it started"
+        );
+        history.push(step(30, api::Stage::Features));
+        history.push(step(40, api::Stage::Decompose));
+        // The job was read at 35, the history after it: a step newer than the job comes after it.
+        client.queue(&running, 35, &history);
+        assert_eq!(
+            drain(&mut client),
+            ["transition@30", "job@35", "transition@40"]
+        );
+        client.queue(&running, 35, &history);
+        assert!(drain(&mut client).is_empty(), "nothing twice");
+        history.push(step(50, api::Stage::Package));
+        let done = job(api::JobState::Succeeded, Some(api::Stage::Package));
+        client.queue(&done, 50, &history);
+        assert_eq!(drain(&mut client), ["transition@50", "end@50"]);
+        assert!(client.done);
+    }
+
+    #[test]
+    fn a_resumed_stream_gets_every_step_after_its_last_event_and_the_job_only_when_newer() {
+        let history = vec![
+            step(10, api::Stage::Ingest),
+            step(20, api::Stage::Sfm),
+            step(30, api::Stage::Features),
+        ];
+        let running = job(api::JobState::Running, Some(api::Stage::Features));
+        let mut client = stream(Some(20));
+        client.queue(&running, 30, &history);
+        assert_eq!(drain(&mut client), ["transition@30", "job@30"]);
+
+        let mut caught_up = stream(Some(30));
+        caught_up.queue(&running, 30, &history);
+        assert!(drain(&mut caught_up).is_empty(), "it has all of it");
+
+        let mut from_start = stream(Some(0));
+        from_start.queue(&running, 30, &history);
+        assert_eq!(
+            drain(&mut from_start),
+            ["transition@10", "transition@20", "transition@30", "job@30"]
+        );
+
+        let done = job(api::JobState::Failed, None);
+        let mut after_end = stream(Some(30));
+        after_end.queue(&done, 30, &history);
+        assert_eq!(drain(&mut after_end), ["end@30"], "the last state always");
+    }
 }

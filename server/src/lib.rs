@@ -63,6 +63,9 @@ pub struct ServerConfig {
     pub cors_origins: CorsOrigins,
     /// How long an artifact's signed link stays valid.
     pub link_lifetime: Duration,
+    /// With an S3 store: artifact links are S3 presigned URLs, so that downloads go to the
+    /// store and not through the server.
+    pub presigned_links: bool,
     /// Largest accepted upload body, in bytes.
     pub max_upload_bytes: u64,
     /// When false every request acts as the built-in `anonymous` key.
@@ -99,6 +102,7 @@ impl ServerConfig {
             metrics_token: None,
             cors_origins: CorsOrigins::Off,
             link_lifetime: Duration::from_secs(3600),
+            presigned_links: false,
             max_upload_bytes: 2 * 1024 * 1024 * 1024,
             auth: true,
             webhook_allow: Vec::new(),
@@ -156,6 +160,12 @@ impl AppState {
                 links::MAX_LINK_LIFETIME.as_secs() / 86400
             );
         }
+        if config.presigned_links && !artifacts.can_presign() {
+            anyhow::bail!(
+                "presigned links need an S3 artifact store (store_url s3://...), not {}",
+                artifacts.describe()
+            );
+        }
         let link_key = store
             .server_secret(links::LINK_SECRET_NAME)
             .await
@@ -184,14 +194,36 @@ impl AppState {
         std::mem::replace(&mut *slot, fault)
     }
 
-    /// A job as the API shows it, its artifacts with signed links.
-    pub(crate) fn api_job(
+    /// A job as the API shows it, its artifacts with signed links (S3 presigned URLs when the
+    /// server is set to hand those out).
+    pub(crate) async fn api_job(
         &self,
         job: &autorecon_jobs::JobRecord,
         artifacts: &[autorecon_jobs::ArtifactRecord],
     ) -> autorecon_api::Job {
         let mut out = job.to_api(artifacts);
         self.links.sign_job(&mut out);
+        if self.config.presigned_links {
+            for (shown, record) in out.artifacts.iter_mut().zip(artifacts) {
+                let disposition = routes::content_disposition(&record.name, &record.content_type);
+                match self
+                    .artifacts
+                    .presigned_get(
+                        &record.object_key,
+                        self.config.link_lifetime,
+                        &record.content_type,
+                        &disposition,
+                    )
+                    .await
+                {
+                    Ok(Some(url)) => shown.url = url.into(),
+                    Ok(None) => {}
+                    Err(err) => {
+                        tracing::warn!(job_id = %job.id, artifact = %record.name, error = %err, "cannot presign an artifact's link; the server's own link stands");
+                    }
+                }
+            }
+        }
         out
     }
 

@@ -38,6 +38,7 @@ impl Modify for BearerAuth {
     components(schemas(
         autorecon_api::Job,
         autorecon_api::JobList,
+        autorecon_api::JobTransition,
         autorecon_api::JobOptions,
         autorecon_api::Artifact,
         autorecon_api::ErrorBody,

@@ -47,7 +47,7 @@ pub async fn get_job(
         .await?
         .ok_or_else(|| ApiError::not_found("job"))?;
     let artifacts = state.store.artifacts(&id).await?;
-    Ok(Json(state.api_job(&job, &artifacts)))
+    Ok(Json(state.api_job(&job, &artifacts).await))
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -103,10 +103,11 @@ pub async fn list_jobs(
     };
     let ids: Vec<String> = jobs.iter().map(|job| job.id.clone()).collect();
     let artifacts = state.store.artifacts_of_jobs(&ids).await?;
-    let out = jobs
-        .iter()
-        .map(|job| state.api_job(job, artifacts.get(&job.id).map_or(&[][..], Vec::as_slice)))
-        .collect();
+    let mut out = Vec::with_capacity(jobs.len());
+    for job in &jobs {
+        let listed = artifacts.get(&job.id).map_or(&[][..], Vec::as_slice);
+        out.push(state.api_job(job, listed).await);
+    }
     Ok(Json(JobList {
         jobs: out,
         next_cursor,
@@ -149,7 +150,11 @@ pub async fn cancel_job(
         CancelOutcome::NotFound => return Err(ApiError::not_found("job")),
     };
     let artifacts = state.store.artifacts(&id).await?;
-    Ok((StatusCode::ACCEPTED, Json(state.api_job(&job, &artifacts))).into_response())
+    Ok((
+        StatusCode::ACCEPTED,
+        Json(state.api_job(&job, &artifacts).await),
+    )
+        .into_response())
 }
 
 #[utoipa::path(
@@ -349,7 +354,7 @@ fn matches_entity_tag(list: &str, tag: &str) -> bool {
 }
 
 /// Images open in the browser; models and data download under their own file name.
-fn content_disposition(name: &str, content_type: &str) -> String {
+pub(crate) fn content_disposition(name: &str, content_type: &str) -> String {
     let file: String = name
         .rsplit('/')
         .next()

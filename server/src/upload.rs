@@ -234,7 +234,11 @@ async fn created(
 ) -> Result<Response, ApiError> {
     let artifacts = state.store.artifacts(&job.id).await?;
     let location = format!("/v1/jobs/{}", job.id);
-    let mut response = (StatusCode::CREATED, Json(state.api_job(&job, &artifacts))).into_response();
+    let mut response = (
+        StatusCode::CREATED,
+        Json(state.api_job(&job, &artifacts).await),
+    )
+        .into_response();
     if let Ok(value) = HeaderValue::from_str(&location) {
         response.headers_mut().insert(header::LOCATION, value);
     }

@@ -58,7 +58,19 @@ $('upload-form').addEventListener('submit', (event) => {
   event.preventDefault();
   const file = $('video').files[0];
   if (!file) { $('upload-state').textContent = 'choose a video first'; return; }
-  const options = { preset: $('preset').value };
+  let options;
+  try {
+    const extra = $('extra-options').value.trim();
+    options = extra ? JSON.parse(extra) : {};
+  } catch (err) {
+    $('upload-state').textContent = `more options: not valid JSON (${err.message})`;
+    return;
+  }
+  if (typeof options !== 'object' || options === null || Array.isArray(options)) {
+    $('upload-state').textContent = 'more options: give a JSON object, such as {"iterations": 1000}';
+    return;
+  }
+  options.preset = $('preset').value;
   const height = parseFloat($('height').value);
   if (height > 0) options.scale = { height_m: height };
   const form = new FormData();
@@ -124,6 +136,7 @@ async function follow(id, controller) {
           if (!event) continue;
           lastId = field('id') || lastId;
           if (event === 'gone') { $('job-message').textContent = 'the job was deleted'; return; }
+          if (event !== 'job' && event !== 'end') continue;
           const job = JSON.parse(field('data'));
           showJob(job);
           if (event === 'end') { await showResult(job); refreshJobs(); return; }

@@ -8,6 +8,7 @@ use reqwest::StatusCode;
 use serde_json::Value;
 
 use crate::common::{Receiver, Service, make_blank_video};
+use crate::webdriver::Browser;
 
 const PAGE: &str = "http://tools.test:3000";
 
@@ -202,12 +203,20 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
     let (last, last_id, job) = events.last().expect("events").clone();
     assert_eq!(last, "end", "{events:?}");
     assert_eq!(job["state"], "failed", "{job}");
-    assert!(events[..events.len() - 1].iter().all(|(e, ..)| e == "job"));
+    assert!(
+        events[..events.len() - 1]
+            .iter()
+            .all(|(e, ..)| e == "job" || e == "transition"),
+        "{events:?}"
+    );
     let ids: Vec<i64> = events
         .iter()
         .map(|(_, id, _)| id.parse().unwrap())
         .collect();
-    assert!(ids.windows(2).all(|w| w[0] < w[1]), "{ids:?}");
+    assert!(
+        ids.windows(2).all(|w| w[0] <= w[1]),
+        "in time order: {ids:?}"
+    );
     let states: Vec<&str> = events
         .iter()
         .map(|(_, _, job)| job["state"].as_str().unwrap())
@@ -216,17 +225,55 @@ async fn a_job_s_progress_streams_live_its_links_work_without_a_header_and_its_d
         events.len() >= 2 && states.contains(&"running"),
         "the stream saw the job run: {states:?}"
     );
-    let resumed = service
-        .client
-        .get(service.url(&format!("/v1/jobs/{id}/events")))
-        .bearer_auth(&service.key)
-        .header("last-event-id", &last_id)
-        .send()
-        .await
-        .unwrap();
-    let resumed = read_events(resumed).await;
+    let resume = |last_event_id: String| {
+        let request = service
+            .client
+            .get(service.url(&format!("/v1/jobs/{id}/events")))
+            .bearer_auth(&service.key)
+            .header("last-event-id", last_event_id);
+        async move { read_events(request.send().await.unwrap()).await }
+    };
+    let resumed = resume(last_id.clone()).await;
     assert_eq!(resumed.len(), 1, "only the end again: {resumed:?}");
     assert_eq!(resumed[0].0, "end");
+
+    // The job's history: all of it from 0, and a reconnect after any event loses no step.
+    let steps = |events: &[(String, String, Value)], after: i64| -> Vec<(i64, Value)> {
+        events
+            .iter()
+            .filter(|(e, id, _)| e == "transition" && id.parse::<i64>().unwrap() > after)
+            .map(|(_, id, step)| (id.parse().unwrap(), step.clone()))
+            .collect()
+    };
+    let replayed = resume("0".into()).await;
+    let history = steps(&replayed, 0);
+    let messages: Vec<&str> = history
+        .iter()
+        .map(|(_, step)| step["message"].as_str().unwrap())
+        .collect();
+    println!(
+        "history {messages:?}; the live stream had {} of its steps",
+        steps(&events, 0).len()
+    );
+    assert_eq!(history[0].1["state"], "queued", "{messages:?}");
+    assert!(
+        messages.iter().any(|m| m.starts_with("claimed by")) && messages.contains(&"stage started"),
+        "{messages:?}"
+    );
+    assert_eq!(history.last().unwrap().1["state"], "failed", "{messages:?}");
+    assert_eq!(replayed.last().unwrap().0, "end");
+    let live = steps(&events, 0);
+    assert_eq!(
+        live,
+        history[history.len() - live.len()..],
+        "the live stream lost no step"
+    );
+    for (_, after, _) in &events {
+        let after: i64 = after.parse().unwrap();
+        let again = resume(after.to_string()).await;
+        assert_eq!(steps(&again, 0), steps(&replayed, after), "after {after}");
+        assert_eq!(again.last().unwrap().0, "end");
+    }
 
     // Links a browser can follow without a header.
     let job = service.get_json(&format!("/v1/jobs/{id}")).await;
@@ -412,26 +459,44 @@ fn the_openapi_document_passes_a_real_validator() {
 
 #[tokio::test]
 async fn a_page_on_another_origin_in_chromium_reaches_the_api_only_when_listed() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    // A tool's page, served on its own port; the server lists it as `localhost` only, so the
+    // same page reached as `127.0.0.1` is another origin.
+    let pages = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let port = pages.local_addr().unwrap().port();
+    let page = axum::Router::new().route(
+        "/",
+        axum::routing::get(|| async {
+            axum::response::Html("<!doctype html><title>a tool</title>")
+        }),
+    );
+    tokio::spawn(async move { axum::serve(pages, page).await });
     let allowed = format!("http://localhost:{port}");
     let service = Service::start("server", &[("AUTORECON_CORS_ORIGINS", &allowed)]);
-    let tools = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/tools");
-    let output = tokio::process::Command::new("node")
-        .arg(tools.join("cors-check.mjs"))
-        .args([&service.base, &service.key, &port.to_string()])
-        .output()
-        .await
-        .unwrap_or_else(|e| panic!("cannot run node ({e}): run scripts/setup.sh"));
-    let result: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|_| {
-        panic!(
-            "the CORS check printed nothing (run scripts/setup.sh for chromium and puppeteer-core):\n{}",
-            String::from_utf8_lossy(&output.stderr)
-        )
-    });
+
+    let browser = Browser::start().await;
+    let mut seen = serde_json::Map::new();
+    for (name, origin) in [
+        ("allowed", allowed.clone()),
+        ("other", format!("http://127.0.0.1:{port}")),
+    ] {
+        browser.client.goto(&format!("{origin}/")).await.unwrap();
+        let result = browser
+            .client
+            .execute_async(
+                "const [base, key, done] = arguments;
+                 fetch(`${base}/v1/jobs`, { headers: { Authorization: `Bearer ${key}` } })
+                   .then(async (r) => done({ origin: location.origin, status: r.status,
+                     jobs: Array.isArray((await r.json()).jobs), request_id: r.headers.get('x-request-id') }))
+                   .catch((err) => done({ origin: location.origin, error: String(err) }));",
+                vec![service.base.clone().into(), service.key.clone().into()],
+            )
+            .await
+            .unwrap();
+        seen.insert(name.to_string(), result);
+    }
+    let blocked_in_console = browser.errors().await;
+    browser.close().await;
+    let result = Value::Object(seen);
     assert_eq!(result["allowed"]["origin"], allowed.as_str(), "{result}");
     assert_eq!(result["allowed"]["status"], 200, "{result}");
     assert_eq!(result["allowed"]["jobs"], true, "{result}");
@@ -444,5 +509,9 @@ async fn a_page_on_another_origin_in_chromium_reaches_the_api_only_when_listed()
             .as_str()
             .is_some_and(|e| e.contains("TypeError")),
         "a page on an unlisted origin is blocked: {result}"
+    );
+    assert!(
+        blocked_in_console.iter().any(|e| e.contains("CORS")),
+        "Chromium names CORS as the reason: {blocked_in_console:?}"
     );
 }

@@ -11,6 +11,7 @@ use crate::common::{
     Receiver, Service, child_processes, count_rows, files_under, make_blank_video, make_long_video,
     make_scene_video, make_video, process_gone, verify_signature,
 };
+use crate::webdriver::{Browser, share_not_background};
 
 fn artifact_names(job: &Value) -> Vec<String> {
     job["artifacts"]
@@ -365,18 +366,18 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
         ..Default::default()
     };
     autorecon_synth::generate(&spec, &scene).unwrap();
-    let options = format!(
-        r#"{{"webhook_url":"{}","preset":"preview","iterations":400}}"#,
-        receiver.url
-    );
-    let response = service
-        .upload("video", &scene.join("video.mp4"), Some(&options))
-        .await;
-    assert_eq!(response.status(), StatusCode::CREATED);
-    let id = response.json::<Value>().await.unwrap()["id"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let options = format!(r#"{{"webhook_url":"{}","iterations":400}}"#, receiver.url);
+    let shots = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("viewer");
+    std::fs::create_dir_all(&shots).unwrap();
+    let browser = Browser::start().await;
+    let id = upload_from_the_viewer_page(
+        &browser,
+        &service,
+        &scene.join("video.mp4"),
+        &options,
+        &shots,
+    )
+    .await;
     // Progress only moves forward and every stage says what it is doing.
     let mut seen = Vec::<(String, f64, String)>::new();
     let deadline = Instant::now() + Duration::from_secs(600);
@@ -523,59 +524,232 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
         );
     }
 
-    the_viewer_page_shows_the_job(&service, &id, &scene.join("video.mp4"));
+    the_viewer_page_shows_the_finished_job(&browser, &shots).await;
+    browser.close().await;
 }
 
-/// The page at `/` driven in headless Chromium (`tests/tools/viewer-check.mjs`): the key
-/// pasted, the job's model shown with its box and ground toggles, the mask strip scrubbed,
-/// signed download links, and an upload with its progress.
-fn the_viewer_page_shows_the_job(service: &Service, id: &str, video: &std::path::Path) {
-    let tools = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/tools");
-    let out = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("viewer");
-    std::fs::create_dir_all(&out).unwrap();
-    let output = std::process::Command::new("node")
-        .arg(tools.join("viewer-check.mjs"))
-        .args([&service.base, &service.key, id])
-        .arg(video)
-        .arg(&out)
-        .output()
-        .unwrap_or_else(|e| panic!("cannot run node ({e}): run scripts/setup.sh"));
-    let summary: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|_| {
-        panic!(
-            "the viewer check printed no summary (run scripts/setup.sh for chromium and puppeteer-core):\n{}{}",
-            String::from_utf8_lossy(&output.stdout),
-            String::from_utf8_lossy(&output.stderr)
+/// The page at `/` in headless Chromium, as a person uses it: the key pasted, the video
+/// chosen with the `preview` preset and `options` as more options, the upload's progress
+/// bar (on a throttled connection, so that it is seen between its ends), and the new job's
+/// live stage and progress. Screenshots `viewer-uploading.png` and `viewer-progress.png`.
+async fn upload_from_the_viewer_page(
+    browser: &Browser,
+    service: &Service,
+    video: &std::path::Path,
+    options: &str,
+    shots: &std::path::Path,
+) -> String {
+    browser
+        .client
+        .goto(&format!("{}/", service.base))
+        .await
+        .unwrap();
+    assert_eq!(
+        browser.text("#key-state").await,
+        "paste an API key to start"
+    );
+    browser
+        .find("#key")
+        .await
+        .send_keys(&service.key)
+        .await
+        .unwrap();
+    browser.click("#key-form button").await;
+    browser
+        .wait_until(
+            "the key to list its jobs",
+            Duration::from_secs(20),
+            "return document.getElementById('key-state').textContent.startsWith('key in use')",
         )
-    });
-    println!("viewer: {summary}");
-    assert!(output.status.success(), "viewer check: {summary}");
-    assert_eq!(summary["problems"], serde_json::json!([]), "{summary}");
-    assert_eq!(summary["model"], "true", "{summary}");
-    assert!(summary["triangles"].as_u64().unwrap() > 1000, "{summary}");
-    assert!(summary["model_pixels"].as_u64().unwrap() > 500, "{summary}");
-    assert_eq!(summary["toggles_change_the_view"], true, "{summary}");
-    assert_eq!(summary["state"], "succeeded", "{summary}");
-    assert!(summary["masks"].as_u64().unwrap() >= 20, "{summary}");
-    assert_eq!(summary["glb_link_signed"], true, "{summary}");
-    assert_eq!(summary["key_kept"], true, "{summary}");
-    assert_eq!(summary["key_field_cleared"], true, "{summary}");
-    assert_eq!(summary["upload_progress"], 1.0, "{summary}");
-    assert!(
-        summary["downloads"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .any(|d| d == "mesh.usdz"),
-        "{summary}"
+        .await;
+    let kept = browser
+        .eval(
+            "return [sessionStorage.getItem('autorecon.key') !== null, document.getElementById('key').value]",
+            vec![],
+        )
+        .await;
+    assert_eq!(
+        kept,
+        serde_json::json!([true, ""]),
+        "the key is kept and the field cleared"
     );
+
+    browser
+        .find("#video")
+        .await
+        .send_keys(video.to_str().unwrap())
+        .await
+        .unwrap();
+    browser
+        .find("#preset")
+        .await
+        .select_by_value("preview")
+        .await
+        .unwrap();
+    browser
+        .find("#extra-options")
+        .await
+        .send_keys(options)
+        .await
+        .unwrap();
+    let size = std::fs::metadata(video).unwrap().len();
+    browser
+        .throttle_upload(Some((size / 4).max(16 * 1024)))
+        .await;
+    browser.click("#upload").await;
+    let seen = browser
+        .wait_until(
+            "the upload's progress bar between its ends",
+            Duration::from_secs(30),
+            "const bar = document.getElementById('upload-progress'); \
+             return !bar.hidden && bar.value > 0 && bar.value < 1 ? bar.value : null",
+        )
+        .await;
+    std::fs::write(
+        shots.join("viewer-uploading.png"),
+        browser.client.screenshot().await.unwrap(),
+    )
+    .unwrap();
+    println!("upload progress bar at {seen} in viewer-uploading.png");
+    let state = browser
+        .wait_until(
+            "the upload to create a job",
+            Duration::from_secs(60),
+            "const t = document.getElementById('upload-state').textContent; \
+             return t.endsWith(' created') ? t : null",
+        )
+        .await;
+    browser.throttle_upload(None).await;
+    let id = state
+        .as_str()
+        .unwrap()
+        .trim_start_matches("job ")
+        .trim_end_matches(" created")
+        .to_string();
+    uuid::Uuid::parse_str(&id).unwrap_or_else(|_| panic!("a job id in {state}"));
+    let bar = browser
+        .eval(
+            "return document.getElementById('upload-progress').value",
+            vec![],
+        )
+        .await;
+    assert_eq!(bar, 1.0, "the progress bar ends full");
+    browser
+        .wait_until(
+            "the new job opened",
+            Duration::from_secs(20),
+            &format!("return document.getElementById('job-title').textContent === 'Job {id}'"),
+        )
+        .await;
+    let live = browser
+        .wait_until(
+            "the job's live stage and progress",
+            Duration::from_secs(120),
+            "const p = Number(document.getElementById('job-progress').value); \
+             const stage = document.getElementById('job-stage').textContent; \
+             return p > 0 && stage ? [stage, p] : null",
+        )
+        .await;
+    println!("the page shows {live} live");
+    std::fs::write(
+        shots.join("viewer-progress.png"),
+        browser.client.screenshot().await.unwrap(),
+    )
+    .unwrap();
+    let errors = browser.errors().await;
     assert!(
-        summary["live_progress"].as_f64().unwrap() > 0.0,
-        "{summary}"
+        errors.is_empty(),
+        "browser errors while uploading: {errors:?}"
     );
-    for shot in ["viewer.png", "viewer-progress.png"] {
-        assert!(out.join(shot).is_file(), "{shot}");
+    id
+}
+
+/// The same page once the job it follows has succeeded: the model drawn in its canvas (a
+/// screenshot of it mostly not background), the box and ground toggles changing the picture,
+/// the mask strip scrubbed, signed download links, and no error in the browser's console.
+/// Screenshot `viewer.png`.
+async fn the_viewer_page_shows_the_finished_job(browser: &Browser, shots: &std::path::Path) {
+    browser
+        .wait_until(
+            "the model in the viewer",
+            Duration::from_secs(60),
+            "return document.getElementById('viewport').dataset.loaded",
+        )
+        .await;
+    let loaded = browser
+        .eval(
+            "const v = document.getElementById('viewport'); \
+             return [v.dataset.loaded, Number(v.dataset.triangles || 0), \
+                     document.getElementById('job-state').textContent]",
+            vec![],
+        )
+        .await;
+    assert_eq!(loaded[0], "true", "{loaded}");
+    assert!(loaded[1].as_f64().unwrap() > 1000.0, "{loaded}");
+    assert_eq!(loaded[2], "succeeded", "{loaded}");
+    // The renderer draws continuously; a frame after the load is the model's.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let canvas = browser.find("#viewport canvas").await;
+    let drawn = canvas.screenshot().await.unwrap();
+    std::fs::write(shots.join("viewer-canvas.png"), &drawn).unwrap();
+    let background = [0xdd, 0xe2, 0xe8];
+    let shown = share_not_background(&drawn, background, 24);
+    browser.click("#show-box").await;
+    browser.click("#show-ground").await;
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let bare = canvas.screenshot().await.unwrap();
+    let bare_share = share_not_background(&bare, background, 24);
+    println!("canvas not background: {shown:.3} with the box and ground, {bare_share:.3} without");
+    assert!(shown > 0.05, "the model covers {shown:.3} of the canvas");
+    assert!(bare_share > 0.02, "the model alone covers {bare_share:.3}");
+    assert_ne!(drawn, bare, "the toggles change the picture");
+    browser.click("#show-box").await;
+    browser.click("#show-ground").await;
+
+    let masks = browser
+        .eval(
+            "const s = document.getElementById('mask-scrub'); \
+             s.value = String(Math.min(3, Number(s.max))); s.dispatchEvent(new Event('input')); \
+             return Number(s.max) + 1",
+            vec![],
+        )
+        .await;
+    assert!(masks.as_u64().unwrap() >= 20, "{masks} masks in the strip");
+    let label = browser
+        .wait_until(
+            "a mask over its frame",
+            Duration::from_secs(20),
+            "const m = document.getElementById('mask-image'); \
+             const f = document.getElementById('frame-image'); \
+             return m.complete && m.naturalWidth > 0 && f.complete && f.naturalWidth > 0 \
+               ? document.getElementById('mask-label').textContent : null",
+        )
+        .await;
+    assert!(label.as_str().unwrap().contains("4 of"), "{label}");
+
+    let links = browser
+        .eval(
+            "return Array.from(document.querySelectorAll('#downloads a')).map((a) => [a.textContent, a.href])",
+            vec![],
+        )
+        .await;
+    let links: Vec<(String, String)> = serde_json::from_value(links).unwrap();
+    let names: Vec<&str> = links.iter().map(|(n, _)| n.as_str()).collect();
+    for name in ["mesh.glb", "mesh.usdz", "masks.zip", "box.json"] {
+        assert!(names.contains(&name), "{name} in {names:?}");
     }
-    println!("viewer screenshots in {}", out.display());
+    assert!(
+        links.iter().all(|(_, href)| href.contains("signature=")),
+        "signed links: {links:?}"
+    );
+    std::fs::write(
+        shots.join("viewer.png"),
+        browser.client.screenshot().await.unwrap(),
+    )
+    .unwrap();
+    let errors = browser.errors().await;
+    assert!(errors.is_empty(), "browser errors: {errors:?}");
+    println!("viewer screenshots in {}", shots.display());
 }
 
 #[tokio::test]

@@ -14,4 +14,5 @@ mod reconstruct;
 mod run;
 mod scale;
 mod sfm;
+mod webdriver;
 mod workspace;

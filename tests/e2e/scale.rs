@@ -82,7 +82,8 @@ impl ScaleStores {
 async fn server_and_workers_on_postgres_and_s3() {
     let stores = ScaleStores::new("server_and_workers_on_postgres_and_s3").await;
     let dir = tempfile::tempdir().unwrap();
-    let env = stores.env.clone();
+    let mut env = stores.env.clone();
+    env.push(("AUTORECON_PRESIGNED_LINKS".into(), "true".into()));
     let service = Service::start_in(dir, env, "server");
     let workers: Vec<Process> = (0..2)
         .map(|i| service.spawn_worker(&format!("worker-{i}")))
@@ -123,22 +124,68 @@ async fn server_and_workers_on_postgres_and_s3() {
         stages.len() >= 4,
         "the stream saw the stages go by: {stages:?}"
     );
+    // Every step of the job's history, in order, from a replay after its end; the live
+    // stream's steps are the same ones.
+    let replayed = service
+        .client
+        .get(service.url(&format!("/v1/jobs/{}/events", ids[0])))
+        .bearer_auth(&service.key)
+        .header("last-event-id", "0")
+        .send()
+        .await
+        .unwrap();
+    let replayed = crate::browser::read_events(replayed).await;
+    let steps = |events: &[(String, String, Value)]| -> Vec<Value> {
+        events
+            .iter()
+            .filter(|(e, ..)| e == "transition")
+            .map(|(_, _, step)| step.clone())
+            .collect()
+    };
+    let history = steps(&replayed);
+    let started: Vec<&str> = history
+        .iter()
+        .filter(|step| step["message"] == "stage started")
+        .map(|step| step["stage"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        started,
+        [
+            "ingest",
+            "sfm",
+            "features",
+            "decompose",
+            "reconstruct",
+            "extract",
+            "package"
+        ],
+        "{history:?}"
+    );
+    let live = steps(&events);
+    assert!(
+        live.len() >= 7 && live[..] == history[history.len() - live.len()..],
+        "the live stream's steps are the history's: {live:?}"
+    );
     let preview = good["artifacts"]
         .as_array()
         .unwrap()
         .iter()
         .find(|a| a["name"] == "preview.png")
         .unwrap_or_else(|| panic!("no preview: {good}"));
-    let image = reqwest::get(service.url(preview["url"].as_str().unwrap()))
-        .await
-        .unwrap();
-    assert_eq!(image.status(), StatusCode::OK, "a signed link from S3");
-    assert_eq!(image.headers()["content-type"], "image/png");
+    // A presigned URL: straight from the store, without the server or a header.
+    let url = preview["url"].as_str().unwrap();
     assert!(
-        image.headers()["content-disposition"]
-            .to_str()
-            .unwrap()
-            .starts_with("inline")
+        url.starts_with(&format!(
+            "{}/{}/artifacts/jobs/",
+            stores.endpoint, stores.bucket
+        )) && url.contains("X-Amz-Signature="),
+        "{url}"
+    );
+    let image = reqwest::get(url).await.unwrap();
+    assert_eq!(image.status(), StatusCode::OK, "a presigned URL of S3");
+    assert!(
+        url.contains("response-content-disposition=inline"),
+        "signed with the disposition the server gives: {url}"
     );
     assert_eq!(
         image.bytes().await.unwrap().len() as u64,

@@ -80,7 +80,7 @@ struct Inner {
 enum Backend {
     /// The local filesystem, kept so that object paths can be mapped to files.
     Local(LocalFileSystem),
-    S3,
+    S3(s3::S3Signer),
     Memory,
 }
 

@@ -3,9 +3,12 @@
 use std::fmt;
 use std::sync::Arc;
 
+use std::time::Duration;
+
 use object_store::ObjectStore;
-use object_store::aws::{AmazonS3Builder, AmazonS3ConfigKey};
+use object_store::aws::{AmazonS3, AmazonS3Builder, AmazonS3ConfigKey};
 use object_store::prefix::PrefixStore;
+use object_store::signer::{Method, SignedUrlOptions, Signer};
 
 use crate::key::{parse_path, validate_key};
 use crate::store_url::redact_url;
@@ -99,11 +102,11 @@ impl ArtifactStore {
             // MinIO, moto and friends serve buckets under the endpoint's path.
             builder = builder.with_virtual_hosted_style_request(false);
         }
-        let s3 = builder.build().map_err(ArtifactError::Store)?;
+        let s3 = Arc::new(builder.build().map_err(ArtifactError::Store)?);
         let store: Arc<dyn ObjectStore> = if prefix.is_empty() {
-            Arc::new(s3)
+            s3.clone()
         } else {
-            Arc::new(PrefixStore::new(s3, parse_path(prefix)?))
+            Arc::new(PrefixStore::new(s3.clone(), parse_path(prefix)?))
         };
         let mut description = format!("s3://{bucket}");
         if !prefix.is_empty() {
@@ -113,6 +116,52 @@ impl ArtifactStore {
         if let Some(endpoint) = endpoint {
             description.push_str(&format!(" (endpoint {})", redact_url(endpoint)));
         }
-        Ok(Self::new(store, Backend::S3, description))
+        let signer = S3Signer {
+            s3,
+            prefix: prefix.to_string(),
+        };
+        Ok(Self::new(store, Backend::S3(signer), description))
     }
+
+    /// A presigned `GET` URL of `key` that works for `expires_in` without credentials, when
+    /// the store is S3; `None` for other stores. The answer carries `content_type` and
+    /// `content_disposition` (S3's `response-content-*` parameters, signed with the rest).
+    pub async fn presigned_get(
+        &self,
+        key: &str,
+        expires_in: Duration,
+        content_type: &str,
+        content_disposition: &str,
+    ) -> Result<Option<url::Url>, ArtifactError> {
+        let Backend::S3(signer) = &self.inner.backend else {
+            return Ok(None);
+        };
+        validate_key(key)?;
+        let path = if signer.prefix.is_empty() {
+            parse_path(key)?
+        } else {
+            parse_path(&format!("{}/{key}", signer.prefix))?
+        };
+        let options = SignedUrlOptions::default().with_query([
+            ("response-content-type", content_type),
+            ("response-content-disposition", content_disposition),
+        ]);
+        let url = signer
+            .s3
+            .signed_url_opts(Method::GET, &path, expires_in, &options)
+            .await
+            .map_err(ArtifactError::Store)?;
+        Ok(Some(url))
+    }
+
+    /// Whether the store can hand out presigned URLs.
+    pub fn can_presign(&self) -> bool {
+        matches!(self.inner.backend, Backend::S3(_))
+    }
+}
+
+/// What presigning needs: the bucket's own client and the store's key prefix.
+pub(crate) struct S3Signer {
+    s3: Arc<AmazonS3>,
+    prefix: String,
 }

@@ -122,6 +122,50 @@ async fn s3_round_trip() {
             .is_empty()
     );
 
+    // A presigned URL reads the object without credentials, with the answer's headers signed in.
+    let url = store
+        .presigned_get(
+            "jobs/j/report.json",
+            std::time::Duration::from_secs(60),
+            "application/json",
+            "attachment; filename=\"report.json\"",
+        )
+        .await
+        .unwrap()
+        .expect("s3 presigns");
+    assert!(
+        url.as_str().starts_with(&format!(
+            "{endpoint}/{bucket}/deploy/artifacts/jobs/j/report.json?"
+        )),
+        "{url}"
+    );
+    // S3 answers with these; moto, the test server, ignores them, so they are checked as sent.
+    let query: Vec<(String, String)> = url.query_pairs().into_owned().collect();
+    for (name, value) in [
+        ("response-content-type", "application/json"),
+        (
+            "response-content-disposition",
+            "attachment; filename=\"report.json\"",
+        ),
+    ] {
+        assert!(
+            query.iter().any(|(n, v)| n == name && v == value),
+            "{name} in {url}"
+        );
+    }
+    assert!(query.iter().any(|(n, _)| n == "X-Amz-Signature"), "{url}");
+    let fetched = reqwest::get(url.clone()).await.unwrap();
+    assert_eq!(fetched.status(), reqwest::StatusCode::OK);
+    assert_eq!(fetched.bytes().await.unwrap(), &b"{\"ok\":true}"[..]);
+    assert!(store.can_presign());
+    assert!(
+        store
+            .presigned_get("../x", std::time::Duration::from_secs(60), "a/b", "inline")
+            .await
+            .is_err(),
+        "keys are checked as for every other call"
+    );
+
     // Directories, listing relative to the prefix, downloads.
     let stage = dir.path().join("stage");
     std::fs::create_dir_all(stage.join("images")).unwrap();

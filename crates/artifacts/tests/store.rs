@@ -57,6 +57,17 @@ async fn put_get_head_list_delete() {
             .put_bytes("jobs/ab/other", Bytes::from_static(b"x"))
             .await
             .unwrap();
+        assert!(!store.can_presign(), "{what}");
+        let presigned = store
+            .presigned_get(
+                "jobs/ab/other",
+                std::time::Duration::from_secs(60),
+                "text/plain",
+                "inline",
+            )
+            .await
+            .unwrap();
+        assert_eq!(presigned, None, "only s3 presigns: {what}");
 
         assert_eq!(
             store.get_bytes("jobs/a/input/video.mp4").await.unwrap(),

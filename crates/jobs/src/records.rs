@@ -64,6 +64,8 @@ pub struct ArtifactRecord {
 /// One entry of a job's state history.
 #[derive(Debug, Clone)]
 pub struct JobEvent {
+    /// Increases with every entry of the store, so that a reader can ask for what came after.
+    pub id: i64,
     pub at: i64,
     pub state: api::JobState,
     pub stage: Option<api::Stage>,
@@ -415,10 +417,17 @@ impl JobStore {
 
     /// The state history of a job, oldest first.
     pub async fn events(&self, job_id: &str) -> Result<Vec<JobEvent>> {
+        self.events_after(job_id, 0).await
+    }
+
+    /// The entries of a job's state history after the one with id `after`, oldest first.
+    pub async fn events_after(&self, job_id: &str, after: i64) -> Result<Vec<JobEvent>> {
         let rows = sqlx::query(
-            "SELECT at, state, stage, message, worker FROM job_events WHERE job_id = $1 ORDER BY id",
+            "SELECT id, at, state, stage, message, worker FROM job_events \
+             WHERE job_id = $1 AND id > $2 ORDER BY id",
         )
         .bind(job_id)
+        .bind(after)
         .fetch_all(&self.pool)
         .await?;
         rows.iter()
@@ -426,6 +435,7 @@ impl JobStore {
                 let state: String = row.try_get("state")?;
                 let stage: Option<String> = row.try_get("stage")?;
                 Ok(JobEvent {
+                    id: row.try_get("id")?,
                     at: row.try_get("at")?,
                     state: api::JobState::parse(&state)
                         .ok_or_else(|| StoreError::Corrupt(format!("job state {state:?}")))?,

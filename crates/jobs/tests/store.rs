@@ -241,6 +241,15 @@ async fn claim_run_and_finish_with_webhook_outbox(store: JobStore) {
     let states: Vec<_> = events.iter().map(|e| e.state).collect();
     assert_eq!(states.first(), Some(&api::JobState::Queued));
     assert_eq!(states.last(), Some(&api::JobState::Succeeded));
+    assert!(
+        events
+            .windows(2)
+            .all(|w| w[0].id < w[1].id && w[0].at <= w[1].at)
+    );
+    let later = store.events_after(id, events[1].id).await.unwrap();
+    let later_ids: Vec<i64> = later.iter().map(|e| e.id).collect();
+    let expected: Vec<i64> = events[2..].iter().map(|e| e.id).collect();
+    assert_eq!(later_ids, expected, "what came after the second entry");
 }
 
 async fn expired_lease_is_taken_over_and_attempts_are_bounded(store: JobStore) {
