@@ -378,24 +378,12 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
         &shots,
     )
     .await;
-    // Progress only moves forward and every stage says what it is doing.
-    let mut seen = Vec::<(String, f64, String)>::new();
-    let deadline = Instant::now() + Duration::from_secs(600);
-    let job = loop {
-        let job = service.get_json(&format!("/v1/jobs/{id}")).await;
-        if job["state"] == "succeeded" || job["state"] == "failed" {
-            break job;
-        }
-        if let (Some(stage), Some(p), Some(m)) = (
-            job["stage"].as_str(),
-            job["progress"].as_f64(),
-            job["message"].as_str(),
-        ) {
-            seen.push((stage.to_string(), p, m.to_string()));
-        }
-        assert!(Instant::now() < deadline, "the job did not finish: {job}");
-        tokio::time::sleep(Duration::from_millis(300)).await;
-    };
+    // Over the API as on the page, from the upload on.
+    let (api, ()) = tokio::join!(
+        follow_over_the_api(&service, &id),
+        the_viewer_page_follows_the_job_live(&browser, &shots)
+    );
+    let (job, seen) = api;
     assert_eq!(job["state"], "succeeded", "{job}");
     let backwards: Vec<_> = seen.windows(2).filter(|w| w[1].1 < w[0].1 - 1e-9).collect();
     assert!(backwards.is_empty(), "progress went back: {backwards:?}");
@@ -528,10 +516,31 @@ async fn an_uploaded_capture_comes_back_as_every_artifact_and_scores_against_its
     browser.close().await;
 }
 
+/// The job polled until it has finished, and every (stage, progress, message) seen on the way.
+async fn follow_over_the_api(service: &Service, id: &str) -> (Value, Vec<(String, f64, String)>) {
+    let mut seen = Vec::<(String, f64, String)>::new();
+    let deadline = Instant::now() + Duration::from_secs(600);
+    loop {
+        let job = service.get_json(&format!("/v1/jobs/{id}")).await;
+        if job["state"] == "succeeded" || job["state"] == "failed" {
+            return (job, seen);
+        }
+        if let (Some(stage), Some(p), Some(m)) = (
+            job["stage"].as_str(),
+            job["progress"].as_f64(),
+            job["message"].as_str(),
+        ) {
+            seen.push((stage.to_string(), p, m.to_string()));
+        }
+        assert!(Instant::now() < deadline, "the job did not finish: {job}");
+        tokio::time::sleep(Duration::from_millis(300)).await;
+    }
+}
+
 /// The page at `/` in headless Chromium, as a person uses it: the key pasted, the video
 /// chosen with the `preview` preset and `options` as more options, the upload's progress
-/// bar (on a throttled connection, so that it is seen between its ends), and the new job's
-/// live stage and progress. Screenshots `viewer-uploading.png` and `viewer-progress.png`.
+/// bar (on a throttled connection, so that it is seen between its ends), and the new job
+/// opened. Screenshot `viewer-uploading.png`.
 async fn upload_from_the_viewer_page(
     browser: &Browser,
     service: &Service,
@@ -641,6 +650,12 @@ async fn upload_from_the_viewer_page(
             &format!("return document.getElementById('job-title').textContent === 'Job {id}'"),
         )
         .await;
+    id
+}
+
+/// The page following the job it opened, from the events stream: its stage and progress
+/// shown and then moving on by themselves. Screenshot `viewer-progress.png`.
+async fn the_viewer_page_follows_the_job_live(browser: &Browser, shots: &std::path::Path) {
     let live = browser
         .wait_until(
             "the job's live stage and progress",
@@ -650,7 +665,20 @@ async fn upload_from_the_viewer_page(
              return p > 0 && stage ? [stage, p] : null",
         )
         .await;
-    println!("the page shows {live} live");
+    // It moves on by itself, from the events stream, to later stages.
+    let later = browser
+        .wait_until(
+            "the job's progress to move on live",
+            Duration::from_secs(300),
+            &format!(
+                "const p = Number(document.getElementById('job-progress').value); \
+                 const stage = document.getElementById('job-stage').textContent; \
+                 return p >= {} + 0.2 && stage !== {} ? [stage, p] : null",
+                live[1], live[0]
+            ),
+        )
+        .await;
+    println!("the page shows {live}, then {later}, live");
     std::fs::write(
         shots.join("viewer-progress.png"),
         browser.client.screenshot().await.unwrap(),
@@ -659,9 +687,8 @@ async fn upload_from_the_viewer_page(
     let errors = browser.errors().await;
     assert!(
         errors.is_empty(),
-        "browser errors while uploading: {errors:?}"
+        "browser errors while following the job: {errors:?}"
     );
-    id
 }
 
 /// The same page once the job it follows has succeeded: the model drawn in its canvas (a
