@@ -110,14 +110,18 @@ def main():
             server.wait()
     by_change = {}
     for stream in streams:
-        for change, at, _ in stream:
-            by_change.setdefault(change, []).append(at - change / 1000)
+        for change, at, kind in stream:
+            by_change.setdefault((kind, change), []).append(at - change / 1000)
     complete = [c for c, lags in by_change.items() if len(lags) == args.clients]
     lags = [lag for c in complete for lag in by_change[c]]
     worst = [max(by_change[c]) for c in complete]
     ended = sum(1 for s in streams if s and s[-1][2] == "end")
     print(f"clients {args.clients}, ended with the job {ended}, wall {time.time() - started:.1f} s")
-    print(f"changes seen by every client {len(complete)} of {len(by_change)}")
+    steps = sum(1 for kind, _ in complete if kind == "transition")
+    print(
+        f"changes seen by every client {len(complete)} of {len(by_change)} "
+        f"({steps} of them steps of the job's history)"
+    )
     if lags:
         print(
             "delay from change to client: median {:.3f} s, p99 {:.3f} s, max {:.3f} s; "

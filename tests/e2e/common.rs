@@ -13,6 +13,17 @@ use serde_json::Value;
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_autorecon");
 
+/// The pipeline's stages in the order a job runs them.
+pub const STAGES: [&str; 7] = [
+    "ingest",
+    "sfm",
+    "features",
+    "decompose",
+    "reconstruct",
+    "extract",
+    "package",
+];
+
 /// A one-shot `autorecon` command, with no model weights folder (the built-in checkpoint and
 /// the colour backend are what runs).
 pub fn autorecon(args: &[&str]) -> std::process::Output {

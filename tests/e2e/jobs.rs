@@ -108,15 +108,7 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
         .unwrap();
     assert_eq!(
         report["stages_run"],
-        serde_json::json!([
-            "ingest",
-            "sfm",
-            "features",
-            "decompose",
-            "reconstruct",
-            "extract",
-            "package"
-        ])
+        serde_json::json!(crate::common::STAGES)
     );
     assert_eq!(report["reconstruct"]["preset"], "preview");
     assert_eq!(report["reconstruct"]["iterations"], 60);

@@ -148,19 +148,7 @@ async fn server_and_workers_on_postgres_and_s3() {
         .filter(|step| step["message"] == "stage started")
         .map(|step| step["stage"].as_str().unwrap())
         .collect();
-    assert_eq!(
-        started,
-        [
-            "ingest",
-            "sfm",
-            "features",
-            "decompose",
-            "reconstruct",
-            "extract",
-            "package"
-        ],
-        "{history:?}"
-    );
+    assert_eq!(started, crate::common::STAGES, "{history:?}");
     let live = steps(&events);
     assert!(
         live.len() >= 7 && live[..] == history[history.len() - live.len()..],

@@ -176,6 +176,18 @@ impl Drop for Browser {
     }
 }
 
+/// The URL of one of ChromeDriver's own commands of a session.
+fn session_command(
+    base_url: &url::Url,
+    session_id: Option<&str>,
+    command: &str,
+) -> Result<url::Url, url::ParseError> {
+    base_url.join(&format!(
+        "session/{}/{command}",
+        session_id.unwrap_or_default()
+    ))
+}
+
 /// ChromeDriver's log command (`goog:loggingPrefs`), which the W3C protocol lacks.
 #[derive(Debug)]
 struct BrowserLog;
@@ -186,10 +198,7 @@ impl WebDriverCompatibleCommand for BrowserLog {
         base_url: &url::Url,
         session_id: Option<&str>,
     ) -> Result<url::Url, url::ParseError> {
-        base_url.join(&format!(
-            "session/{}/se/log",
-            session_id.unwrap_or_default()
-        ))
+        session_command(base_url, session_id, "se/log")
     }
 
     fn method_and_body(&self, _: &url::Url) -> (http::Method, Option<String>) {
@@ -200,8 +209,8 @@ impl WebDriverCompatibleCommand for BrowserLog {
     }
 }
 
-/// The share of an RGBA image's pixels farther than `tolerance` (summed over channels) from
-/// `background`.
+/// The share of a PNG's pixels farther than `tolerance` (summed over the colour channels)
+/// from `background`.
 pub fn share_not_background(png: &[u8], background: [u8; 3], tolerance: u32) -> f64 {
     let image = image::load_from_memory(png)
         .expect("a PNG screenshot")
@@ -229,10 +238,7 @@ impl WebDriverCompatibleCommand for NetworkConditions {
         base_url: &url::Url,
         session_id: Option<&str>,
     ) -> Result<url::Url, url::ParseError> {
-        base_url.join(&format!(
-            "session/{}/chromium/network_conditions",
-            session_id.unwrap_or_default()
-        ))
+        session_command(base_url, session_id, "chromium/network_conditions")
     }
 
     fn method_and_body(&self, _: &url::Url) -> (http::Method, Option<String>) {
