@@ -81,7 +81,7 @@ struct Seen {
 }
 
 impl Seen {
-    fn of(job: &api::Job) -> Self {
+    fn of(job: &autorecon_jobs::JobRecord) -> Self {
         Self {
             state: job.state,
             stage: job.stage,
@@ -145,34 +145,41 @@ async fn watch_job(state: AppState, job_id: String, sender: watch::Sender<Snapsh
             sender.send_replace(Snapshot::Gone);
             break;
         };
-        let (artifacts, entries) = match tokio::try_join!(
-            state.store.artifacts(&job_id),
-            state.store.events_after(&job_id, last_entry)
-        ) {
-            Ok(read) => read,
+        let entries = match state.store.events_after(&job_id, last_entry).await {
+            Ok(entries) => entries,
             Err(err) => {
-                tracing::warn!(job_id = %job_id, error = %err, "cannot read a job's artifacts or history for its events");
+                tracing::warn!(job_id = %job_id, error = %err, "cannot read a job's history for its events");
                 continue;
             }
         };
-        let grew = !entries.is_empty();
+        let now = Seen::of(&record);
+        let terminal = record.state.is_terminal();
+        if entries.is_empty() && seen.as_ref() == Some(&now) {
+            if terminal {
+                break;
+            }
+            continue;
+        }
+        // Something changed: only now are the artifacts read and the links signed.
+        let artifacts = match state.store.artifacts(&job_id).await {
+            Ok(artifacts) => artifacts,
+            Err(err) => {
+                tracing::warn!(job_id = %job_id, error = %err, "cannot read a job's artifacts for its events");
+                continue;
+            }
+        };
         if let Some(last) = entries.last() {
             last_entry = last.id;
         }
-        if grew {
+        if !entries.is_empty() {
             Arc::make_mut(&mut history).extend(entries.into_iter().map(Step::of));
         }
-        let job = state.api_job(&record, &artifacts).await;
-        let now = Seen::of(&job);
-        let terminal = job.state.is_terminal();
-        if grew || seen.as_ref() != Some(&now) {
-            seen = Some(now);
-            sender.send_replace(Snapshot::Job {
-                job: Arc::new(job),
-                updated_ms: record.updated_at,
-                history: history.clone(),
-            });
-        }
+        seen = Some(now);
+        sender.send_replace(Snapshot::Job {
+            job: Arc::new(state.api_job(&record, &artifacts).await),
+            updated_ms: record.updated_at,
+            history: history.clone(),
+        });
         if terminal {
             break;
         }
