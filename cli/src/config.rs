@@ -63,6 +63,9 @@ pub struct Config {
     pub models_dir: Option<PathBuf>,
     /// Jobs run at once by the in-process worker pool of `serve`.
     pub workers: u32,
+    /// What workers train on: `auto` (a hardware GPU if there is one, else the CPU), `cpu`
+    /// or `gpu` (a software adapter such as lavapipe when there is no hardware one).
+    pub device: autorecon_pipeline::DeviceChoice,
     pub log_format: LogFormat,
 }
 
@@ -110,6 +113,7 @@ const FIELDS: &[&str] = &[
     "work_dir",
     "models_dir",
     "workers",
+    "device",
     "log_format",
 ];
 
@@ -144,6 +148,7 @@ impl Default for Config {
             work_dir: None,
             models_dir: None,
             workers: 1,
+            device: autorecon_pipeline::DeviceChoice::Auto,
             log_format: LogFormat::Text,
         }
     }

@@ -169,6 +169,10 @@ enum Command {
         /// colour edges (0: the rendered contour); the model's setting by default.
         #[arg(long)]
         mask_refine_radius: Option<usize>,
+        /// Cells of the SDF grid across the domain (16 to 1024); the model's setting by
+        /// default.
+        #[arg(long, value_parser = clap::value_parser!(u16).range(16..=1024))]
+        mesh_resolution: Option<u16>,
         /// Most faces of the exported models (mesh.glb, mesh.obj, mesh.usdz).
         #[arg(long, default_value_t = autorecon_pipeline::asset::DEFAULT_TARGET_FACES)]
         target_faces: usize,
@@ -515,6 +519,7 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
             reconstruct_dir,
             out,
             mask_refine_radius,
+            mesh_resolution,
             target_faces,
             texture_format,
             hold_out_every,
@@ -527,7 +532,13 @@ async fn run(cli: Cli) -> anyhow::Result<()> {
                 hold_out_every,
             };
             tokio::task::spawn_blocking(move || {
-                science::extract(&reconstruct_dir, &out, mask_refine_radius, &export)
+                science::extract(
+                    &reconstruct_dir,
+                    &out,
+                    mask_refine_radius,
+                    mesh_resolution.map(usize::from),
+                    &export,
+                )
             })
             .await?
         }
@@ -926,6 +937,16 @@ fn check_worker_tools() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Opens the device `choice` asks for and says which it is: `auto` without a GPU is the CPU,
+/// `gpu` without any adapter an error.
+fn open_device(
+    choice: autorecon_pipeline::DeviceChoice,
+) -> anyhow::Result<autorecon_pipeline::DeviceReport> {
+    let compute = autorecon_pipeline::Compute::select(choice)
+        .with_context(|| format!("cannot open the device AUTORECON_DEVICE={choice} asks for"))?;
+    Ok(compute.report(choice))
+}
+
 /// Each stage runs in a child process of this binary (`autorecon run-stage`), so that cancel,
 /// shutdown and the stage time limit can stop it wherever it is.
 #[cfg(feature = "worker")]
@@ -937,6 +958,7 @@ fn worker_config(config: &Config) -> anyhow::Result<autorecon_worker::WorkerConf
     worker.checkpoint_interval = Config::seconds(config.checkpoint_seconds);
     worker.stage_timeout = Config::seconds(config.stage_timeout_seconds);
     worker.models_dir = config.models_dir();
+    worker.device = open_device(config.device)?;
     let program = std::env::current_exe().context("cannot find this program to run stages")?;
     let log_format = match config.log_format {
         LogFormat::Json => "json",

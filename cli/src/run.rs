@@ -196,6 +196,7 @@ fn run_stages(
     progress: &mut dyn RunProgress,
 ) -> anyhow::Result<RunSummary> {
     let started = Instant::now();
+    let device = crate::open_device(pipeline::DeviceChoice::from_env()?)?;
     let (kind, input) = input_kind(input, work)?;
     let job_id = out
         .file_name()
@@ -218,6 +219,7 @@ fn run_stages(
             known_cameras: None,
             models_dir,
             checkpoint_interval: pipeline::DEFAULT_CHECKPOINT_INTERVAL,
+            device: &device,
             hold_out_every,
         };
         let measured = reset_peak_rss();

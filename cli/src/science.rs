@@ -353,6 +353,7 @@ pub fn reconstruct(
         seed,
         train_config,
         checkpoint_dir: Some(out.join("checkpoint")),
+        compute: open_compute()?,
         ..Default::default()
     };
     let mut progress = TerminalProgress::new();
@@ -385,6 +386,7 @@ pub fn extract(
     reconstruct_dir: &Path,
     out: &Path,
     mask_refine_radius: Option<usize>,
+    mesh_resolution: Option<usize>,
     export: &autorecon_pipeline::asset::ExportOptions,
 ) -> anyhow::Result<()> {
     let model = reconstruct_dir.join(autorecon_pipeline::reconstruct::MODEL_FILE);
@@ -404,7 +406,9 @@ pub fn extract(
         reconstruct_dir,
         out,
         refinement,
+        mesh_resolution,
         export,
+        &open_compute()?,
         &mut progress,
     )
     .map_err(stage_error)?;
@@ -422,4 +426,11 @@ fn stage_error(err: StageError) -> anyhow::Error {
         StageError::Input { code, message } => anyhow::anyhow!("{}: {message}", code.as_str()),
         other => anyhow::Error::new(other),
     }
+}
+
+/// The device `AUTORECON_DEVICE` asks for (`auto` when unset), for the mesh's SDF grid.
+fn open_compute() -> anyhow::Result<autorecon_pipeline::Compute> {
+    let choice = autorecon_pipeline::DeviceChoice::from_env()?;
+    autorecon_pipeline::Compute::select(choice)
+        .with_context(|| format!("cannot open the device AUTORECON_DEVICE={choice} asks for"))
 }

@@ -47,6 +47,7 @@ pub async fn serve(
     }
     let counts = state.store.count_by_state().await?;
     let stages = state.store.stage_durations().await?;
+    let workers = state.store.live_workers().await?;
     let mut out = String::new();
     let _ = writeln!(out, "# HELP autorecon_jobs Jobs by state.");
     let _ = writeln!(out, "# TYPE autorecon_jobs gauge");
@@ -100,6 +101,23 @@ pub async fn serve(
     }
     let _ = writeln!(
         out,
+        "# HELP autorecon_worker_device Live workers (seen in the last 90 s), one series each, \
+         labelled with the device it trains on."
+    );
+    let _ = writeln!(out, "# TYPE autorecon_worker_device gauge");
+    for worker in &workers {
+        let _ = writeln!(
+            out,
+            "autorecon_worker_device{{worker=\"{}\",device=\"{}\",adapter=\"{}\",backend=\"{}\",type=\"{}\"}} 1",
+            label(&worker.worker),
+            label(&worker.device),
+            label(worker.adapter.as_deref().unwrap_or("")),
+            label(worker.backend.as_deref().unwrap_or("")),
+            label(worker.device_type.as_deref().unwrap_or("")),
+        );
+    }
+    let _ = writeln!(
+        out,
         "# HELP autorecon_upload_bytes_total Bytes of accepted uploads received by this process."
     );
     let _ = writeln!(out, "# TYPE autorecon_upload_bytes_total counter");
@@ -124,4 +142,23 @@ pub async fn serve(
         HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
     );
     Ok(response)
+}
+
+/// A label value in the text format: backslash, double quote and line feed escaped.
+fn label(value: &str) -> String {
+    value
+        .replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::label;
+
+    #[test]
+    fn label_values_are_escaped() {
+        assert_eq!(label(r#"a "b" \ c"#), r#"a \"b\" \\ c"#);
+        assert_eq!(label("two\nlines"), "two\\nlines");
+    }
 }

@@ -723,3 +723,72 @@ async fn a_full_disk_answers_507_keeps_nothing_and_recovers() {
     let accepted = service.upload("video", &video, None).await;
     assert_eq!(accepted.status(), reqwest::StatusCode::CREATED);
 }
+
+#[tokio::test]
+async fn a_worker_asked_for_a_device_it_cannot_have_stops_at_start_with_the_reason() {
+    let service = crate::common::Service::start("server", &[]);
+    let data = service.data().display().to_string();
+    // A Vulkan loader pointed at a driver list that does not exist finds no adapter.
+    let no_driver = "/nonexistent/vulkan-icd.json";
+    for (device, icd, reason) in [
+        ("cuda", None, "`auto`, `cpu`, `gpu`"),
+        ("gpu", Some(no_driver), "no gpu adapter was found"),
+    ] {
+        let mut command = Command::new("timeout");
+        command
+            .arg("60")
+            .arg(BIN)
+            .args(["worker", "--data-dir", &data])
+            .envs(service.env.iter().cloned())
+            .env("AUTORECON_DEVICE", device);
+        if let Some(icd) = icd {
+            command
+                .env("VK_ICD_FILENAMES", icd)
+                .env("VK_DRIVER_FILES", icd);
+        }
+        let output = command.output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            output.status.code().is_some_and(|c| c != 0 && c != 124),
+            "AUTORECON_DEVICE={device}: {:?}: {stderr}",
+            output.status
+        );
+        assert!(
+            stderr.contains(reason),
+            "AUTORECON_DEVICE={device}: {stderr}"
+        );
+    }
+    // `auto` without an adapter is the CPU: the worker starts, and /metrics lists it so.
+    let mut env = service.env.clone();
+    env.extend([
+        ("AUTORECON_DEVICE".to_string(), "auto".to_string()),
+        ("VK_ICD_FILENAMES".to_string(), no_driver.to_string()),
+        ("VK_DRIVER_FILES".to_string(), no_driver.to_string()),
+    ]);
+    let _worker = crate::common::Process::spawn(
+        "worker-auto",
+        &["worker", "--data-dir", &data],
+        service.data(),
+        &env,
+    );
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let metrics = service.get("/metrics").await.text().await.unwrap();
+        let line = metrics
+            .lines()
+            .find(|l| l.starts_with("autorecon_worker_device{"))
+            .map(str::to_owned);
+        if let Some(line) = line {
+            assert!(
+                line.contains("device=\"cpu\"") && line.contains("adapter=\"\""),
+                "{line}"
+            );
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "the worker never registered: {metrics}"
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}

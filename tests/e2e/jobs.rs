@@ -25,7 +25,15 @@ fn artifact_names(job: &Value) -> Vec<String> {
 #[tokio::test]
 async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() {
     let receiver = Receiver::start(&[200]).await;
-    let service = Service::start("serve", &[("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1")]);
+    // `gpu` takes the software adapter here (lavapipe): the worker opens it, registers it
+    // and the job's report names it.
+    let service = Service::start(
+        "serve",
+        &[
+            ("AUTORECON_WEBHOOK_ALLOW", "127.0.0.1"),
+            ("AUTORECON_DEVICE", "gpu"),
+        ],
+    );
     let clip = make_scene_video(service.data(), 3, 30);
     let options = format!(
         r#"{{"webhook_url":"{}","max_frames":24,"preset":"preview","iterations":60}}"#,
@@ -112,6 +120,12 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     );
     assert_eq!(report["reconstruct"]["preset"], "preview");
     assert_eq!(report["reconstruct"]["iterations"], 60);
+    let device = &report["reconstruct"]["device"];
+    assert_eq!(device["requested"], "gpu", "{device}");
+    assert_eq!(device["device"], "gpu", "{device}");
+    assert_eq!(device["adapter"]["backend"], "vulkan", "{device}");
+    assert!(!device["adapter"]["name"].as_str().unwrap().is_empty());
+    assert_eq!(report["reconstruct"]["trained_on"], "cpu");
     assert_eq!(report["reconstruct"]["masks"], registered);
     assert_eq!(report["decompose"]["backend"], "color");
     assert_eq!(report["decompose"]["method"], "transformer");
@@ -149,6 +163,19 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     );
     assert!(metrics.contains("autorecon_stage_duration_seconds_count{stage=\"sfm\"} 1"));
     assert!(metrics.contains("autorecon_upload_bytes_total"));
+    let workers: Vec<&str> = metrics
+        .lines()
+        .filter(|l| l.starts_with("autorecon_worker_device{"))
+        .collect();
+    assert_eq!(workers.len(), 1, "{metrics}");
+    let adapter = device["adapter"]["name"].as_str().unwrap();
+    for label in [
+        "device=\"gpu\"".to_string(),
+        "backend=\"vulkan\"".to_string(),
+        format!("adapter=\"{adapter}\""),
+    ] {
+        assert!(workers[0].contains(&label), "{label} in {}", workers[0]);
+    }
     let openapi: Value = service.get_json("/v1/openapi.json").await;
     assert!(openapi["paths"]["/v1/jobs"]["post"].is_object());
     assert_eq!(service.get("/readyz").await.status(), StatusCode::OK);

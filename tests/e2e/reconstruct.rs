@@ -147,3 +147,72 @@ fn the_background_seen_through_a_handle_stays_out_of_the_masks() {
         .expect("the handle's hole is large enough to be scored");
     assert!(gap_iou >= 0.15, "gap IoU {gap_iou}: {scores}");
 }
+
+/// The mesh's SDF grid evaluated on the GPU path (`AUTORECON_DEVICE=gpu`: lavapipe here) gives
+/// the CPU's mesh, from the same trained model at the same grid resolution.
+#[test]
+fn the_gpu_s_sdf_grid_gives_the_cpu_s_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_, trained) = reconstruct_capture(dir.path(), &["--seed", "3"], true, 150);
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let mut meshes = Vec::new();
+    for device in ["cpu", "gpu"] {
+        let out = dir.path().join(format!("extract-{device}"));
+        let output = std::process::Command::new(crate::common::BIN)
+            .args([
+                "extract",
+                &s(&trained),
+                "--out",
+                &s(&out),
+                "--mesh-resolution",
+                "64",
+                "--target-faces",
+                "2000",
+            ])
+            .env("AUTORECON_MODELS_DIR", "/nonexistent-models")
+            .env("AUTORECON_DEVICE", device)
+            .output()
+            .unwrap();
+        assert!(
+            output.status.success(),
+            "extract on {device}: {}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let report: Value =
+            serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+        assert_eq!(report["sdf_grid_on"], device, "{report}");
+        let mesh = autorecon_geometry::ply::read_mesh(&out.join("mesh.ply")).unwrap();
+        assert!(
+            mesh.faces.len() > 500,
+            "{device}: {} faces",
+            mesh.faces.len()
+        );
+        meshes.push(mesh);
+    }
+    let (cpu, gpu) = (&meshes[0], &meshes[1]);
+    // Marching cubes on values equal to f32 rounding: the same triangles, vertices within a
+    // hair of each other.
+    let faces = (cpu.faces.len() as f64, gpu.faces.len() as f64);
+    assert!(
+        (faces.0 - faces.1).abs() <= 0.01 * faces.0,
+        "faces: cpu {} gpu {}",
+        faces.0,
+        faces.1
+    );
+    let index = autorecon_geometry::TriangleIndex::new(cpu);
+    let worst = gpu
+        .vertices
+        .iter()
+        .map(|v| index.distance(v))
+        .fold(0f64, f64::max);
+    let extent = cpu
+        .vertices
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), v| {
+            (lo.min(v.x), hi.max(v.x))
+        });
+    assert!(
+        worst <= 1e-3 * (extent.1 - extent.0),
+        "a gpu vertex is {worst} from the cpu mesh (extent {extent:?})"
+    );
+}

@@ -32,6 +32,7 @@ pub struct StageRequest {
     pub known_cameras: Option<PathBuf>,
     pub models_dir: PathBuf,
     pub checkpoint_interval: Duration,
+    pub device: pipeline::DeviceReport,
 }
 
 impl StageRequest {
@@ -51,6 +52,7 @@ impl StageRequest {
             known_cameras: self.known_cameras.as_deref(),
             models_dir: &self.models_dir,
             checkpoint_interval: self.checkpoint_interval,
+            device: &self.device,
             hold_out_every: 0,
         };
         pipeline::run_stage(self.stage, &ctx, progress)
@@ -311,6 +313,7 @@ mod tests {
             known_cameras: None,
             models_dir: dir.path().join("models"),
             checkpoint_interval: Duration::from_secs(60),
+            device: pipeline::DeviceReport::cpu(),
         };
         let mut input = serde_json::to_vec(&request).unwrap();
         input.push(b'\n');

@@ -26,7 +26,10 @@ use tokio_util::sync::CancellationToken;
 use autorecon_api::{ErrorCode, Stage};
 use autorecon_artifacts::ArtifactStore;
 use autorecon_jobs::layout::{checkpoint_prefix, known_cameras_key, stage_prefix};
-use autorecon_jobs::{ClaimedJob, Finish, HeartbeatOutcome, JobRecord, JobStore, NewArtifact};
+use autorecon_jobs::{
+    ClaimedJob, Finish, HeartbeatOutcome, JobRecord, JobStore, NewArtifact, WORKER_SEEN_INTERVAL,
+    WorkerDevice,
+};
 use autorecon_pipeline::{self as pipeline, StageError, StageOutput, StageProgress, StageTiming};
 
 use isolation::{ChildMessage, ParentMessage, StageRequest};
@@ -53,6 +56,8 @@ pub struct WorkerConfig {
     pub stage_timeout: Duration,
     /// How long a stage process asked to stop may take before it is killed.
     pub stop_grace: Duration,
+    /// The device its stages train on, as the worker opened it at start.
+    pub device: pipeline::DeviceReport,
 }
 
 /// Where a stage runs.
@@ -78,6 +83,7 @@ impl WorkerConfig {
             runner: StageRunner::InProcess,
             stage_timeout: Duration::from_secs(6 * 3600),
             stop_grace: Duration::from_secs(2),
+            device: pipeline::DeviceReport::cpu(),
         }
     }
 }
@@ -204,8 +210,26 @@ impl Worker {
             .await
             .with_context(|| format!("cannot create {}", self.config.work_dir.display()))?;
         self.remove_stale_work_dirs().await;
-        tracing::info!(worker = %self.config.id, "worker started");
+        let device = &self.config.device;
+        let adapter = device.adapter.as_ref();
+        tracing::info!(
+            worker = %self.config.id,
+            device = %device.device,
+            requested = %device.requested,
+            adapter = adapter.map(|a| a.name.as_str()),
+            backend = adapter.map(|a| a.backend.as_str()),
+            device_type = adapter.map(|a| a.device_type.as_str()),
+            "worker started"
+        );
+        self.register().await;
+        let mut last_seen = Instant::now();
         while !shutdown.is_cancelled() {
+            if last_seen.elapsed() >= WORKER_SEEN_INTERVAL {
+                last_seen = Instant::now();
+                if let Err(err) = self.store.worker_seen(&self.config.id).await {
+                    tracing::warn!(error = %err, "cannot mark the worker as seen");
+                }
+            }
             let claimed = match self.store.claim(&self.config.id, self.config.lease).await {
                 Ok(claimed) => claimed,
                 Err(err) => {
@@ -225,6 +249,23 @@ impl Worker {
         }
         tracing::info!(worker = %self.config.id, "worker stopped");
         Ok(())
+    }
+
+    /// Records this worker and its device for `/metrics`; a failure is logged, since the
+    /// worker can run jobs without it.
+    async fn register(&self) {
+        let device = &self.config.device;
+        let adapter = device.adapter.as_ref();
+        let worker = WorkerDevice {
+            worker: self.config.id.clone(),
+            device: device.device.clone(),
+            adapter: adapter.map(|a| a.name.clone()),
+            backend: adapter.map(|a| a.backend.clone()),
+            device_type: adapter.map(|a| a.device_type.clone()),
+        };
+        if let Err(err) = self.store.register_worker(&worker).await {
+            tracing::warn!(error = %err, "cannot register the worker's device");
+        }
     }
 
     /// Removes the scratch folders a worker killed mid-job left behind: those of jobs that
@@ -494,6 +535,7 @@ impl Worker {
             known_cameras: known_cameras.map(Path::to_path_buf),
             models_dir: self.config.models_dir.clone(),
             checkpoint_interval: self.config.checkpoint_interval,
+            device: self.config.device.clone(),
         };
         let result = match &self.config.runner {
             StageRunner::InProcess => tokio::task::spawn_blocking(move || {
@@ -685,6 +727,7 @@ async fn keep_lease(
     shutdown: CancellationToken,
     done: CancellationToken,
 ) {
+    let mut last_seen = Instant::now();
     loop {
         tokio::select! {
             _ = done.cancelled() => return,
@@ -707,6 +750,12 @@ async fn keep_lease(
                 return;
             }
             Err(err) => tracing::warn!(job_id = %job_id, error = %err, "heartbeat failed"),
+        }
+        if last_seen.elapsed() >= WORKER_SEEN_INTERVAL {
+            last_seen = Instant::now();
+            if let Err(err) = store.worker_seen(&worker).await {
+                tracing::warn!(error = %err, "cannot mark the worker as seen");
+            }
         }
     }
 }
@@ -912,6 +961,7 @@ mod tests {
             known_cameras: None,
             models_dir: work_dir.join("models"),
             checkpoint_interval: Duration::from_secs(60),
+            device: pipeline::DeviceReport::cpu(),
         }
     }
 

@@ -16,6 +16,7 @@ mod queue;
 mod records;
 #[cfg(feature = "testing")]
 pub mod testing;
+mod workers;
 
 use std::str::FromStr;
 use std::sync::Arc;
@@ -31,6 +32,7 @@ pub use queue::{CancelOutcome, ClaimedJob, Finish, HeartbeatOutcome, NewArtifact
 pub use records::{
     ArtifactRecord, Created, IdempotencyRecord, JobEvent, JobRecord, NewJob, format_time,
 };
+pub use workers::{WORKER_SEEN_INTERVAL, WorkerDevice};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StoreError {
@@ -164,6 +166,12 @@ const MIGRATIONS: &[(i64, &str, &str, &str)] = &[
         "links_and_fingerprints",
         include_str!("../../../migrations/sqlite/0002_links_and_fingerprints.sql"),
         include_str!("../../../migrations/postgres/0002_links_and_fingerprints.sql"),
+    ),
+    (
+        3,
+        "workers",
+        include_str!("../../../migrations/sqlite/0003_workers.sql"),
+        include_str!("../../../migrations/postgres/0003_workers.sql"),
     ),
 ];
 

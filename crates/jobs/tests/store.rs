@@ -63,7 +63,50 @@ on_both_backends!(
     listing_is_newest_first_with_a_cursor_and_per_key,
     deleted_jobs_disappear_and_are_purged,
     delivery_attempts_are_recorded_and_rescheduled,
+    workers_are_listed_with_their_devices_while_they_are_seen,
 );
+
+async fn workers_are_listed_with_their_devices_while_they_are_seen(store: JobStore) {
+    use autorecon_jobs::WorkerDevice;
+    let gpu = WorkerDevice {
+        worker: "gpu-1".into(),
+        device: "gpu".into(),
+        adapter: Some("NVIDIA H100 80GB HBM3".into()),
+        backend: Some("vulkan".into()),
+        device_type: Some("discrete".into()),
+    };
+    let cpu = WorkerDevice {
+        worker: "cpu-1".into(),
+        device: "cpu".into(),
+        adapter: None,
+        backend: None,
+        device_type: None,
+    };
+    let before = autorecon_jobs::now_ms();
+    store.register_worker(&gpu).await.unwrap();
+    store.register_worker(&cpu).await.unwrap();
+    assert_eq!(
+        store.workers_seen_since(before).await.unwrap(),
+        vec![cpu.clone(), gpu.clone()]
+    );
+    // A restart under the same name replaces its device; nothing is listed twice.
+    let moved = WorkerDevice {
+        device: "cpu".into(),
+        adapter: None,
+        backend: None,
+        device_type: None,
+        ..gpu.clone()
+    };
+    store.register_worker(&moved).await.unwrap();
+    assert_eq!(
+        store.workers_seen_since(before).await.unwrap(),
+        vec![cpu.clone(), moved.clone()]
+    );
+    tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    let later = autorecon_jobs::now_ms();
+    store.worker_seen("cpu-1").await.unwrap();
+    assert_eq!(store.workers_seen_since(later).await.unwrap(), vec![cpu]);
+}
 
 async fn keys_are_stored_hashed_and_revocable(store: JobStore) {
     let created = store

@@ -124,6 +124,16 @@ pub fn render_opacity(
 /// side, closed where it meets the domain's faces, largest connected component only, in the object frame, with vertex colours from the
 /// colour field seen along each vertex's inward normal.
 pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Result<TriMesh> {
+    extract_mesh_with(model, resolution, |points| model.sdf_values(points, 65_536))
+}
+
+/// [`extract_mesh`] with the SDF grid's values from `sdf_values` (normalised points in, one
+/// value each out): another device's evaluation of the same field.
+pub fn extract_mesh_with(
+    model: &SceneModel,
+    resolution: usize,
+    sdf_values: impl FnOnce(&[[f32; 3]]) -> candle_core::Result<Vec<f32>>,
+) -> candle_core::Result<TriMesh> {
     let half = model.domain.normalized_half();
     let cell = 2.0 / resolution.max(2) as f32;
     let dims: [usize; 3] =
@@ -142,7 +152,14 @@ pub fn extract_mesh(model: &SceneModel, resolution: usize) -> candle_core::Resul
             }
         }
     }
-    let values = model.sdf_values(&points, 65_536)?;
+    let values = sdf_values(&points)?;
+    if values.len() != points.len() {
+        candle_core::bail!(
+            "the sdf grid has {} values for {} points",
+            values.len(),
+            points.len()
+        )
+    }
     // One layer of "outside" around the grid closes the surface where the object meets the
     // domain's faces (its floor: the ground it stands on).
     let padded_dims = [dims[0] + 2, dims[1] + 2, dims[2] + 2];

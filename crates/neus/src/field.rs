@@ -108,6 +108,15 @@ impl Dense {
         )
     }
 
+    /// `W`, `(inputs, outputs)`.
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+
+    pub fn bias(&self) -> &Tensor {
+        &self.bias
+    }
+
     pub fn forward(&self, x: &Tensor, relu: bool) -> candle_core::Result<Tensor> {
         if relu {
             linear_relu(x, &self.weight, &self.bias)
@@ -324,6 +333,22 @@ impl ForegroundField {
 
     pub fn sdf(&self, positions: &Tensor) -> candle_core::Result<Tensor> {
         Ok(self.geometry(positions)?.0)
+    }
+
+    /// The hash grid the SDF network reads, at `(positions + 1) / 2`.
+    pub fn grid(&self) -> &HashGrid {
+        &self.grid
+    }
+
+    /// The SDF network's layers, input first: `[xyz, encoding]` in, `[sdf, feature]` out, a
+    /// ReLU after every layer but the last.
+    pub fn sdf_layers(&self) -> &[Dense] {
+        &self.sdf_layers
+    }
+
+    /// Encoding levels switched on, when coarse to fine holds some off.
+    pub fn active_levels(&self) -> Option<usize> {
+        self.active_levels
     }
 
     /// Colour `(n, 3)` in [0, 1] from geometry features `(n, F)` and direction encodings `(n, 16)`.

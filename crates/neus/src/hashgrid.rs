@@ -46,12 +46,14 @@ impl Default for HashGridConfig {
     }
 }
 
-#[derive(Debug, Clone)]
-struct Level {
-    resolution: u32,
-    offset: usize,
-    size: usize,
-    dense: bool,
+/// One level's slice of the table: `size` rows from `offset`, indexed densely when its
+/// vertex grid fits (`dense`), through the spatial hash otherwise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Level {
+    pub resolution: u32,
+    pub offset: usize,
+    pub size: usize,
+    pub dense: bool,
 }
 
 /// Where each level lives in the table.
@@ -106,6 +108,18 @@ impl GridLayout {
     /// Width of the encoding: levels × features per level.
     pub fn output_dim(&self) -> usize {
         self.levels.len() * self.features
+    }
+
+    pub fn levels(&self) -> &[Level] {
+        &self.levels
+    }
+
+    pub fn features_per_level(&self) -> usize {
+        self.features
+    }
+
+    pub fn smoothstep(&self) -> bool {
+        self.smoothstep
     }
 
     pub fn resolutions(&self) -> Vec<u32> {

@@ -24,6 +24,7 @@ use std::time::Duration;
 use autorecon_api::{ErrorCode, InputKind, JobOptions, Stage};
 use serde::{Deserialize, Serialize};
 
+pub use autorecon_neus_gpu::{AdapterInfo, Compute, DeviceChoice, DeviceReport};
 pub use files::{REPORT_FILE, link_or_copy};
 pub use package::{MASKS_ZIP, StageTiming};
 
@@ -191,6 +192,8 @@ pub struct StageContext<'a> {
     pub models_dir: &'a Path,
     /// Wall time between a long stage's checkpoints.
     pub checkpoint_interval: Duration,
+    /// The device the worker asked for and opened, recorded in the reconstruct report.
+    pub device: &'a DeviceReport,
     /// For measuring (`autorecon eval`): every n-th frame is left out of the texture
     /// ([`asset::ExportOptions::hold_out_every`]); 0 for jobs.
     pub hold_out_every: usize,

@@ -26,8 +26,9 @@ use autorecon_geometry::{
 use autorecon_neus::{
     Device, Domain, FieldConfig, FreeSegment, HashGridConfig, MaskRefinement, NeusError,
     PointPrior, Priors, RenderConfig, TrainConfig, Trainer, TrainingImage, View, extract_mesh,
-    load_model, render_opacity,
+    extract_mesh_with, load_model, render_opacity,
 };
+use autorecon_neus_gpu::SdfField;
 use serde::{Deserialize, Serialize};
 
 use crate::asset::{ALL_ASSET_FILES, AssetReport, ExportOptions, write_assets};
@@ -38,7 +39,9 @@ use crate::files::{
 };
 use crate::ingest::INGEST_FILE;
 use crate::visibility::Visibility;
-use crate::{Published, StageContext, StageError, StageOutput, StageProgress};
+use crate::{
+    Compute, DeviceReport, Published, StageContext, StageError, StageOutput, StageProgress,
+};
 use autorecon_api::Stage;
 
 pub const MODEL_FILE: &str = "model.safetensors";
@@ -49,6 +52,9 @@ pub const COARSE_BOX_FILE: &str = "coarse-box.json";
 
 /// Files of the decompose folder that travel on (and the coarse box, when the folder is a
 /// reconstruct folder extracted before, whose `box.json` is then the mesh's).
+/// Points of the SDF grid evaluated per dispatch on a GPU.
+const SDF_BATCH: usize = 65_536;
+
 const CARRIED: &[&str] = &[
     "cameras.json",
     "points.ply",
@@ -76,6 +82,10 @@ pub struct ReconstructOptions {
     pub checkpoint_interval: Duration,
     /// How the textured models are made.
     pub export: ExportOptions,
+    /// The device the worker opened, for the report.
+    pub device: Option<DeviceReport>,
+    /// Where the SDF grid for the mesh is evaluated.
+    pub compute: Compute,
 }
 
 impl Default for ReconstructOptions {
@@ -87,6 +97,8 @@ impl Default for ReconstructOptions {
             train_config: None,
             checkpoint_dir: None,
             checkpoint_interval: crate::DEFAULT_CHECKPOINT_INTERVAL,
+            device: None,
+            compute: Compute::Cpu,
             export: ExportOptions::default(),
         }
     }
@@ -174,6 +186,15 @@ pub struct ReconstructReport {
     pub final_psnr: f32,
     pub final_inv_s: f32,
     pub train_seconds: f64,
+    /// The device the worker opened for the job (`AUTORECON_DEVICE`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub device: Option<DeviceReport>,
+    /// Where the training ran: `cpu` (the trainer's steps run on the CPU on every device).
+    #[serde(default)]
+    pub trained_on: String,
+    /// Where the mesh's SDF grid was evaluated: `cpu` or `gpu`.
+    #[serde(default)]
+    pub sdf_grid_on: String,
     pub masks: usize,
     pub mesh_vertices: usize,
     pub mesh_faces: usize,
@@ -565,6 +586,9 @@ pub fn run_train(
         final_psnr: last.psnr,
         final_inv_s: last.inv_s,
         train_seconds: started.elapsed().as_secs_f64(),
+        device: options.device.clone(),
+        trained_on: "cpu".into(),
+        sdf_grid_on: String::new(),
         masks: 0,
         mesh_vertices: 0,
         mesh_faces: 0,
@@ -582,13 +606,17 @@ pub fn run_train(
 }
 
 /// Masks and meshes from a reconstruct folder `input`, into `out_dir` (may be `input`), the
-/// masks refined as the model's settings say unless `refinement` says otherwise, the
-/// exported models with at most `target_faces` faces.
+/// masks refined as the model's settings say unless `refinement` says otherwise, the mesh
+/// from an SDF grid of the model's resolution unless `mesh_resolution` says otherwise
+/// (evaluated on `compute`'s GPU when it has one), the exported models with at most
+/// `target_faces` faces.
 pub fn run_extract(
     input: &Path,
     out_dir: &Path,
     refinement: Option<MaskRefinement>,
+    mesh_resolution: Option<usize>,
     export: &ExportOptions,
+    compute: &Compute,
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
     let started = Instant::now();
@@ -651,8 +679,26 @@ pub fn run_extract(
         .write(&cameras_path)
         .map_err(|e| internal("cameras.json", e))?;
     progress.report(0.6, "extract: mesh");
-    let mesh =
-        extract_mesh(&model, meta.config.mesh_resolution).map_err(|e| neus_error(e.into()))?;
+    let resolution = mesh_resolution.unwrap_or(meta.config.mesh_resolution);
+    let mesh = match compute.gpu() {
+        Some(gpu) => {
+            let field =
+                SdfField::new(gpu, &model.foreground).map_err(|e| internal("the sdf grid", e))?;
+            extract_mesh_with(&model, resolution, |points| {
+                field
+                    .values(gpu, points, SDF_BATCH)
+                    .map_err(candle_core::Error::wrap)
+            })
+        }
+        None => extract_mesh(&model, resolution),
+    }
+    .map_err(|e| neus_error(e.into()))?;
+    report.sdf_grid_on = if compute.gpu().is_some() {
+        "gpu"
+    } else {
+        "cpu"
+    }
+    .into();
     if mesh.faces.is_empty() {
         return Err(neus_error(NeusError::Diverged("the mesh is empty".into())));
     }
@@ -721,8 +767,17 @@ pub fn run_reconstruct(
     options: &ReconstructOptions,
     progress: &mut dyn StageProgress,
 ) -> Result<ReconstructReport, StageError> {
-    let result = run_train(input, out_dir, options, progress)
-        .and_then(|_| run_extract(out_dir, out_dir, None, &options.export, progress));
+    let result = run_train(input, out_dir, options, progress).and_then(|_| {
+        run_extract(
+            out_dir,
+            out_dir,
+            None,
+            None,
+            &options.export,
+            &options.compute,
+            progress,
+        )
+    });
     if result.is_err() {
         for name in [MODEL_FILE, "model.json", MESH_PLY, REPORT_FILE]
             .iter()
@@ -747,6 +802,7 @@ pub(crate) fn run_train_stage(
         iterations: ctx.options.iterations.map(|n| n as usize),
         checkpoint_dir: Some(ctx.checkpoint_dir()),
         checkpoint_interval: ctx.checkpoint_interval,
+        device: Some(ctx.device.clone()),
         ..ReconstructOptions::default()
     };
     let report = run_train(&ctx.stage_dir(Stage::Decompose), dir, &options, progress)?;
@@ -762,6 +818,21 @@ pub(crate) fn run_train_stage(
     Ok(StageOutput::default())
 }
 
+/// The device the worker opened, opened again in this stage's process; the CPU, with a
+/// warning, when it cannot be (the stage's results do not depend on it).
+fn stage_compute(device: &DeviceReport) -> Compute {
+    if device.device != "gpu" {
+        return Compute::Cpu;
+    }
+    match Compute::select(device.requested) {
+        Ok(compute) => compute,
+        Err(err) => {
+            tracing::warn!(error = %err, "the worker's gpu does not open in the stage: using the cpu");
+            Compute::Cpu
+        }
+    }
+}
+
 /// The service's `extract` stage: masks and meshes from the `reconstruct` folder.
 pub(crate) fn run_extract_stage(
     ctx: &StageContext<'_>,
@@ -772,11 +843,14 @@ pub(crate) fn run_extract_stage(
         hold_out_every: ctx.hold_out_every,
         ..ExportOptions::for_job(ctx.options)?
     };
+    let compute = stage_compute(ctx.device);
     let report = run_extract(
         &ctx.stage_dir(Stage::Reconstruct),
         dir,
         None,
+        None,
         &export,
+        &compute,
         progress,
     )?;
     let cameras = read_cameras(&dir.join("cameras.json"))?;

@@ -1,0 +1,504 @@
+//! Each kernel against the CPU op it stands for, on random inputs, on whatever adapter
+//! `AUTORECON_DEVICE=gpu` opens here (lavapipe on a machine without a GPU). Forward values
+//! agree to f32 rounding; gradients summed in another order (atomics, chunked reductions)
+//! to a relative 1e-4 of the largest value.
+
+use std::sync::Arc;
+
+use autorecon_neus::composite::{ForegroundSamples, composite_with};
+use autorecon_neus::hashgrid::{HashGrid, HashGridConfig};
+use autorecon_neus::ops::{linear, linear_relu};
+use autorecon_neus::optim::Adam as CpuAdam;
+use autorecon_neus_gpu::{
+    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, Gpu, HashEncoding,
+    Mlp,
+};
+use candle_core::{Device, Tensor, Var};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+
+fn gpu() -> Arc<Gpu> {
+    match Compute::select(DeviceChoice::Gpu) {
+        Ok(Compute::Gpu(gpu)) => {
+            eprintln!("adapter: {}", gpu.info());
+            gpu
+        }
+        Ok(Compute::Cpu) => unreachable!("gpu never falls back to the cpu"),
+        Err(e) => {
+            panic!("no gpu adapter for the parity tests (scripts/setup.sh installs lavapipe): {e}")
+        }
+    }
+}
+
+fn random(rng: &mut StdRng, n: usize, low: f32, high: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(low..high)).collect()
+}
+
+fn values(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+/// Largest difference relative to the reference's largest magnitude (at least 1).
+fn assert_close(what: &str, got: &[f32], want: &[f32], tolerance: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: lengths");
+    let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
+    let (worst, at) = got
+        .iter()
+        .zip(want)
+        .enumerate()
+        .map(|(i, (g, w))| ((g - w).abs(), i))
+        .fold((0f32, 0), |a, b| if b.0 > a.0 { b } else { a });
+    assert!(
+        worst <= tolerance * scale,
+        "{what}: differs by {worst} at {at} ({} against {}), scale {scale}",
+        got[at],
+        want[at]
+    );
+    eprintln!("{what}: max difference {worst:.3e} (scale {scale:.3e})");
+}
+
+fn grid_config(smoothstep: bool) -> HashGridConfig {
+    HashGridConfig {
+        levels: 8,
+        features_per_level: 2,
+        log2_table_size: 12,
+        base_resolution: 4,
+        finest_resolution: 200,
+        smoothstep,
+    }
+}
+
+/// Both backward paths are checked: float atomics (where the adapter has them) with linear
+/// weights, compare-and-swap with smoothstep ones.
+#[test]
+fn the_hash_encoding_and_its_table_gradient_match_the_cpu() {
+    let gpu = gpu();
+    for smoothstep in [false, true] {
+        let config = grid_config(smoothstep);
+        let mut rng = StdRng::seed_from_u64(7);
+        let layout = autorecon_neus::hashgrid::GridLayout::new(&config);
+        assert!(layout.levels().iter().any(|l| l.dense));
+        assert!(layout.levels().iter().any(|l| !l.dense));
+        let table_values = random(&mut rng, layout.entries() * 2, -1.0, 1.0);
+        let n = 5_000;
+        let mut positions = random(&mut rng, n * 3, -0.1, 1.1);
+        positions[0] = f32::NAN;
+        positions[4] = f32::INFINITY;
+        positions[8] = 1.0;
+        let width = layout.output_dim();
+        let mut grad = random(&mut rng, n * width, -1.0, 1.0);
+        grad[..width * 10].fill(0.0);
+
+        let table =
+            Var::from_vec(table_values.clone(), (layout.entries(), 2), &Device::Cpu).unwrap();
+        let grid = HashGrid::from_table(&config, table.as_tensor().clone()).unwrap();
+        let p = Tensor::from_vec(positions.clone(), (n, 3), &Device::Cpu).unwrap();
+        let encoded = grid.forward(&p).unwrap();
+        let g = Tensor::from_vec(grad.clone(), (n, width), &Device::Cpu).unwrap();
+        let grads = (encoded.clone() * g)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let want_table_grad = values(grads.get(table.as_tensor()).unwrap());
+
+        let float_atomics = gpu.float_atomics() && !smoothstep;
+        let encoding = HashEncoding::with_atomics(&gpu, &layout, float_atomics).unwrap();
+        let positions = gpu.upload(&positions);
+        let table = gpu.upload(&table_values);
+        let out = gpu.zeros(n * width);
+        let grad = gpu.upload(&grad);
+        let grad_table = gpu.zeros(encoding.table_len());
+        let mut encoder = gpu.begin();
+        encoding
+            .encode(&gpu, &mut encoder, &positions, &table, &out)
+            .unwrap();
+        encoding
+            .backward(&gpu, &mut encoder, &positions, &grad, &grad_table)
+            .unwrap();
+        gpu.finish(encoder);
+        assert_close(
+            &format!("encoding (smoothstep {smoothstep})"),
+            &gpu.read(&out).unwrap(),
+            &values(&encoded),
+            1e-5,
+        );
+        assert_close(
+            &format!("table gradient (smoothstep {smoothstep}, float atomics {float_atomics})"),
+            &gpu.read(&grad_table).unwrap(),
+            &want_table_grad,
+            1e-4,
+        );
+    }
+}
+
+#[test]
+fn a_wrongly_sized_buffer_is_an_error_not_a_dispatch() {
+    let gpu = gpu();
+    let layout = autorecon_neus::hashgrid::GridLayout::new(&grid_config(false));
+    let encoding = HashEncoding::new(&gpu, &layout).unwrap();
+    let mut encoder = gpu.begin();
+    let err = encoding
+        .encode(
+            &gpu,
+            &mut encoder,
+            &gpu.zeros(7),
+            &gpu.zeros(encoding.table_len()),
+            &gpu.zeros(1),
+        )
+        .unwrap_err();
+    assert!(err.to_string().contains("(n, 3)"), "{err}");
+    let mlp = Mlp::new(&gpu, &[4, 8, 2]).unwrap();
+    let workspace = mlp.workspace(&gpu, 3);
+    let err = mlp
+        .forward(
+            &gpu,
+            &mut encoder,
+            &gpu.zeros(mlp.parameter_count()),
+            &gpu.zeros(11),
+            &gpu.zeros(6),
+            &workspace,
+        )
+        .unwrap_err();
+    assert!(
+        err.to_string().contains("the input must be (3, 4)"),
+        "{err}"
+    );
+    assert!(Mlp::new(&gpu, &[4, 65, 2]).is_err());
+}
+
+/// The CPU network: candle's custom dense ops, ReLU between layers.
+fn cpu_mlp(x: &Tensor, layers: &[(Var, Var)]) -> Tensor {
+    let mut h = x.clone();
+    for (i, (w, b)) in layers.iter().enumerate() {
+        h = if i + 1 < layers.len() {
+            linear_relu(&h, w.as_tensor(), b.as_tensor()).unwrap()
+        } else {
+            linear(&h, w.as_tensor(), b.as_tensor()).unwrap()
+        };
+    }
+    h
+}
+
+#[test]
+fn each_network_s_forward_and_backward_match_the_cpu() {
+    let gpu = gpu();
+    // The foreground's SDF and colour networks, the background's and the ground's.
+    for widths in [
+        vec![35, 64, 16],
+        vec![31, 64, 64, 3],
+        vec![24, 64, 16],
+        vec![23, 32, 3],
+    ] {
+        let mut rng = StdRng::seed_from_u64(widths.iter().sum::<usize>() as u64);
+        let rows = 3_000;
+        let inputs = widths[0];
+        let outputs = *widths.last().unwrap();
+        let layers: Vec<(Vec<f32>, Vec<f32>)> = widths
+            .windows(2)
+            .map(|w| {
+                let bound = (6.0 / (w[0] + w[1]) as f32).sqrt();
+                (
+                    random(&mut rng, w[0] * w[1], -bound, bound),
+                    random(&mut rng, w[1], -0.1, 0.1),
+                )
+            })
+            .collect();
+        let x = random(&mut rng, rows * inputs, -1.0, 1.0);
+        let g = random(&mut rng, rows * outputs, -1.0, 1.0);
+
+        let vars: Vec<(Var, Var)> = widths
+            .windows(2)
+            .zip(&layers)
+            .map(|(w, (weight, bias))| {
+                (
+                    Var::from_vec(weight.clone(), (w[0], w[1]), &Device::Cpu).unwrap(),
+                    Var::from_vec(bias.clone(), w[1], &Device::Cpu).unwrap(),
+                )
+            })
+            .collect();
+        let xv = Var::from_vec(x.clone(), (rows, inputs), &Device::Cpu).unwrap();
+        let out = cpu_mlp(xv.as_tensor(), &vars);
+        let gt = Tensor::from_vec(g.clone(), (rows, outputs), &Device::Cpu).unwrap();
+        let grads = (out.clone() * gt)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let mut want_grad_params = Vec::new();
+        for (w, b) in &vars {
+            want_grad_params.extend(values(grads.get(w.as_tensor()).unwrap()));
+            want_grad_params.extend(values(grads.get(b.as_tensor()).unwrap()));
+        }
+
+        let mlp = Mlp::new(&gpu, &widths).unwrap();
+        let pairs: Vec<(&[f32], &[f32])> = layers
+            .iter()
+            .map(|(w, b)| (w.as_slice(), b.as_slice()))
+            .collect();
+        let packed = mlp.pack(&pairs).unwrap();
+        assert_eq!(mlp.unpack(&packed), layers);
+        let parameters = gpu.upload(&packed);
+        let input = gpu.upload(&x);
+        let output = gpu.zeros(rows * outputs);
+        let workspace = mlp.workspace(&gpu, rows);
+        let grad_output = gpu.upload(&g);
+        let grad_input = gpu.zeros(rows * inputs);
+        // The parameters' gradient is added to: start it at 1 and take 1 off.
+        let grad_parameters = gpu.upload(&vec![1.0; mlp.parameter_count()]);
+        let mut encoder = gpu.begin();
+        mlp.forward(&gpu, &mut encoder, &parameters, &input, &output, &workspace)
+            .unwrap();
+        mlp.backward(
+            &gpu,
+            &mut encoder,
+            &parameters,
+            &input,
+            &grad_output,
+            &grad_input,
+            &grad_parameters,
+            &workspace,
+        )
+        .unwrap();
+        gpu.finish(encoder);
+        let name = format!("{widths:?}");
+        assert_close(
+            &format!("{name} output"),
+            &gpu.read(&output).unwrap(),
+            &values(&out),
+            1e-5,
+        );
+        assert_close(
+            &format!("{name} input gradient"),
+            &gpu.read(&grad_input).unwrap(),
+            &values(grads.get(xv.as_tensor()).unwrap()),
+            1e-5,
+        );
+        let got: Vec<f32> = gpu
+            .read(&grad_parameters)
+            .unwrap()
+            .iter()
+            .map(|v| v - 1.0)
+            .collect();
+        assert_close(
+            &format!("{name} parameter gradient"),
+            &got,
+            &want_grad_params,
+            1e-4,
+        );
+    }
+}
+
+#[test]
+fn compositing_forward_and_backward_match_the_cpu() {
+    let gpu = gpu();
+    let mut rng = StdRng::seed_from_u64(3);
+    let (rays, samples) = (700, 88);
+    // Dense enough that most rays fall under the transmittance cut-off on the way.
+    let alpha: Vec<f32> = (0..rays * samples)
+        .map(|_| {
+            if rng.random_bool(0.3) {
+                rng.random_range(0.0..0.6)
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let rgb = random(&mut rng, rays * samples * 3, 0.0, 1.0);
+    let marks: Vec<bool> = (0..rays * samples).map(|_| rng.random_bool(0.7)).collect();
+    let grad = random(&mut rng, rays * 5, -1.0, 1.0);
+    let compositor = Compositor::new(&gpu);
+    for marked in [false, true] {
+        let foreground = if marked {
+            ForegroundSamples::Marked(Arc::new(marks.clone()))
+        } else {
+            ForegroundSamples::Leading(64)
+        };
+        let a = Var::from_vec(alpha.clone(), (rays, samples), &Device::Cpu).unwrap();
+        let c = Var::from_vec(rgb.clone(), (rays, samples, 3), &Device::Cpu).unwrap();
+        let out = composite_with(a.as_tensor(), c.as_tensor(), foreground).unwrap();
+        let g = Tensor::from_vec(grad.clone(), (rays, 5), &Device::Cpu).unwrap();
+        let grads = (out.clone() * g)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let grad_alpha = values(grads.get(a.as_tensor()).unwrap());
+        let grad_rgb = values(grads.get(c.as_tensor()).unwrap());
+        let mut want_packed = Vec::with_capacity(rays * samples * 4);
+        for s in 0..rays * samples {
+            want_packed.push(grad_alpha[s]);
+            want_packed.extend_from_slice(&grad_rgb[3 * s..3 * s + 3]);
+        }
+        assert!(grad_alpha.iter().filter(|v| **v == 0.0).count() > rays * samples / 4);
+
+        let alpha_gpu = gpu.upload(&alpha);
+        let rgb_gpu = gpu.upload(&rgb);
+        let marks_gpu = gpu.upload_u32(&marks.iter().map(|&m| m as u32).collect::<Vec<_>>());
+        let foreground = || {
+            if marked {
+                Foreground::Marked(&marks_gpu)
+            } else {
+                Foreground::Leading(64)
+            }
+        };
+        let composited = gpu.zeros(rays * 5);
+        let grad_gpu = gpu.upload(&grad);
+        let packed = gpu.zeros(rays * samples * 4);
+        let mut encoder = gpu.begin();
+        compositor
+            .forward(
+                &gpu,
+                &mut encoder,
+                &alpha_gpu,
+                &rgb_gpu,
+                samples,
+                foreground(),
+                &composited,
+            )
+            .unwrap();
+        compositor
+            .backward(
+                &gpu,
+                &mut encoder,
+                &alpha_gpu,
+                &rgb_gpu,
+                samples,
+                foreground(),
+                &grad_gpu,
+                &packed,
+            )
+            .unwrap();
+        gpu.finish(encoder);
+        assert_close(
+            &format!("composite (marked {marked})"),
+            &gpu.read(&composited).unwrap(),
+            &values(&out),
+            1e-5,
+        );
+        assert_close(
+            &format!("composite backward (marked {marked})"),
+            &gpu.read(&packed).unwrap(),
+            &want_packed,
+            1e-5,
+        );
+    }
+}
+
+#[test]
+fn adam_steps_match_the_cpu_dense_and_lazy() {
+    let gpu = gpu();
+    let adam = Adam::new(&gpu);
+    for sparse in [false, true] {
+        let mut rng = StdRng::seed_from_u64(11);
+        let n = 10_000;
+        let theta = random(&mut rng, n, -1.0, 1.0);
+        let var = Var::from_vec(theta.clone(), n, &Device::Cpu).unwrap();
+        let mut cpu = CpuAdam::new();
+        let lr_scale = if sparse { 10.0 } else { 1.0 };
+        cpu.add("p", var.clone(), sparse, lr_scale);
+        let theta_gpu = gpu.upload(&theta);
+        let state = AdamState::zeros(&gpu, n);
+        let gradient = gpu.zeros(n);
+        for step in 1..=4 {
+            let mut g = random(&mut rng, n, -1.0, 1.0);
+            // Entries no sample touched this step.
+            for v in g.iter_mut().step_by(3) {
+                *v = 0.0;
+            }
+            let gt = Tensor::from_vec(g.clone(), n, &Device::Cpu).unwrap();
+            let grads = (var.as_tensor() * gt)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let lr = 1e-2;
+            cpu.step(&grads, lr).unwrap();
+            gpu.write(&gradient, &g).unwrap();
+            let mut encoder = gpu.begin();
+            adam.step(
+                &gpu,
+                &mut encoder,
+                AdamStep {
+                    step,
+                    rate: (lr * lr_scale) as f32,
+                    beta1: 0.9,
+                    beta2: 0.99,
+                    eps: if sparse { 1e-15 } else { 1e-8 },
+                    sparse,
+                    clear_gradient: true,
+                },
+                &theta_gpu,
+                &state,
+                &gradient,
+            )
+            .unwrap();
+            gpu.finish(encoder);
+            assert_close(
+                &format!("adam (sparse {sparse}) step {step}"),
+                &gpu.read(&theta_gpu).unwrap(),
+                &values(var.as_tensor()),
+                1e-6,
+            );
+            assert!(gpu.read(&gradient).unwrap().iter().all(|v| *v == 0.0));
+        }
+    }
+}
+
+#[test]
+fn the_sdf_grid_matches_the_cpu_field_with_every_level_and_coarse_to_fine() {
+    use autorecon_neus::field::{ForegroundField, init_rng};
+    use autorecon_neus::{FieldConfig, HashGridConfig};
+    use autorecon_neus_gpu::SdfField;
+    use candle_core::DType;
+    use candle_nn::VarMap;
+
+    let gpu = gpu();
+    let config = FieldConfig {
+        grid: HashGridConfig {
+            levels: 8,
+            log2_table_size: 14,
+            finest_resolution: 256,
+            ..HashGridConfig::default()
+        },
+        ..FieldConfig::default()
+    };
+    let varmap = VarMap::new();
+    let mut field = ForegroundField::new(&config, &varmap, &Device::Cpu, &mut init_rng(5)).unwrap();
+    // A trained field reads its encoding: give every weight and the table random values
+    // (the initial sphere switches the encoding off).
+    let mut rng = StdRng::seed_from_u64(9);
+    for (name, var) in varmap.data().lock().unwrap().iter() {
+        let n = var.elem_count();
+        let scale = if name.contains("table") { 0.5 } else { 0.3 };
+        let values = random(&mut rng, n, -scale, scale);
+        var.set(
+            &Tensor::from_vec(values, var.shape(), &Device::Cpu)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap(),
+        )
+        .unwrap();
+    }
+    let points: Vec<[f32; 3]> = (0..20_000)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-1.05f32..1.05)))
+        .collect();
+    let flat: Vec<f32> = points.iter().flatten().copied().collect();
+    let positions = Tensor::from_vec(flat, (points.len(), 3), &Device::Cpu).unwrap();
+    for active in [None, Some(3)] {
+        field.set_active_levels(active);
+        let want = values(&field.sdf(&positions).unwrap());
+        let sdf = SdfField::new(&gpu, &field).unwrap();
+        let got = sdf.values(&gpu, &points, 7_000).unwrap();
+        assert_close(
+            &format!("sdf grid (active levels {active:?})"),
+            &got,
+            &want,
+            1e-5,
+        );
+    }
+}
