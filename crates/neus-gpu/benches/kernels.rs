@@ -14,6 +14,7 @@ use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
 use autorecon_neus_gpu::{
     Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, HashEncoding, Mlp,
+    SampleRows,
 };
 use candle_core::{DType, Device, Tensor, Var};
 
@@ -259,10 +260,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .forward(
                 &gpu,
                 &mut encoder,
-                &alpha_gpu,
-                &rgb_gpu,
-                SAMPLES,
-                fg(),
+                SampleRows {
+                    alpha: &alpha_gpu,
+                    rgb: &rgb_gpu,
+                    samples: SAMPLES,
+                    foreground: fg(),
+                },
                 &composited,
             )
             .unwrap();
@@ -270,10 +273,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .backward(
                 &gpu,
                 &mut encoder,
-                &alpha_gpu,
-                &rgb_gpu,
-                SAMPLES,
-                fg(),
+                SampleRows {
+                    alpha: &alpha_gpu,
+                    rgb: &rgb_gpu,
+                    samples: SAMPLES,
+                    foreground: fg(),
+                },
                 &grad_composited,
                 &grad_samples,
             )

@@ -22,11 +22,21 @@ struct Params {
 }
 
 /// Which samples of each row are the foreground's, as `autorecon_neus::composite::ForegroundSamples`.
-#[derive(Debug)]
+#[derive(Debug, Clone, Copy)]
 pub enum Foreground<'a> {
     Leading(usize),
     /// One u32 per sample, non-zero for the foreground's.
     Marked(&'a Buffer),
+}
+
+/// What is composited: `(rays, samples)` alpha and `(rays, samples, 3)` rgb, ordered along
+/// each ray, and which samples are the foreground's.
+#[derive(Debug, Clone, Copy)]
+pub struct SampleRows<'a> {
+    pub alpha: &'a Buffer,
+    pub rgb: &'a Buffer,
+    pub samples: usize,
+    pub foreground: Foreground<'a>,
 }
 
 #[derive(Debug)]
@@ -55,14 +65,14 @@ impl Compositor {
         }
     }
 
-    fn params<'a>(
-        &'a self,
-        alpha: &Buffer,
-        rgb: &Buffer,
-        samples: usize,
-        foreground: &Foreground<'a>,
-    ) -> Result<(Params, &'a Buffer), GpuError> {
-        if samples == 0 || alpha.len() % samples != 0 || rgb.len() != 3 * alpha.len() {
+    fn params<'a>(&'a self, rows: &SampleRows<'a>) -> Result<(Params, &'a Buffer), GpuError> {
+        let SampleRows {
+            alpha,
+            rgb,
+            samples,
+            foreground,
+        } = *rows;
+        if samples == 0 || !alpha.len().is_multiple_of(samples) || rgb.len() != 3 * alpha.len() {
             return Err(GpuError::Shape(format!(
                 "composite: alpha must be (rays, {samples}) and rgb (rays, {samples}, 3), got {} and {} values",
                 alpha.len(),
@@ -70,8 +80,8 @@ impl Compositor {
             )));
         }
         let (leading, marked, marks) = match foreground {
-            Foreground::Leading(n) => (*n, 0, &self.no_marks),
-            Foreground::Marked(marks) if marks.len() == alpha.len() => (0, 1, *marks),
+            Foreground::Leading(n) => (n, 0, &self.no_marks),
+            Foreground::Marked(marks) if marks.len() == alpha.len() => (0, 1, marks),
             Foreground::Marked(marks) => {
                 return Err(GpuError::Shape(format!(
                     "composite: {} foreground marks for {} samples",
@@ -93,18 +103,15 @@ impl Compositor {
         ))
     }
 
-    /// `(rays, samples)` alpha and `(rays, samples, 3)` rgb into `composited` `(rays, 5)`.
+    /// The rows into `composited` `(rays, 5)`: colour, opacity, foreground opacity.
     pub fn forward(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        alpha: &Buffer,
-        rgb: &Buffer,
-        samples: usize,
-        foreground: Foreground<'_>,
+        rows: SampleRows<'_>,
         composited: &Buffer,
     ) -> Result<(), GpuError> {
-        let (params, marks) = self.params(alpha, rgb, samples, &foreground)?;
+        let (params, marks) = self.params(&rows)?;
         if composited.len() != params.rays as usize * 5 {
             return Err(GpuError::Shape(format!(
                 "composite: the output must be ({}, 5), got {} values",
@@ -117,7 +124,7 @@ impl Compositor {
             gpu,
             encoder,
             &uniform,
-            &[alpha, rgb, marks, composited],
+            &[rows.alpha, rows.rgb, marks, composited],
             params.rays as usize,
         );
         Ok(())
@@ -125,21 +132,18 @@ impl Compositor {
 
     /// The gradients of alpha and rgb, packed `(rays, samples, 4)` into `grad_samples`, from
     /// the output's `(rays, 5)`.
-    #[allow(clippy::too_many_arguments)]
     pub fn backward(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        alpha: &Buffer,
-        rgb: &Buffer,
-        samples: usize,
-        foreground: Foreground<'_>,
+        rows: SampleRows<'_>,
         grad_composited: &Buffer,
         grad_samples: &Buffer,
     ) -> Result<(), GpuError> {
-        let (params, marks) = self.params(alpha, rgb, samples, &foreground)?;
+        let (params, marks) = self.params(&rows)?;
+        let samples = params.samples;
         if grad_composited.len() != params.rays as usize * 5
-            || grad_samples.len() != alpha.len() * 4
+            || grad_samples.len() != rows.alpha.len() * 4
         {
             return Err(GpuError::Shape(format!(
                 "composite: gradients must be ({rays}, 5) and ({rays}, {samples}, 4), got {} and {} values",
@@ -153,7 +157,7 @@ impl Compositor {
             gpu,
             encoder,
             &uniform,
-            &[alpha, rgb, marks, grad_composited, grad_samples],
+            &[rows.alpha, rows.rgb, marks, grad_composited, grad_samples],
             params.rays as usize,
         );
         Ok(())

@@ -159,7 +159,7 @@ impl HashEncoding {
     }
 
     fn check(&self, positions: &Buffer, table: &Buffer) -> Result<usize, GpuError> {
-        if positions.len() % 3 != 0 || table.len() != self.table_len() {
+        if !positions.len().is_multiple_of(3) || table.len() != self.table_len() {
             return Err(GpuError::Shape(format!(
                 "hash grid: positions must be (n, 3) and the table {} values, got {} and {}",
                 self.table_len(),

@@ -24,7 +24,7 @@ pub mod mlp;
 pub mod sdf;
 
 pub use adam::{Adam, AdamState, AdamStep};
-pub use composite::{Compositor, Foreground};
+pub use composite::{Compositor, Foreground, SampleRows};
 pub use device::{AdapterInfo, Compute, DeviceChoice, DeviceReport, Gpu};
 pub use error::GpuError;
 pub use hashgrid::HashEncoding;

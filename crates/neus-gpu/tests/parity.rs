@@ -11,7 +11,7 @@ use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
 use autorecon_neus_gpu::{
     Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, Gpu, HashEncoding,
-    Mlp,
+    Mlp, SampleRows,
 };
 use candle_core::{Device, Tensor, Var};
 use rand::rngs::StdRng;
@@ -353,10 +353,12 @@ fn compositing_forward_and_backward_match_the_cpu() {
             .forward(
                 &gpu,
                 &mut encoder,
-                &alpha_gpu,
-                &rgb_gpu,
-                samples,
-                foreground(),
+                SampleRows {
+                    alpha: &alpha_gpu,
+                    rgb: &rgb_gpu,
+                    samples,
+                    foreground: foreground(),
+                },
                 &composited,
             )
             .unwrap();
@@ -364,10 +366,12 @@ fn compositing_forward_and_backward_match_the_cpu() {
             .backward(
                 &gpu,
                 &mut encoder,
-                &alpha_gpu,
-                &rgb_gpu,
-                samples,
-                foreground(),
+                SampleRows {
+                    alpha: &alpha_gpu,
+                    rgb: &rgb_gpu,
+                    samples,
+                    foreground: foreground(),
+                },
                 &grad_gpu,
                 &packed,
             )
