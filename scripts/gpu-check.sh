@@ -39,9 +39,12 @@ PY
     if [ -n "$loader" ]; then
         cp -L "$loader" "$out/lib/libvulkan.so.1"
     fi
-    if [ -x target/test/autorecon ]; then
-        cp target/test/autorecon "$out/autorecon"
-    fi
+    for binary in target/release/autorecon target/debug/autorecon; do
+        if [ -x "$binary" ]; then
+            cp "$binary" "$out/autorecon"
+            break
+        fi
+    done
     ls -l "$out"
     exit 0
 fi

@@ -7,16 +7,13 @@
 use crate::device::Gpu;
 use crate::error::GpuError;
 use crate::hashgrid::specialise;
-use crate::kernel::{Buffer, Kernel, WORKGROUP};
+use crate::kernel::{Buffer, Kernel};
 
 const SHADER: &str = include_str!("shaders/mlp.wgsl");
 const WEIGHTS_SHADER: &str = include_str!("shaders/mlp_weights.wgsl");
 
 /// The widest layer the kernels hold in private memory (`WIDTH` in the shader).
 pub const MAX_WIDTH: usize = 64;
-
-/// Rows a workgroup of the forward takes through the network (`ROWS` in the shader).
-const FORWARD_ROWS: usize = 32;
 
 /// Rows each invocation of the parameters' gradient sums.
 const CHUNK_ROWS: usize = 256;
@@ -273,7 +270,7 @@ impl Mlp {
             encoder,
             &params,
             &[&self.layers, parameters, input, output, &workspace.hidden],
-            workspace.rows.div_ceil(FORWARD_ROWS) * WORKGROUP as usize,
+            workspace.rows,
         );
         Ok(())
     }

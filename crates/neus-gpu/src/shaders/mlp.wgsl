@@ -1,5 +1,6 @@
-// A whole MLP in one kernel: the forward a workgroup per tile of rows, the backward an
-// invocation per row with the row's deltas in private memory. Layer l maps `inputs` to `outputs` with W (inputs x outputs, row-major) at
+// A whole MLP in one kernel: one invocation per row, the row's activations in private
+// memory. (A workgroup-tiled forward, 32 rows in workgroup memory, measured two to four times
+// slower on lavapipe; not yet measured on a GPU.) Layer l maps `inputs` to `outputs` with W (inputs x outputs, row-major) at
 // `weight` and b at `bias` in the network's parameters; every layer but the last has a ReLU.
 
 struct Params {
@@ -37,60 +38,37 @@ const WIDTH: u32 = 64u;
 @group(0) @binding(4) var<storage, read_write> output: array<f32>;
 @group(0) @binding(5) var<storage, read_write> hidden: array<f32>;
 
-// A workgroup takes ROWS rows through every layer, their activations in workgroup memory
-// (two tiles, one layer's input and its output); invocation j computes output column j.
-const ROWS: u32 = 32u;
-var<workgroup> tile_in: array<f32, 2048>;
-var<workgroup> tile_out: array<f32, 2048>;
-
 @compute @workgroup_size(64)
-fn forward(
-    @builtin(local_invocation_id) local: vec3<u32>,
-    @builtin(workgroup_id) group: vec3<u32>,
-    @builtin(num_workgroups) groups: vec3<u32>,
-) {
-    let first = (group.x + group.y * groups.x) * ROWS;
-    let j = local.x;
-    for (var k = j; k < ROWS * params.inputs; k += 64u) {
-        let r = k / params.inputs;
-        let row = first + r;
-        var value = 0.0;
-        if (row < params.rows) {
-            value = input[row * params.inputs + k % params.inputs];
-        }
-        tile_in[r * WIDTH + k % params.inputs] = value;
+fn forward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let row = invocation(id, groups);
+    if (row >= params.rows) {
+        return;
     }
-    workgroupBarrier();
+    var a: array<f32, WIDTH>;
+    var h: array<f32, WIDTH>;
+    for (var i = 0u; i < params.inputs; i++) {
+        a[i] = input[row * params.inputs + i];
+    }
     for (var l = 0u; l < params.layers; l++) {
         let layer = layers[l];
         let last = l + 1u == params.layers;
-        if (j < layer.outputs) {
-            let bias = weights[layer.bias + j];
-            for (var r = 0u; r < ROWS; r++) {
-                var s = 0.0;
-                for (var i = 0u; i < layer.inputs; i++) {
-                    s += tile_in[r * WIDTH + i] * weights[layer.weight + i * layer.outputs + j];
-                }
-                s += bias;
-                let row = first + r;
-                if (!last) {
-                    s = max(s, 0.0);
-                    if (row < params.rows) {
-                        hidden[row * params.hidden_width + layer.hidden + j] = s;
-                    }
-                } else if (row < params.rows) {
-                    output[row * params.outputs + j] = s;
-                }
-                tile_out[r * WIDTH + j] = s;
+        for (var j = 0u; j < layer.outputs; j++) {
+            var s = 0.0;
+            for (var i = 0u; i < layer.inputs; i++) {
+                s += a[i] * weights[layer.weight + i * layer.outputs + j];
             }
-        }
-        workgroupBarrier();
-        if (j < layer.outputs) {
-            for (var r = 0u; r < ROWS; r++) {
-                tile_in[r * WIDTH + j] = tile_out[r * WIDTH + j];
+            s += weights[layer.bias + j];
+            if (!last) {
+                s = max(s, 0.0);
+                hidden[row * params.hidden_width + layer.hidden + j] = s;
+            } else {
+                output[row * params.outputs + j] = s;
             }
+            h[j] = s;
         }
-        workgroupBarrier();
+        for (var j = 0u; j < layer.outputs; j++) {
+            a[j] = h[j];
+        }
     }
 }
 #endif
