@@ -65,6 +65,7 @@ pub struct Config {
     pub workers: u32,
     /// What workers train on: `auto` (a hardware GPU if there is one, else the CPU), `cpu`
     /// or `gpu` (a software adapter such as lavapipe when there is no hardware one).
+    #[cfg(feature = "worker")]
     pub device: autorecon_pipeline::DeviceChoice,
     pub log_format: LogFormat,
 }
@@ -81,6 +82,13 @@ const MAX_SECONDS: f64 = 1e9;
 
 /// The longest lifetime of a signed artifact link.
 const MAX_LINK_SECONDS: f64 = 7.0 * 24.0 * 3600.0;
+
+/// Settings of a build with workers, read from `AUTORECON_<NAME>` besides [`FIELDS`]; a
+/// server-only build leaves them to the environment of the workers.
+#[cfg(feature = "worker")]
+const WORKER_FIELDS: &[&str] = &["device"];
+#[cfg(not(feature = "worker"))]
+const WORKER_FIELDS: &[&str] = &[];
 
 /// Settings read from `AUTORECON_<NAME>`; other `AUTORECON_*` variables (`AUTORECON_LOG`,
 /// `AUTORECON_CONFIG`, the tests' own) are not settings.
@@ -113,7 +121,6 @@ const FIELDS: &[&str] = &[
     "work_dir",
     "models_dir",
     "workers",
-    "device",
     "log_format",
 ];
 
@@ -148,6 +155,7 @@ impl Default for Config {
             work_dir: None,
             models_dir: None,
             workers: 1,
+            #[cfg(feature = "worker")]
             device: autorecon_pipeline::DeviceChoice::Auto,
             log_format: LogFormat::Text,
         }
@@ -181,7 +189,7 @@ impl Config {
             figment = figment.merge(Toml::file(file));
         }
         let config: Config = figment
-            .merge(Env::prefixed("AUTORECON_").only(FIELDS))
+            .merge(Env::prefixed("AUTORECON_").only(&[FIELDS, WORKER_FIELDS].concat()))
             .merge(Serialized::defaults(overrides))
             .extract()
             .context("invalid configuration")?;
@@ -286,7 +294,11 @@ mod tests {
         let value = serde_json::to_value(Config::default()).unwrap();
         let mut names: Vec<_> = value.as_object().unwrap().keys().cloned().collect();
         names.sort();
-        let mut listed: Vec<_> = FIELDS.iter().map(|s| s.to_string()).collect();
+        let mut listed: Vec<_> = [FIELDS, WORKER_FIELDS]
+            .concat()
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
         listed.sort();
         assert_eq!(names, listed);
     }

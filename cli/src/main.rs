@@ -939,6 +939,7 @@ fn check_worker_tools() -> anyhow::Result<()> {
 
 /// Opens the device `choice` asks for and says which it is: `auto` without a GPU is the CPU,
 /// `gpu` without any adapter an error.
+#[cfg(feature = "worker")]
 fn open_device(
     choice: autorecon_pipeline::DeviceChoice,
 ) -> anyhow::Result<autorecon_pipeline::DeviceReport> {
