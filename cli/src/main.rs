@@ -916,7 +916,7 @@ async fn serve(config: Config, with_worker: bool) -> anyhow::Result<()> {
     let shutdown = shutdown_signal();
     let mut workers = Vec::new();
     if with_worker {
-        workers = spawn_workers(&config, store.clone(), artifacts.clone(), &shutdown)?;
+        workers = spawn_workers(&config, store.clone(), artifacts.clone(), &shutdown).await?;
     }
     tracing::info!(address = %local, auth = config.auth, workers = workers.len(), "listening");
     println!("listening on http://{local}");
@@ -948,10 +948,21 @@ fn open_device(
     Ok(compute.report(choice))
 }
 
+/// [`open_device`] off the async runtime: opening a Vulkan device blocks.
+#[cfg(feature = "worker")]
+async fn open_worker_device(
+    choice: autorecon_pipeline::DeviceChoice,
+) -> anyhow::Result<autorecon_pipeline::DeviceReport> {
+    tokio::task::spawn_blocking(move || open_device(choice)).await?
+}
+
 /// Each stage runs in a child process of this binary (`autorecon run-stage`), so that cancel,
 /// shutdown and the stage time limit can stop it wherever it is.
 #[cfg(feature = "worker")]
-fn worker_config(config: &Config) -> anyhow::Result<autorecon_worker::WorkerConfig> {
+fn worker_config(
+    config: &Config,
+    device: &autorecon_pipeline::DeviceReport,
+) -> anyhow::Result<autorecon_worker::WorkerConfig> {
     let mut worker = autorecon_worker::WorkerConfig::new(config.work_dir());
     worker.lease = Config::seconds(config.lease_seconds);
     worker.heartbeat = Config::seconds(config.heartbeat_seconds);
@@ -959,7 +970,7 @@ fn worker_config(config: &Config) -> anyhow::Result<autorecon_worker::WorkerConf
     worker.checkpoint_interval = Config::seconds(config.checkpoint_seconds);
     worker.stage_timeout = Config::seconds(config.stage_timeout_seconds);
     worker.models_dir = config.models_dir();
-    worker.device = open_device(config.device)?;
+    worker.device = device.clone();
     let program = std::env::current_exe().context("cannot find this program to run stages")?;
     let log_format = match config.log_format {
         LogFormat::Json => "json",
@@ -973,17 +984,21 @@ fn worker_config(config: &Config) -> anyhow::Result<autorecon_worker::WorkerConf
 }
 
 #[cfg(feature = "worker")]
-fn spawn_workers(
+async fn spawn_workers(
     config: &Config,
     store: JobStore,
     artifacts: ArtifactStore,
     shutdown: &CancellationToken,
 ) -> anyhow::Result<Vec<tokio::task::JoinHandle<anyhow::Result<()>>>> {
     check_worker_tools()?;
+    let device = open_worker_device(config.device).await?;
     let mut handles = Vec::new();
     for _ in 0..config.workers.max(1) {
-        let worker =
-            autorecon_worker::Worker::new(store.clone(), artifacts.clone(), worker_config(config)?);
+        let worker = autorecon_worker::Worker::new(
+            store.clone(),
+            artifacts.clone(),
+            worker_config(config, &device)?,
+        );
         let shutdown = shutdown.clone();
         handles.push(tokio::spawn(async move { worker.run(shutdown).await }));
     }
@@ -991,7 +1006,7 @@ fn spawn_workers(
 }
 
 #[cfg(not(feature = "worker"))]
-fn spawn_workers(
+async fn spawn_workers(
     _config: &Config,
     _store: JobStore,
     _artifacts: ArtifactStore,
@@ -1005,7 +1020,9 @@ async fn worker(config: Config) -> anyhow::Result<()> {
     check_worker_tools()?;
     let (store, artifacts) = open_stores(&config).await?;
     let shutdown = shutdown_signal();
-    let worker = autorecon_worker::Worker::new(store.clone(), artifacts, worker_config(&config)?);
+    let device = open_worker_device(config.device).await?;
+    let worker =
+        autorecon_worker::Worker::new(store.clone(), artifacts, worker_config(&config, &device)?);
     let result = worker.run(shutdown).await;
     store.close().await;
     result

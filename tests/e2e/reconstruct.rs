@@ -59,7 +59,8 @@ fn reconstruct_capture(
 }
 
 #[test]
-fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
+fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture_and_the_gpu_s_grid_gives_the_same_mesh()
+ {
     let dir = tempfile::tempdir().unwrap();
     let (scene, out) = reconstruct_capture(dir.path(), &["--seed", "7"], false, 400);
     for file in [
@@ -102,6 +103,7 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture() {
     assert!(box_iou >= 0.5, "mesh box IoU {box_iou}: {scores}");
     crate::exports::the_exports_are_valid(&out, "mesh.png");
     crate::exports::blender_opens_them_as_they_are(&out, "mesh.png");
+    the_gpu_s_sdf_grid_gives_the_cpu_s_mesh(dir.path(), &out);
 }
 
 #[test]
@@ -150,18 +152,15 @@ fn the_background_seen_through_a_handle_stays_out_of_the_masks() {
 
 /// The mesh's SDF grid evaluated on the GPU path (`AUTORECON_DEVICE=gpu`: lavapipe here) gives
 /// the CPU's mesh, from the same trained model at the same grid resolution.
-#[test]
-fn the_gpu_s_sdf_grid_gives_the_cpu_s_mesh() {
-    let dir = tempfile::tempdir().unwrap();
-    let (_, trained) = reconstruct_capture(dir.path(), &["--seed", "3"], true, 150);
+fn the_gpu_s_sdf_grid_gives_the_cpu_s_mesh(dir: &Path, trained: &Path) {
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let mut meshes = Vec::new();
     for device in ["cpu", "gpu"] {
-        let out = dir.path().join(format!("extract-{device}"));
+        let out = dir.join(format!("extract-{device}"));
         let output = std::process::Command::new(crate::common::BIN)
             .args([
                 "extract",
-                &s(&trained),
+                &s(trained),
                 "--out",
                 &s(&out),
                 "--mesh-resolution",

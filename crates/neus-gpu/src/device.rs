@@ -91,11 +91,6 @@ impl AdapterInfo {
             driver,
         }
     }
-
-    /// A software adapter (lavapipe, WARP, ...), which `auto` does not take.
-    pub fn is_software(&self) -> bool {
-        self.device_type == "cpu"
-    }
 }
 
 impl fmt::Display for AdapterInfo {
@@ -153,14 +148,6 @@ impl Compute {
         match self {
             Self::Gpu(gpu) => Some(gpu),
             Self::Cpu => None,
-        }
-    }
-
-    /// `cpu`, or the adapter.
-    pub fn describe(&self) -> String {
-        match self {
-            Self::Cpu => "cpu".to_owned(),
-            Self::Gpu(gpu) => gpu.info().to_string(),
         }
     }
 }

@@ -75,7 +75,7 @@ pub struct Mlp {
 #[derive(Debug)]
 pub struct Workspace {
     rows: usize,
-    pub hidden: Buffer,
+    hidden: Buffer,
     deltas: Buffer,
     partial: Buffer,
 }
