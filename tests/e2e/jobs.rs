@@ -127,6 +127,7 @@ async fn a_capture_goes_through_ingest_and_sfm_and_the_signed_webhook_arrives() 
     assert!(!device["adapter"]["name"].as_str().unwrap().is_empty());
     assert_eq!(report["reconstruct"]["trained_on"], "cpu");
     assert_eq!(report["reconstruct"]["sdf_grid_on"], "gpu");
+    assert_eq!(report["reconstruct"]["masks_on"], "gpu");
     assert_eq!(report["reconstruct"]["masks"], registered);
     assert_eq!(report["decompose"]["backend"], "color");
     assert_eq!(report["decompose"]["method"], "transformer");

@@ -59,7 +59,7 @@ fn reconstruct_capture(
 }
 
 #[test]
-fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture_and_the_gpu_s_grid_gives_the_same_mesh()
+fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture_and_the_gpu_gives_the_same_masks_and_mesh()
  {
     let dir = tempfile::tempdir().unwrap();
     let (scene, out) = reconstruct_capture(dir.path(), &["--seed", "7"], false, 400);
@@ -103,7 +103,7 @@ fn reconstruct_renders_masks_and_a_mesh_of_a_generated_capture_and_the_gpu_s_gri
     assert!(box_iou >= 0.5, "mesh box IoU {box_iou}: {scores}");
     crate::exports::the_exports_are_valid(&out, "mesh.png");
     crate::exports::blender_opens_them_as_they_are(&out, "mesh.png");
-    the_gpu_s_sdf_grid_gives_the_cpu_s_mesh(dir.path(), &out);
+    the_gpu_gives_the_cpu_s_masks_and_mesh(dir.path(), &out);
 }
 
 #[test]
@@ -150,11 +150,13 @@ fn the_background_seen_through_a_handle_stays_out_of_the_masks() {
     assert!(gap_iou >= 0.15, "gap IoU {gap_iou}: {scores}");
 }
 
-/// The mesh's SDF grid evaluated on the GPU path (`AUTORECON_DEVICE=gpu`: lavapipe here) gives
-/// the CPU's mesh, from the same trained model at the same grid resolution.
-fn the_gpu_s_sdf_grid_gives_the_cpu_s_mesh(dir: &Path, trained: &Path) {
+/// The masks' rays and the mesh's SDF grid evaluated on the GPU path (`AUTORECON_DEVICE=gpu`:
+/// lavapipe here) give the CPU's masks and mesh, from the same trained model at the same grid
+/// resolution.
+fn the_gpu_gives_the_cpu_s_masks_and_mesh(dir: &Path, trained: &Path) {
     let s = |p: &Path| p.to_str().unwrap().to_string();
     let mut meshes = Vec::new();
+    let mut masks = Vec::new();
     for device in ["cpu", "gpu"] {
         let out = dir.join(format!("extract-{device}"));
         let output = std::process::Command::new(crate::common::BIN)
@@ -180,6 +182,19 @@ fn the_gpu_s_sdf_grid_gives_the_cpu_s_mesh(dir: &Path, trained: &Path) {
         let report: Value =
             serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
         assert_eq!(report["sdf_grid_on"], device, "{report}");
+        assert_eq!(report["masks_on"], device, "{report}");
+        let mut names: Vec<_> = std::fs::read_dir(out.join("masks"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+        names.sort();
+        assert_eq!(names.len() as u64, report["masks"].as_u64().unwrap());
+        masks.push(
+            names
+                .iter()
+                .map(|p| image::open(p).unwrap().to_luma8())
+                .collect::<Vec<_>>(),
+        );
         let mesh = autorecon_geometry::ply::read_mesh(&out.join("mesh.ply")).unwrap();
         assert!(
             mesh.faces.len() > 500,
@@ -188,6 +203,26 @@ fn the_gpu_s_sdf_grid_gives_the_cpu_s_mesh(dir: &Path, trained: &Path) {
         );
         meshes.push(mesh);
     }
+    // The opacities agree to f32 rounding, so only pixels within a hair of 0.5 may differ.
+    let (mut differ, mut pixels, mut foreground) = (0usize, 0usize, 0usize);
+    for (cpu, gpu) in masks[0].iter().zip(&masks[1]) {
+        assert_eq!(cpu.dimensions(), gpu.dimensions());
+        pixels += cpu.len();
+        foreground += cpu.pixels().filter(|p| p.0[0] > 127).count();
+        differ += cpu
+            .pixels()
+            .zip(gpu.pixels())
+            .filter(|(a, b)| a != b)
+            .count();
+    }
+    assert!(
+        foreground > pixels / 100,
+        "{foreground} of {pixels} pixels are object"
+    );
+    assert!(
+        differ * 10_000 <= pixels,
+        "{differ} of {pixels} mask pixels differ between the cpu and the gpu"
+    );
     let (cpu, gpu) = (&meshes[0], &meshes[1]);
     // Marching cubes on values equal to f32 rounding: the same triangles, vertices within a
     // hair of each other.

@@ -2,9 +2,11 @@
 //! `AUTORECON_DEVICE` picks (`gpu` by default here, so lavapipe where there is no GPU),
 //! beside the CPU ops they stand for: foreground hash grid forward + backward (65 samples
 //! of 512 rays), the SDF and colour MLPs forward + backward, compositing forward + backward
-//! (512 x 88) and an Adam step over the foreground table. Medians of `RUNS` after one
-//! untimed run; a GPU time includes its submission and the wait for it, not the upload of
-//! its inputs.
+//! (512 x 88) and an Adam step over the foreground table; and, apart from the step, the SDF
+//! network alone over the step's points and one batch of the masks' rays. Medians of `RUNS`
+//! after one untimed run; a GPU time includes its submission and the wait for it, not the
+//! upload of its inputs, except for the masks' rays, whose points go up and opacities come
+//! back as in the extract stage.
 
 use std::time::{Duration, Instant};
 
@@ -12,16 +14,20 @@ use autorecon_neus::composite::composite;
 use autorecon_neus::hashgrid::{GridLayout, HashGrid, HashGridConfig};
 use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
+use autorecon_neus::{Domain, FieldConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel};
 use autorecon_neus_gpu::{
     Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, HashEncoding, Mlp,
-    SampleRows,
+    SampleRows, SdfField,
 };
 use candle_core::{DType, Device, Tensor, Var};
+use nalgebra::Vector3;
 
 const RUNS: usize = 7;
 const RAYS: usize = 512;
 const FOREGROUND_SAMPLES: usize = 65;
 const SAMPLES: usize = 88;
+/// Rays of one batch of the extract stage's masks.
+const MASK_RAYS: usize = 4096;
 
 fn median(mut v: Vec<Duration>) -> Duration {
     v.sort();
@@ -332,6 +338,46 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         format!("adam over the table ({n} values)"),
         cpu_step,
         gpu_step,
+    ));
+
+    // The masks' rays: one batch of the extract stage, the SDF at every ray's points and the
+    // opacity along it, with the points made on the host as the stage makes them.
+    let field_config = FieldConfig {
+        grid: grid_config.clone(),
+        ..FieldConfig::default()
+    };
+    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+    let model = SceneModel::new(
+        &field_config,
+        RenderConfig::default(),
+        domain,
+        &Device::Cpu,
+        1,
+    )?;
+    let occupancy = OccupancyGrid::full(64, &domain);
+    let mut rays = RayBatch::default();
+    for i in 0..MASK_RAYS {
+        let (u, v) = ((i % 64) as f32 / 64.0 - 0.5, (i / 64) as f32 / 64.0 - 0.5);
+        let d = [u, v, 1.0f32];
+        let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+        rays.push(&domain, &occupancy, [0.0, 0.0, -3.0], d.map(|x| x / n));
+    }
+    let samples = model.render.foreground_samples + 1;
+    let inv_s = model.foreground.inv_s()?.to_vec1::<f32>()?[0];
+    let field = SdfField::new(&gpu, &model.foreground)?;
+    let cpu_masks = time(|| model.foreground_opacity(&rays).unwrap());
+    let gpu_masks = time(|| {
+        field
+            .opacity(&gpu, &model.opacity_points(&rays), samples, inv_s, 65_536)
+            .unwrap()
+    });
+    rows.push((
+        format!(
+            "masks' ray opacity alone ({} rays x {samples} points)",
+            rays.len()
+        ),
+        cpu_masks,
+        gpu_masks,
     ));
 
     println!(

@@ -4,7 +4,8 @@
 //! op gives: the multiresolution hash encoding and its table's gradient ([`hashgrid`]), a
 //! fully fused MLP forward and backward ([`mlp`]), NeuS compositing forward and backward
 //! ([`composite`]) and the Adam step with its lazy rule for hash tables ([`adam`]); and from
-//! them the trained foreground's SDF for the marching-cubes grid ([`sdf`]).
+//! them the trained foreground's SDF for the marching-cubes grid and the rays' foreground
+//! opacity for the masks ([`sdf`]).
 //!
 //! Kernels record into a `wgpu::CommandEncoder` the caller submits, so that a sequence of
 //! them runs without a round trip to the host; only [`Gpu::read`] copies back.
@@ -75,7 +76,8 @@ mod tests {
                 "BACKWARD",
             ),
             ("adam", include_str!("shaders/adam.wgsl"), ""),
-            ("sdf assemble", include_str!("shaders/sdf.wgsl"), ""),
+            ("sdf assemble", include_str!("shaders/sdf.wgsl"), "ASSEMBLE"),
+            ("ray opacity", include_str!("shaders/sdf.wgsl"), "OPACITY"),
         ] {
             all.push((name.to_owned(), specialise(source, section), false));
         }

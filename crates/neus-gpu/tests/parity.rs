@@ -506,3 +506,76 @@ fn the_sdf_grid_matches_the_cpu_field_with_every_level_and_coarse_to_fine() {
         );
     }
 }
+
+#[test]
+fn the_rays_opacity_for_the_masks_matches_the_cpu_model() {
+    use autorecon_neus::{
+        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
+    };
+    use autorecon_neus_gpu::SdfField;
+    use candle_core::DType;
+    use nalgebra::Vector3;
+
+    let gpu = gpu();
+    let grid = HashGridConfig {
+        levels: 6,
+        log2_table_size: 14,
+        finest_resolution: 128,
+        ..HashGridConfig::default()
+    };
+    let config = FieldConfig {
+        grid: grid.clone(),
+        background_grid: grid,
+        ..FieldConfig::default()
+    };
+    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+    let mut model =
+        SceneModel::new(&config, RenderConfig::default(), domain, &Device::Cpu, 3).unwrap();
+    // The initial sphere with noise on every foreground weight and a random table (the
+    // sphere's first layer ignores the encoding until the noise switches it on), and a soft
+    // inverse deviation, so that the rays' opacities spread over (0, 1).
+    let mut rng = StdRng::seed_from_u64(21);
+    for (name, var) in model.varmap.data().lock().unwrap().iter() {
+        if !name.starts_with("fg.") || name == "fg.variance" {
+            continue;
+        }
+        let scale = if name.contains("table") { 0.5 } else { 0.05 };
+        let noise = random(&mut rng, var.elem_count(), -scale, scale);
+        let noise = Tensor::from_vec(noise, var.shape(), &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        var.set(&(var.as_tensor() + noise).unwrap()).unwrap();
+    }
+    model.foreground.set_inv_s_cap(Some(4.0));
+    let inv_s = values(&model.foreground.inv_s().unwrap())[0];
+    let occupancy = OccupancyGrid::full(32, &domain);
+    let mut rays = RayBatch::default();
+    while rays.len() < 3_000 {
+        let origin: [f32; 3] = std::array::from_fn(|_| rng.random_range(-3f32..3.0));
+        let aim: [f32; 3] = std::array::from_fn(|k| rng.random_range(-0.8f32..0.8) - origin[k]);
+        let n = aim.iter().map(|v| v * v).sum::<f32>().sqrt();
+        rays.push(&domain, &occupancy, origin, aim.map(|v| v / n));
+    }
+    let want = model.foreground_opacity(&rays).unwrap();
+    let samples = model.render.foreground_samples + 1;
+    let field = SdfField::new(&gpu, &model.foreground).unwrap();
+    let got = field
+        .opacity(&gpu, &model.opacity_points(&rays), samples, inv_s, 20_000)
+        .unwrap();
+    let between = want.iter().filter(|o| **o > 0.05 && **o < 0.95).count();
+    assert!(
+        between * 5 >= want.len(),
+        "only {between} of {} opacities between 0.05 and 0.95 (inv_s {inv_s})",
+        want.len()
+    );
+    eprintln!(
+        "{between} of {} opacities between 0.05 and 0.95",
+        want.len()
+    );
+    assert_close("ray opacity", &got, &want, 1e-5);
+    assert!(
+        field.opacity(&gpu, &[0.0; 9], 2, inv_s, 100).is_err(),
+        "points that are not whole rays are refused"
+    );
+}

@@ -10,18 +10,23 @@ use crate::scene::{OccupancyGrid, View};
 /// Rays rendered per batch.
 const RAY_BATCH: usize = 4096;
 
+/// The foreground opacity of each ray of a batch, as [`SceneModel::foreground_opacity`]
+/// gives it.
+pub type RayOpacity<'a> = dyn FnMut(&RayBatch) -> candle_core::Result<Vec<f32>> + 'a;
+
 fn opacities(
     model: &SceneModel,
     occupancy: &OccupancyGrid,
     view: &View,
     pixels: &[(f64, f64)],
+    ray_opacity: &mut RayOpacity<'_>,
 ) -> candle_core::Result<Vec<f32>> {
     let mut out = vec![0f32; pixels.len()];
     let mut rays = RayBatch::default();
     let mut slots = Vec::with_capacity(RAY_BATCH);
-    let flush =
+    let mut flush =
         |rays: &mut RayBatch, slots: &mut Vec<usize>, out: &mut [f32]| -> candle_core::Result<()> {
-            let o = model.foreground_opacity(rays)?;
+            let o = ray_opacity(rays)?;
             for (slot, v) in slots.iter().zip(o) {
                 out[*slot] = v;
             }
@@ -68,6 +73,19 @@ pub fn render_opacity(
     view: &View,
     block: usize,
 ) -> candle_core::Result<Vec<f32>> {
+    render_opacity_with(model, occupancy, view, block, &mut |rays| {
+        model.foreground_opacity(rays)
+    })
+}
+
+/// [`render_opacity`] with each batch's opacities from `ray_opacity` (for example on a GPU).
+pub fn render_opacity_with(
+    model: &SceneModel,
+    occupancy: &OccupancyGrid,
+    view: &View,
+    block: usize,
+    ray_opacity: &mut RayOpacity<'_>,
+) -> candle_core::Result<Vec<f32>> {
     let (w, h) = (
         view.intrinsics.width as usize,
         view.intrinsics.height as usize,
@@ -83,7 +101,7 @@ pub fn render_opacity(
             })
         })
         .collect();
-    let coarse: Vec<bool> = opacities(model, occupancy, view, &centers)?
+    let coarse: Vec<bool> = opacities(model, occupancy, view, &centers, ray_opacity)?
         .into_iter()
         .map(|o| o > 0.5)
         .collect();
@@ -113,7 +131,7 @@ pub fn render_opacity(
         }
     }
     let pixels: Vec<(f64, f64)> = refine.iter().map(|&(x, y)| (x as f64, y as f64)).collect();
-    let fine = opacities(model, occupancy, view, &pixels)?;
+    let fine = opacities(model, occupancy, view, &pixels, ray_opacity)?;
     for (&(x, y), o) in refine.iter().zip(fine) {
         opacity[y * w + x] = o.clamp(0.0, 1.0);
     }

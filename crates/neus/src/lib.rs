@@ -81,7 +81,9 @@ pub mod train;
 pub use candle_core::Device;
 pub use checkpoint::{ModelMeta, Resume, load_model};
 pub use error::{CheckpointError, NeusError};
-pub use extract::{extract_mesh, extract_mesh_with, render_mask, render_opacity};
+pub use extract::{
+    RayOpacity, extract_mesh, extract_mesh_with, render_mask, render_opacity, render_opacity_with,
+};
 pub use field::FieldConfig;
 pub use hashgrid::{HashGrid, HashGridConfig};
 pub use model::{RayBatch, RenderConfig, SceneModel};

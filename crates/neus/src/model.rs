@@ -526,6 +526,12 @@ impl SceneModel {
         Ok(Some((1.0 - (density * step)?.neg()?.exp()?)?))
     }
 
+    /// The points [`SceneModel::foreground_opacity`] evaluates the SDF at: `nf + 1` per ray,
+    /// front to back, flat (`foreground_samples` is `nf`).
+    pub fn opacity_points(&self, rays: &RayBatch) -> Vec<f32> {
+        self.foreground_points(rays, &vec![0.0; rays.len()])
+    }
+
     /// Foreground opacity of each ray, without gradients: the SDF network alone.
     pub fn foreground_opacity(&self, rays: &RayBatch) -> candle_core::Result<Vec<f32>> {
         if rays.is_empty() {
@@ -533,11 +539,7 @@ impl SceneModel {
         }
         let r = rays.len();
         let nf = self.render.foreground_samples;
-        let points = Tensor::from_vec(
-            self.foreground_points(rays, &vec![0.0; r]),
-            (r * (nf + 1), 3),
-            &self.device,
-        )?;
+        let points = Tensor::from_vec(self.opacity_points(rays), (r * (nf + 1), 3), &self.device)?;
         let sdf = self.foreground.sdf(&points)?.detach();
         let alpha: Vec<f32> = self.foreground_alpha(&sdf, r)?.flatten_all()?.to_vec1()?;
         Ok(alpha

@@ -26,7 +26,7 @@ use autorecon_geometry::{
 use autorecon_neus::{
     Device, Domain, FieldConfig, FreeSegment, HashGridConfig, MaskRefinement, NeusError,
     PointPrior, Priors, RenderConfig, TrainConfig, Trainer, TrainingImage, View, extract_mesh,
-    extract_mesh_with, load_model, render_opacity,
+    extract_mesh_with, load_model, render_opacity, render_opacity_with,
 };
 use autorecon_neus_gpu::SdfField;
 use serde::{Deserialize, Serialize};
@@ -195,6 +195,9 @@ pub struct ReconstructReport {
     /// Where the mesh's SDF grid was evaluated: `cpu` or `gpu`.
     #[serde(default)]
     pub sdf_grid_on: String,
+    /// Where the masks' rays were rendered: `cpu` or `gpu`.
+    #[serde(default)]
+    pub masks_on: String,
     pub masks: usize,
     pub mesh_vertices: usize,
     pub mesh_faces: usize,
@@ -589,6 +592,7 @@ pub fn run_train(
         device: options.device.clone(),
         trained_on: "cpu".into(),
         sdf_grid_on: String::new(),
+        masks_on: String::new(),
         masks: 0,
         mesh_vertices: 0,
         mesh_faces: 0,
@@ -638,6 +642,19 @@ pub fn run_extract(
     let masks_dir = out_dir.join(MASKS_DIR);
     std::fs::create_dir_all(&masks_dir)?;
     let n = cameras.frames.len();
+    let on_gpu = match compute.gpu() {
+        Some(gpu) => Some((
+            gpu,
+            SdfField::new(gpu, &model.foreground).map_err(|e| internal("the sdf on the gpu", e))?,
+        )),
+        None => None,
+    };
+    let inv_s = model
+        .foreground
+        .inv_s()
+        .and_then(|t| t.to_vec1::<f32>())
+        .map_err(|e| neus_error(e.into()))?[0];
+    let opacity_samples = model.render.foreground_samples + 1;
     for (i, frame) in cameras.frames.iter_mut().enumerate() {
         if progress.should_stop() {
             return Err(StageError::Stopped);
@@ -646,8 +663,21 @@ pub fn run_extract(
             intrinsics: k,
             pose: autorecon_geometry::Pose::from_rows(&frame.world_to_camera),
         };
-        let opacity =
-            render_opacity(&model, &occupancy, &view, 4).map_err(|e| neus_error(e.into()))?;
+        let opacity = match &on_gpu {
+            Some((gpu, field)) => render_opacity_with(&model, &occupancy, &view, 4, &mut |rays| {
+                field
+                    .opacity(
+                        gpu,
+                        &model.opacity_points(rays),
+                        opacity_samples,
+                        inv_s,
+                        SDF_BATCH,
+                    )
+                    .map_err(candle_core::Error::wrap)
+            }),
+            None => render_opacity(&model, &occupancy, &view, 4),
+        }
+        .map_err(|e| neus_error(e.into()))?;
         let refinement = refinement.unwrap_or(meta.config.mask_refinement);
         let opacity = match guide_colours(input, &frame.file, mask_w, mask_h, &refinement) {
             Some(rgb) => refinement.apply(&opacity, &rgb, mask_w as usize, mask_h as usize),
@@ -680,25 +710,18 @@ pub fn run_extract(
         .map_err(|e| internal("cameras.json", e))?;
     progress.report(0.6, "extract: mesh");
     let resolution = mesh_resolution.unwrap_or(meta.config.mesh_resolution);
-    let mesh = match compute.gpu() {
-        Some(gpu) => {
-            let field =
-                SdfField::new(gpu, &model.foreground).map_err(|e| internal("the sdf grid", e))?;
-            extract_mesh_with(&model, resolution, |points| {
-                field
-                    .values(gpu, points, SDF_BATCH)
-                    .map_err(candle_core::Error::wrap)
-            })
-        }
+    let mesh = match &on_gpu {
+        Some((gpu, field)) => extract_mesh_with(&model, resolution, |points| {
+            field
+                .values(gpu, points, SDF_BATCH)
+                .map_err(candle_core::Error::wrap)
+        }),
         None => extract_mesh(&model, resolution),
     }
     .map_err(|e| neus_error(e.into()))?;
-    report.sdf_grid_on = if compute.gpu().is_some() {
-        "gpu"
-    } else {
-        "cpu"
-    }
-    .into();
+    let ran_on = if on_gpu.is_some() { "gpu" } else { "cpu" };
+    report.sdf_grid_on = ran_on.into();
+    report.masks_on = ran_on.into();
     if mesh.faces.is_empty() {
         return Err(neus_error(NeusError::Diverged("the mesh is empty".into())));
     }
