@@ -20,4 +20,6 @@ pub enum GpuError {
     Poll(#[from] wgpu::PollError),
     #[error("{0}")]
     Shape(String),
+    #[error("writing the trained weights into the cpu field")]
+    Store(#[source] candle_core::Error),
 }

@@ -4,8 +4,9 @@
 //! op gives: the multiresolution hash encoding and its table's gradient ([`hashgrid`]), a
 //! fully fused MLP forward and backward ([`mlp`]), NeuS compositing forward and backward
 //! ([`composite`]) and the Adam step with its lazy rule for hash tables ([`adam`]); and from
-//! them the trained foreground's SDF for the marching-cubes grid and the rays' foreground
-//! opacity for the masks ([`sdf`]).
+//! them the foreground's SDF ([`sdf`]): for the marching-cubes grid and the rays' foreground
+//! opacity for the masks, and trained on the device, first as the fit of the SDF to a
+//! target surface ([`fit`]), its weights stored back into the CPU field.
 //!
 //! Kernels record into a `wgpu::CommandEncoder` the caller submits, so that a sequence of
 //! them runs without a round trip to the host; only [`Gpu::read`] copies back.
@@ -19,6 +20,7 @@ pub mod adam;
 pub mod composite;
 pub mod device;
 pub mod error;
+pub mod fit;
 pub mod hashgrid;
 mod kernel;
 pub mod mlp;
@@ -28,10 +30,11 @@ pub use adam::{Adam, AdamState, AdamStep};
 pub use composite::{Compositor, Foreground, SampleRows};
 pub use device::{AdapterInfo, Compute, DeviceChoice, DeviceReport, Gpu};
 pub use error::GpuError;
+pub use fit::{FitLosses, SurfaceFit};
 pub use hashgrid::HashEncoding;
 pub use kernel::Buffer;
 pub use mlp::{Mlp, Workspace};
-pub use sdf::SdfField;
+pub use sdf::{SdfBatch, SdfField, SdfGradient, SdfMoments, SdfStep};
 pub use wgpu::CommandEncoder;
 
 #[cfg(test)]
@@ -77,6 +80,13 @@ mod tests {
             ),
             ("adam", include_str!("shaders/adam.wgsl"), ""),
             ("sdf assemble", include_str!("shaders/sdf.wgsl"), "ASSEMBLE"),
+            (
+                "sdf assemble backward",
+                include_str!("shaders/sdf.wgsl"),
+                "ASSEMBLE_BACKWARD",
+            ),
+            ("fit loss", include_str!("shaders/fit.wgsl"), "FIT"),
+            ("block sums", include_str!("shaders/fit.wgsl"), "BLOCK_SUMS"),
             ("ray opacity", include_str!("shaders/sdf.wgsl"), "OPACITY"),
         ] {
             all.push((name.to_owned(), specialise(source, section), false));

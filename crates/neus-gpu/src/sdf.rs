@@ -1,10 +1,11 @@
-//! The foreground's SDF on the device, for the marching-cubes grid and the masks: the same
-//! hash encoding, input and network as [`autorecon_neus::field::ForegroundField::sdf`],
-//! evaluated in batches with one read back per batch (the SDF values, or only the rays'
-//! opacities).
+//! The foreground's SDF on the device: the same hash encoding, input and network as
+//! [`autorecon_neus::field::ForegroundField::sdf`], evaluated in batches for the
+//! marching-cubes grid and the masks with one read back per batch (the SDF values, or only
+//! the rays' opacities), and trained with its gradient and Adam moments on the device.
 
 use autorecon_neus::field::ForegroundField;
 
+use crate::adam::{Adam, AdamState, AdamStep};
 use crate::device::Gpu;
 use crate::error::GpuError;
 use crate::hashgrid::{HashEncoding, specialise};
@@ -31,7 +32,9 @@ struct OpacityParams {
     inv_s: f32,
 }
 
-/// A trained foreground field's SDF, its weights on the device.
+/// A foreground field's SDF, its weights on the device: evaluated for the mesh's grid and the
+/// masks, and trained through [`SdfField::forward`], [`SdfField::backward`] and
+/// [`SdfField::step`], then stored back into the CPU field ([`SdfField::store`]).
 #[derive(Debug)]
 pub struct SdfField {
     encoding: HashEncoding,
@@ -39,9 +42,66 @@ pub struct SdfField {
     mlp: Mlp,
     parameters: Buffer,
     assemble: Kernel,
+    assemble_backward: Kernel,
     ray_opacity: Kernel,
+    adam: Adam,
     /// Encoding columns switched on (coarse to fine).
     active: usize,
+}
+
+/// The buffers of one evaluation of `rows` points: the points, the network's output rows
+/// (`[sdf, feature]`) and what its backward reads and writes.
+#[derive(Debug)]
+pub struct SdfBatch {
+    rows: usize,
+    positions: Buffer,
+    unit: Buffer,
+    encoded: Buffer,
+    input: Buffer,
+    output: Buffer,
+    workspace: Workspace,
+    grad_input: Buffer,
+    grad_encoded: Buffer,
+}
+
+impl SdfBatch {
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// The network's output, `(rows, outputs)`: the SDF in column 0, the feature after it.
+    pub fn output(&self) -> &Buffer {
+        &self.output
+    }
+}
+
+/// The gradient of the field's parameters, added to by [`SdfField::backward`].
+#[derive(Debug)]
+pub struct SdfGradient {
+    pub table: Buffer,
+    pub parameters: Buffer,
+}
+
+/// Adam's moments for the field's parameters and its step count.
+#[derive(Debug)]
+pub struct SdfMoments {
+    table: AdamState,
+    parameters: AdamState,
+    steps: i32,
+}
+
+impl SdfMoments {
+    pub fn steps(&self) -> i32 {
+        self.steps
+    }
+}
+
+/// One Adam step's settings, as `autorecon_neus::optim::Adam` takes them: the rate, and the
+/// table's rate as a multiple of it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SdfStep {
+    pub rate: f32,
+    pub table_rate_scale: f32,
 }
 
 fn host(t: &candle_core::Tensor) -> Result<Vec<f32>, GpuError> {
@@ -90,12 +150,19 @@ impl SdfField {
                 &specialise(SHADER, "ASSEMBLE"),
                 "assemble",
             ),
+            assemble_backward: Kernel::new(
+                gpu,
+                "sdf-assemble-backward",
+                &specialise(SHADER, "ASSEMBLE_BACKWARD"),
+                "assemble_backward",
+            ),
             ray_opacity: Kernel::new(
                 gpu,
                 "ray-opacity",
                 &specialise(SHADER, "OPACITY"),
                 "ray_opacity",
             ),
+            adam: Adam::new(gpu),
             encoding,
             table,
             mlp,
@@ -114,10 +181,12 @@ impl SdfField {
         let mut out = Vec::with_capacity(points.len());
         for chunk in points.chunks(batch.max(1)) {
             let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
+            let batch = self.batch(gpu, chunk.len());
+            self.load(gpu, &batch, &flat)?;
             let mut encoder = gpu.begin();
-            let evaluation = self.record(gpu, &mut encoder, &flat)?;
+            self.forward(gpu, &mut encoder, &batch)?;
             gpu.finish(encoder);
-            let rows = gpu.read(&evaluation.output)?;
+            let rows = gpu.read(&batch.output)?;
             out.extend(rows.chunks_exact(self.mlp.outputs()).map(|row| row[0]));
         }
         Ok(out)
@@ -145,8 +214,10 @@ impl SdfField {
         let mut out = Vec::with_capacity(points.len() / (3 * samples));
         for chunk in points.chunks(3 * samples * rays_per_dispatch) {
             let rays = chunk.len() / (3 * samples);
+            let batch = self.batch(gpu, chunk.len() / 3);
+            self.load(gpu, &batch, chunk)?;
             let mut encoder = gpu.begin();
-            let evaluation = self.record(gpu, &mut encoder, chunk)?;
+            self.forward(gpu, &mut encoder, &batch)?;
             let opacity = gpu.zeros(rays);
             let params = gpu.uniform(&OpacityParams {
                 rays: rays as u32,
@@ -154,65 +225,203 @@ impl SdfField {
                 stride: self.mlp.outputs() as u32,
                 inv_s,
             });
-            self.ray_opacity.dispatch(
-                gpu,
-                &mut encoder,
-                &params,
-                &[&evaluation.output, &opacity],
-                rays,
-            );
+            self.ray_opacity
+                .dispatch(gpu, &mut encoder, &params, &[&batch.output, &opacity], rays);
             gpu.finish(encoder);
             out.extend(gpu.read(&opacity)?);
         }
         Ok(out)
     }
 
-    /// Records the network's forward at `points` (flat, normalised); its rows are in the
-    /// evaluation's output.
-    fn record(
+    /// Buffers for evaluating `rows` points.
+    pub fn batch(&self, gpu: &Gpu, rows: usize) -> SdfBatch {
+        let width = self.encoding.output_dim();
+        SdfBatch {
+            rows,
+            positions: gpu.zeros(rows * 3),
+            unit: gpu.zeros(rows * 3),
+            encoded: gpu.zeros(rows * width),
+            input: gpu.zeros(rows * (3 + width)),
+            output: gpu.zeros(rows * self.mlp.outputs()),
+            workspace: self.mlp.workspace(gpu, rows),
+            grad_input: gpu.zeros(rows * (3 + width)),
+            grad_encoded: gpu.zeros(rows * width),
+        }
+    }
+
+    /// Writes `points` (flat, normalised, `batch.rows()` of them) into `batch`.
+    pub fn load(&self, gpu: &Gpu, batch: &SdfBatch, points: &[f32]) -> Result<(), GpuError> {
+        if points.len() != batch.rows * 3 {
+            return Err(GpuError::Shape(format!(
+                "{} coordinates for a batch of {} points",
+                points.len(),
+                batch.rows
+            )));
+        }
+        let unit: Vec<f32> = points.iter().map(|p| (p + 1.0) * 0.5).collect();
+        gpu.write(&batch.positions, points)?;
+        gpu.write(&batch.unit, &unit)
+    }
+
+    /// Records the network's forward at the batch's points into its output.
+    pub fn forward(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        points: &[f32],
-    ) -> Result<Evaluation, GpuError> {
-        let n = points.len() / 3;
+        batch: &SdfBatch,
+    ) -> Result<(), GpuError> {
         let width = self.encoding.output_dim();
-        let unit: Vec<f32> = points.iter().map(|p| (p + 1.0) * 0.5).collect();
-        let positions = gpu.upload(points);
-        let unit = gpu.upload(&unit);
-        let encoded = gpu.zeros(n * width);
-        let input = gpu.zeros(n * (3 + width));
-        let output = gpu.zeros(n * self.mlp.outputs());
-        let workspace = self.mlp.workspace(gpu, n);
-        let params = gpu.uniform(&Params {
-            points: n as u32,
-            width: width as u32,
-            active_columns: self.active as u32,
-            pad: 0,
-        });
+        let params = gpu.uniform(&self.params(batch.rows));
         self.encoding
-            .encode(gpu, encoder, &unit, &self.table, &encoded)?;
+            .encode(gpu, encoder, &batch.unit, &self.table, &batch.encoded)?;
         self.assemble.dispatch(
             gpu,
             encoder,
             &params,
-            &[&positions, &encoded, &input],
-            n * (3 + width),
+            &[&batch.positions, &batch.encoded, &batch.input],
+            batch.rows * (3 + width),
         );
-        self.mlp
-            .forward(gpu, encoder, &self.parameters, &input, &output, &workspace)?;
-        Ok(Evaluation {
-            output,
-            _inputs: [positions, unit, encoded, input],
-            _workspace: workspace,
-        })
+        self.mlp.forward(
+            gpu,
+            encoder,
+            &self.parameters,
+            &batch.input,
+            &batch.output,
+            &batch.workspace,
+        )
     }
-}
 
-/// A recorded forward: its output rows and what the recorded kernels read, kept until the
-/// encoder is submitted.
-struct Evaluation {
-    output: Buffer,
-    _inputs: [Buffer; 4],
-    _workspace: Workspace,
+    /// Records the backward of the batch's last forward from its output's gradient
+    /// `(rows, outputs)`, adding the parameters' gradient into `gradient`.
+    pub fn backward(
+        &self,
+        gpu: &Gpu,
+        encoder: &mut wgpu::CommandEncoder,
+        batch: &SdfBatch,
+        grad_output: &Buffer,
+        gradient: &SdfGradient,
+    ) -> Result<(), GpuError> {
+        self.mlp.backward(
+            gpu,
+            encoder,
+            &self.parameters,
+            &batch.input,
+            grad_output,
+            &batch.grad_input,
+            &gradient.parameters,
+            &batch.workspace,
+        )?;
+        let params = gpu.uniform(&self.params(batch.rows));
+        self.assemble_backward.dispatch(
+            gpu,
+            encoder,
+            &params,
+            &[&batch.grad_input, &batch.grad_encoded],
+            batch.rows * self.encoding.output_dim(),
+        );
+        self.encoding.backward(
+            gpu,
+            encoder,
+            &batch.unit,
+            &batch.grad_encoded,
+            &gradient.table,
+        )
+    }
+
+    /// A zero gradient for the field's parameters.
+    pub fn gradient(&self, gpu: &Gpu) -> SdfGradient {
+        SdfGradient {
+            table: gpu.zeros(self.table.len()),
+            parameters: gpu.zeros(self.parameters.len()),
+        }
+    }
+
+    /// Zero moments, no step taken.
+    pub fn moments(&self, gpu: &Gpu) -> SdfMoments {
+        SdfMoments {
+            table: AdamState::zeros(gpu, self.table.len()),
+            parameters: AdamState::zeros(gpu, self.parameters.len()),
+            steps: 0,
+        }
+    }
+
+    /// Records one Adam step of the parameters from `gradient`, which it clears: the table
+    /// with the lazy rule of hash tables, both with `autorecon_neus::optim::Adam`'s betas and
+    /// epsilons.
+    pub fn step(
+        &self,
+        gpu: &Gpu,
+        encoder: &mut wgpu::CommandEncoder,
+        moments: &mut SdfMoments,
+        gradient: &SdfGradient,
+        settings: SdfStep,
+    ) -> Result<(), GpuError> {
+        moments.steps += 1;
+        let step = |rate: f32, sparse: bool| AdamStep {
+            step: moments.steps,
+            rate,
+            beta1: 0.9,
+            beta2: 0.99,
+            eps: if sparse { 1e-15 } else { 1e-8 },
+            sparse,
+            clear_gradient: true,
+        };
+        self.adam.step(
+            gpu,
+            encoder,
+            step(settings.rate * settings.table_rate_scale, true),
+            &self.table,
+            &moments.table,
+            &gradient.table,
+        )?;
+        self.adam.step(
+            gpu,
+            encoder,
+            step(settings.rate, false),
+            &self.parameters,
+            &moments.parameters,
+            &gradient.parameters,
+        )
+    }
+
+    /// Writes the device's table and SDF network back into `field`'s variables, the field
+    /// this one was made from.
+    pub fn store(&self, gpu: &Gpu, field: &ForegroundField) -> Result<(), GpuError> {
+        let set = |tensor: &candle_core::Tensor, values: Vec<f32>| -> Result<(), GpuError> {
+            if !tensor.is_variable() || tensor.elem_count() != values.len() {
+                return Err(GpuError::Shape(format!(
+                    "the cpu field's {:?} weight does not take {} trained values",
+                    tensor.shape(),
+                    values.len()
+                )));
+            }
+            let var = candle_core::Var::from_tensor(tensor).map_err(GpuError::Store)?;
+            let trained = candle_core::Tensor::from_vec(values, tensor.shape(), tensor.device())
+                .map_err(GpuError::Store)?;
+            var.set(&trained).map_err(GpuError::Store)
+        };
+        set(field.grid().table(), gpu.read(&self.table)?)?;
+        let layers = self.mlp.unpack(&gpu.read(&self.parameters)?);
+        if layers.len() != field.sdf_layers().len() {
+            return Err(GpuError::Shape(format!(
+                "{} trained layers for a field of {}",
+                layers.len(),
+                field.sdf_layers().len()
+            )));
+        }
+        for ((weight, bias), dense) in layers.into_iter().zip(field.sdf_layers()) {
+            set(dense.weight(), weight)?;
+            set(dense.bias(), bias)?;
+        }
+        Ok(())
+    }
+
+    fn params(&self, rows: usize) -> Params {
+        Params {
+            points: rows as u32,
+            width: self.encoding.output_dim() as u32,
+            active_columns: self.active as u32,
+            pad: 0,
+        }
+    }
 }

@@ -579,3 +579,255 @@ fn the_rays_opacity_for_the_masks_matches_the_cpu_model() {
         "points that are not whole rays are refused"
     );
 }
+
+/// [`assert_close`] relative to the reference's largest magnitude however small it is.
+fn assert_close_to_its_scale(what: &str, got: &[f32], want: &[f32], tolerance: f32) {
+    let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+    assert!(scale > 0.0, "{what}: the reference is zero");
+    let unit = |v: &[f32]| v.iter().map(|x| x / scale).collect::<Vec<_>>();
+    eprintln!("{what}: scale {scale:.3e}");
+    assert_close(what, &unit(got), &unit(want), tolerance);
+}
+
+/// A foreground field off its initial sphere: noise on every weight (which switches the
+/// encoding on) and a random table.
+fn noisy_foreground(seed: u64) -> (candle_nn::VarMap, autorecon_neus::field::ForegroundField) {
+    use autorecon_neus::field::{ForegroundField, init_rng};
+    use autorecon_neus::{FieldConfig, HashGridConfig};
+    use candle_core::DType;
+
+    let config = FieldConfig {
+        grid: HashGridConfig {
+            levels: 6,
+            log2_table_size: 13,
+            finest_resolution: 128,
+            ..HashGridConfig::default()
+        },
+        ..FieldConfig::default()
+    };
+    let varmap = candle_nn::VarMap::new();
+    let field = ForegroundField::new(&config, &varmap, &Device::Cpu, &mut init_rng(seed)).unwrap();
+    let mut rng = StdRng::seed_from_u64(seed + 1);
+    let data = varmap.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let var = &data[name];
+        if name == "fg.variance" {
+            continue;
+        }
+        let scale = if name.contains("table") { 0.3 } else { 0.03 };
+        let noise = random(&mut rng, var.elem_count(), -scale, scale);
+        let noise = Tensor::from_vec(noise, var.shape(), &Device::Cpu)
+            .unwrap()
+            .to_dtype(DType::F32)
+            .unwrap();
+        var.set(&(var.as_tensor() + noise).unwrap()).unwrap();
+    }
+    drop(data);
+    (varmap, field)
+}
+
+/// Centres in the region and their signed distance to a ball off the field's initial one.
+fn fit_batch(rng: &mut StdRng, n: usize) -> (Vec<f32>, Vec<f32>) {
+    let centres = random(rng, 3 * n, -0.8, 0.8);
+    let wanted = centres
+        .chunks_exact(3)
+        .map(|p| ((p[0] - 0.15).powi(2) + p[1].powi(2) + (p[2] + 0.1).powi(2)).sqrt() - 0.35)
+        .collect();
+    (centres, wanted)
+}
+
+const FIT_STEP_H: f32 = 4e-3;
+const FIT_EIKONAL_WEIGHT: f32 = 0.1;
+
+/// The CPU's fit loss as `autorecon_neus::train::Trainer` builds it, with its two terms.
+fn cpu_fit_loss(
+    field: &autorecon_neus::field::ForegroundField,
+    centres: &[f32],
+    wanted: &[f32],
+) -> (Tensor, f32, f32) {
+    use autorecon_neus::field::{derivatives_from, difference_points};
+    let n = wanted.len();
+    let points = Tensor::from_vec(centres.to_vec(), (n, 3), &Device::Cpu).unwrap();
+    let probes = Tensor::cat(
+        &[
+            points.clone(),
+            difference_points(&points, FIT_STEP_H, false).unwrap(),
+        ],
+        0,
+    )
+    .unwrap();
+    let sdf = field.sdf(&probes).unwrap();
+    let wanted = Tensor::from_vec(wanted.to_vec(), n, &Device::Cpu).unwrap();
+    let fit = (sdf.narrow(0, 0, n).unwrap() - wanted)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let (grad, _) =
+        derivatives_from(&sdf.narrow(0, n, 6 * n).unwrap(), n, FIT_STEP_H, false).unwrap();
+    let eikonal = ((grad.sqr().unwrap().sum(1).unwrap() + 1e-10)
+        .unwrap()
+        .sqrt()
+        .unwrap()
+        - 1.0)
+        .unwrap()
+        .sqr()
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let loss = (&fit + (&eikonal * f64::from(FIT_EIKONAL_WEIGHT)).unwrap()).unwrap();
+    let (fit, eikonal) = (fit.to_scalar().unwrap(), eikonal.to_scalar().unwrap());
+    (loss, fit, eikonal)
+}
+
+#[test]
+fn the_surface_fit_s_losses_and_gradient_match_the_cpu_field_s() {
+    use autorecon_neus_gpu::{SdfField, SurfaceFit};
+
+    let gpu = gpu();
+    let (_varmap, field) = noisy_foreground(11);
+    let mut rng = StdRng::seed_from_u64(12);
+    let n = 1_500;
+    let (centres, wanted) = fit_batch(&mut rng, n);
+    let (loss, fit, eikonal) = cpu_fit_loss(&field, &centres, &wanted);
+    let grads = loss.backward().unwrap();
+
+    let sdf = SdfField::new(&gpu, &field).unwrap();
+    let mut surface_fit = SurfaceFit::new(&gpu, &sdf, n, FIT_STEP_H, FIT_EIKONAL_WEIGHT).unwrap();
+    let losses = surface_fit
+        .accumulate(&gpu, &sdf, &centres, &wanted)
+        .unwrap();
+    assert_close("fit term", &[losses.fit], &[fit], 1e-5);
+    assert_close("eikonal term", &[losses.eikonal], &[eikonal], 1e-4);
+    let gradient = surface_fit.gradient();
+    let table_grad = values(grads.get(field.grid().table()).unwrap());
+    assert!(
+        table_grad.iter().filter(|g| **g != 0.0).count() > table_grad.len() / 10,
+        "the table's gradient is not exercised"
+    );
+    assert_close_to_its_scale(
+        "the table's gradient",
+        &gpu.read(&gradient.table).unwrap(),
+        &table_grad,
+        1e-4,
+    );
+    let mlp = Mlp::new(&gpu, &[3 + field.grid().output_dim(), 64, 16]).unwrap();
+    let layer_grads: Vec<(Vec<f32>, Vec<f32>)> = field
+        .sdf_layers()
+        .iter()
+        .map(|d| {
+            (
+                values(grads.get(d.weight()).unwrap()),
+                values(grads.get(d.bias()).unwrap()),
+            )
+        })
+        .collect();
+    let pairs: Vec<(&[f32], &[f32])> = layer_grads
+        .iter()
+        .map(|(w, b)| (w.as_slice(), b.as_slice()))
+        .collect();
+    assert_close_to_its_scale(
+        "the network's gradient",
+        &gpu.read(&gradient.parameters).unwrap(),
+        &mlp.pack(&pairs).unwrap(),
+        1e-4,
+    );
+    let err = surface_fit
+        .accumulate(&gpu, &sdf, &centres[3..], &wanted)
+        .unwrap_err();
+    assert!(err.to_string().contains("coordinates"), "{err}");
+}
+
+#[test]
+fn the_surface_fit_follows_the_cpu_s_steps_and_its_weights_go_back_to_the_cpu_field() {
+    use autorecon_neus_gpu::{SdfField, SdfStep, SurfaceFit};
+
+    let gpu = gpu();
+    let (_cpu_vars, cpu_field) = noisy_foreground(31);
+    let (_gpu_vars, gpu_field) = noisy_foreground(31);
+    let rate = 1e-3;
+    let mut adam = CpuAdam::new();
+    adam.add(
+        "table",
+        Var::from_tensor(cpu_field.grid().table()).unwrap(),
+        true,
+        10.0,
+    );
+    for (i, dense) in cpu_field.sdf_layers().iter().enumerate() {
+        adam.add(
+            &format!("{i}.weight"),
+            Var::from_tensor(dense.weight()).unwrap(),
+            false,
+            1.0,
+        );
+        adam.add(
+            &format!("{i}.bias"),
+            Var::from_tensor(dense.bias()).unwrap(),
+            false,
+            1.0,
+        );
+    }
+    let sdf = SdfField::new(&gpu, &gpu_field).unwrap();
+    let n = 1_024;
+    let mut surface_fit = SurfaceFit::new(&gpu, &sdf, n, FIT_STEP_H, FIT_EIKONAL_WEIGHT).unwrap();
+    let mut rng = StdRng::seed_from_u64(32);
+    let settings = SdfStep {
+        rate: rate as f32,
+        table_rate_scale: 10.0,
+    };
+    let steps = 40;
+    let mut first = None;
+    let mut last = None;
+    for step in 0..steps {
+        let (centres, wanted) = fit_batch(&mut rng, n);
+        let (loss, fit, _) = cpu_fit_loss(&cpu_field, &centres, &wanted);
+        adam.step(&loss.backward().unwrap(), rate).unwrap();
+        let losses = surface_fit
+            .step(&gpu, &sdf, &centres, &wanted, settings)
+            .unwrap();
+        assert!(
+            (losses.fit - fit).abs() <= 1e-3 * fit.max(1e-3),
+            "step {step}: fit term {} on the gpu, {fit} on the cpu",
+            losses.fit
+        );
+        first.get_or_insert(losses.fit);
+        last = Some(losses.fit);
+    }
+    assert_eq!(surface_fit.steps(), steps);
+    let (first, last) = (first.unwrap(), last.unwrap());
+    assert!(
+        last < 0.7 * first,
+        "the fit term went from {first} to {last}"
+    );
+    eprintln!("fit term {first:.4} -> {last:.4} over {steps} steps");
+
+    let probe: Vec<[f32; 3]> = (0..4_000)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-0.9f32..0.9)))
+        .collect();
+    let flat: Vec<f32> = probe.iter().flatten().copied().collect();
+    let positions = Tensor::from_vec(flat, (probe.len(), 3), &Device::Cpu).unwrap();
+    let cpu_trained = values(&cpu_field.sdf(&positions).unwrap());
+    let gpu_trained = sdf.values(&gpu, &probe, 1_500).unwrap();
+    // Adam's normalised steps carry the f32 rounding of small gradients into whole steps, so
+    // the two trajectories part by a little more than rounding after 40 steps.
+    assert_close(
+        "the sdf after the same steps",
+        &gpu_trained,
+        &cpu_trained,
+        5e-3,
+    );
+    let before = values(&gpu_field.sdf(&positions).unwrap());
+    sdf.store(&gpu, &gpu_field).unwrap();
+    let stored = values(&gpu_field.sdf(&positions).unwrap());
+    assert!(
+        before
+            .iter()
+            .zip(&stored)
+            .any(|(a, b)| (a - b).abs() > 1e-2),
+        "the cpu field did not change"
+    );
+    assert_close("the stored field's sdf", &stored, &gpu_trained, 1e-5);
+}

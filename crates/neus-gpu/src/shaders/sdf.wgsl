@@ -32,6 +32,36 @@ fn assemble(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
     network_input[i] = value;
 }
 #endif
+#ifdef ASSEMBLE_BACKWARD
+// The encoding's gradient from the network input's: its columns after the position's, zero
+// past `active_columns`.
+
+struct Params {
+    points: u32,
+    width: u32,
+    active_columns: u32,
+    pad0: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> grad_input: array<f32>;
+@group(0) @binding(2) var<storage, read_write> grad_encoded: array<f32>;
+
+@compute @workgroup_size(64)
+fn assemble_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = invocation(id, groups);
+    if (i >= params.points * params.width) {
+        return;
+    }
+    let row = i / params.width;
+    let c = i % params.width;
+    var value = 0.0;
+    if (c < params.active_columns) {
+        value = grad_input[row * (3u + params.width) + 3u + c];
+    }
+    grad_encoded[i] = value;
+}
+#endif
 #ifdef OPACITY
 // A ray's foreground opacity from the SDF at its `samples` points, as
 // autorecon_neus::SceneModel::foreground_opacity gives it: NeuS's discrete opacity of each
