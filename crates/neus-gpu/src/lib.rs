@@ -21,6 +21,7 @@ pub mod composite;
 pub mod device;
 pub mod error;
 pub mod fit;
+pub mod foreground;
 pub mod hashgrid;
 mod kernel;
 pub mod mlp;
@@ -31,6 +32,7 @@ pub use composite::{Compositor, Foreground, SampleRows};
 pub use device::{AdapterInfo, Compute, DeviceChoice, DeviceReport, Gpu};
 pub use error::GpuError;
 pub use fit::{FitLosses, SurfaceFit};
+pub use foreground::ForegroundStep;
 pub use hashgrid::HashEncoding;
 pub use kernel::Buffer;
 pub use mlp::{Mlp, Workspace};
@@ -86,6 +88,37 @@ mod tests {
                 "ASSEMBLE_BACKWARD",
             ),
             ("fit loss", include_str!("shaders/fit.wgsl"), "FIT"),
+            (
+                "neus alpha",
+                include_str!("shaders/foreground.wgsl"),
+                "ALPHA",
+            ),
+            (
+                "neus alpha backward",
+                include_str!("shaders/foreground.wgsl"),
+                "ALPHA_BACKWARD",
+            ),
+            (
+                "colour input",
+                include_str!("shaders/foreground.wgsl"),
+                "COLOUR_INPUT",
+            ),
+            (
+                "colour input backward",
+                include_str!("shaders/foreground.wgsl"),
+                "COLOUR_INPUT_BACKWARD",
+            ),
+            (
+                "sigmoid",
+                include_str!("shaders/foreground.wgsl"),
+                "SIGMOID",
+            ),
+            (
+                "sigmoid backward",
+                include_str!("shaders/foreground.wgsl"),
+                "SIGMOID_BACKWARD",
+            ),
+            ("l1 loss", include_str!("shaders/foreground.wgsl"), "L1"),
             ("block sums", include_str!("shaders/fit.wgsl"), "BLOCK_SUMS"),
             ("ray opacity", include_str!("shaders/sdf.wgsl"), "OPACITY"),
         ] {

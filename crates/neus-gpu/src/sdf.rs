@@ -104,7 +104,22 @@ pub struct SdfStep {
     pub table_rate_scale: f32,
 }
 
-fn host(t: &candle_core::Tensor) -> Result<Vec<f32>, GpuError> {
+/// Writes `values` into the variable `tensor` is.
+pub(crate) fn store_values(tensor: &candle_core::Tensor, values: Vec<f32>) -> Result<(), GpuError> {
+    if !tensor.is_variable() || tensor.elem_count() != values.len() {
+        return Err(GpuError::Shape(format!(
+            "the cpu field's {:?} weight does not take {} trained values",
+            tensor.shape(),
+            values.len()
+        )));
+    }
+    let var = candle_core::Var::from_tensor(tensor).map_err(GpuError::Store)?;
+    let trained = candle_core::Tensor::from_vec(values, tensor.shape(), tensor.device())
+        .map_err(GpuError::Store)?;
+    var.set(&trained).map_err(GpuError::Store)
+}
+
+pub(crate) fn host(t: &candle_core::Tensor) -> Result<Vec<f32>, GpuError> {
     t.flatten_all()
         .and_then(|t| t.to_vec1::<f32>())
         .map_err(|e| GpuError::Shape(format!("reading the field's weights: {e}")))
@@ -231,6 +246,11 @@ impl SdfField {
             out.extend(gpu.read(&opacity)?);
         }
         Ok(out)
+    }
+
+    /// Values of each output row: the SDF, then the geometry feature.
+    pub fn outputs(&self) -> usize {
+        self.mlp.outputs()
     }
 
     /// Buffers for evaluating `rows` points.
@@ -387,20 +407,7 @@ impl SdfField {
     /// Writes the device's table and SDF network back into `field`'s variables, the field
     /// this one was made from.
     pub fn store(&self, gpu: &Gpu, field: &ForegroundField) -> Result<(), GpuError> {
-        let set = |tensor: &candle_core::Tensor, values: Vec<f32>| -> Result<(), GpuError> {
-            if !tensor.is_variable() || tensor.elem_count() != values.len() {
-                return Err(GpuError::Shape(format!(
-                    "the cpu field's {:?} weight does not take {} trained values",
-                    tensor.shape(),
-                    values.len()
-                )));
-            }
-            let var = candle_core::Var::from_tensor(tensor).map_err(GpuError::Store)?;
-            let trained = candle_core::Tensor::from_vec(values, tensor.shape(), tensor.device())
-                .map_err(GpuError::Store)?;
-            var.set(&trained).map_err(GpuError::Store)
-        };
-        set(field.grid().table(), gpu.read(&self.table)?)?;
+        store_values(field.grid().table(), gpu.read(&self.table)?)?;
         let layers = self.mlp.unpack(&gpu.read(&self.parameters)?);
         if layers.len() != field.sdf_layers().len() {
             return Err(GpuError::Shape(format!(
@@ -410,8 +417,8 @@ impl SdfField {
             )));
         }
         for ((weight, bias), dense) in layers.into_iter().zip(field.sdf_layers()) {
-            set(dense.weight(), weight)?;
-            set(dense.bias(), bias)?;
+            store_values(dense.weight(), weight)?;
+            store_values(dense.bias(), bias)?;
         }
         Ok(())
     }

@@ -831,3 +831,234 @@ fn the_surface_fit_follows_the_cpu_s_steps_and_its_weights_go_back_to_the_cpu_fi
     );
     assert_close("the stored field's sdf", &stored, &gpu_trained, 1e-5);
 }
+
+#[test]
+fn the_foreground_step_s_loss_and_gradients_match_the_cpu_model_s() {
+    use autorecon_neus::composite::RED;
+    use autorecon_neus::field::spherical_harmonics;
+    use autorecon_neus::{
+        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
+    };
+    use autorecon_neus_gpu::{ForegroundStep, SdfField};
+    use candle_core::DType;
+    use nalgebra::Vector3;
+
+    let gpu = gpu();
+    let grid = HashGridConfig {
+        levels: 6,
+        log2_table_size: 13,
+        finest_resolution: 128,
+        ..HashGridConfig::default()
+    };
+    let config = FieldConfig {
+        grid: grid.clone(),
+        background_grid: grid,
+        ground: None,
+        ..FieldConfig::default()
+    };
+    let render = RenderConfig {
+        foreground_samples: 32,
+        background_samples: 0,
+        ground_samples: 0,
+        ..RenderConfig::default()
+    };
+    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+    let model = SceneModel::new(&config, render, domain, &Device::Cpu, 8).unwrap();
+    let mut rng = StdRng::seed_from_u64(41);
+    {
+        let data = model.varmap.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().filter(|n| n.starts_with("fg.")).collect();
+        names.sort();
+        for name in names {
+            if name.as_str() == "fg.variance" {
+                continue;
+            }
+            let var = &data[name];
+            let scale = if name.contains("table") { 0.3 } else { 0.03 };
+            let noise = random(&mut rng, var.elem_count(), -scale, scale);
+            let noise = Tensor::from_vec(noise, var.shape(), &Device::Cpu)
+                .unwrap()
+                .to_dtype(DType::F32)
+                .unwrap();
+            var.set(&(var.as_tensor() + noise).unwrap()).unwrap();
+        }
+    }
+    let occupancy = OccupancyGrid::full(32, &domain);
+    let mut cast = Vec::new();
+    while cast.len() < 600 {
+        let origin: [f32; 3] = std::array::from_fn(|_| rng.random_range(-3f32..3.0));
+        let aim: [f32; 3] = std::array::from_fn(|k| rng.random_range(-0.5f32..0.5) - origin[k]);
+        let n = aim.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if domain.intersect(origin, aim.map(|v| v / n)).is_some() {
+            cast.push((origin, aim.map(|v| v / n), random(&mut rng, 3, 0.0, 1.0)));
+        }
+    }
+    let r = cast.len();
+    let mut rays = RayBatch::default();
+    let mut wanted = Vec::with_capacity(3 * r);
+    for (origin, direction, colour) in &cast {
+        assert!(rays.push(&domain, &occupancy, *origin, *direction));
+        wanted.extend_from_slice(colour);
+    }
+    let target = Tensor::from_vec(wanted.clone(), (r, 3), &Device::Cpu).unwrap();
+    let rendered = model.render_with(&rays, None, None).unwrap();
+    let loss = (rendered.composite.narrow(1, RED, 3).unwrap() - target)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .mean_all()
+        .unwrap();
+    let grads = loss.backward().unwrap();
+    let opacity = values(&rendered.composite.narrow(1, 3, 1).unwrap());
+    let partial = opacity.iter().filter(|o| **o > 0.05 && **o < 0.95).count();
+    assert!(
+        partial * 10 >= r,
+        "only {partial} of {r} rays are partly opaque"
+    );
+    let field = &model.foreground;
+
+    let sdf = SdfField::new(&gpu, field).unwrap();
+    let nf = model.render.foreground_samples;
+    let mut step = ForegroundStep::new(&gpu, &sdf, field, r, nf).unwrap();
+    let got = step
+        .accumulate(
+            &gpu,
+            &sdf,
+            &model.opacity_points(&rays),
+            &spherical_harmonics(&rays.directions),
+            &wanted,
+        )
+        .unwrap();
+    assert_close("l1 loss", &[got], &[loss.to_scalar().unwrap()], 1e-5);
+    let packed = |layers: &[autorecon_neus::field::Dense], mlp: &Mlp| {
+        let grads: Vec<(Vec<f32>, Vec<f32>)> = layers
+            .iter()
+            .map(|d| {
+                (
+                    values(grads.get(d.weight()).unwrap()),
+                    values(grads.get(d.bias()).unwrap()),
+                )
+            })
+            .collect();
+        let pairs: Vec<(&[f32], &[f32])> = grads
+            .iter()
+            .map(|(w, b)| (w.as_slice(), b.as_slice()))
+            .collect();
+        mlp.pack(&pairs).unwrap()
+    };
+    let sdf_mlp = Mlp::new(&gpu, &[3 + field.grid().output_dim(), 64, 16]).unwrap();
+    assert_close_to_its_scale(
+        "the sdf network's gradient",
+        &gpu.read(&step.sdf_gradient().parameters).unwrap(),
+        &packed(field.sdf_layers(), &sdf_mlp),
+        1e-4,
+    );
+    let (colour, variance) = step.appearance_gradient(&gpu).unwrap();
+    assert_close_to_its_scale(
+        "the colour network's gradient",
+        &colour,
+        &packed(field.color_layers(), step.colour_network()),
+        1e-4,
+    );
+    assert_close_to_its_scale(
+        "the variance's gradient",
+        &[variance],
+        &values(grads.get(field.variance()).unwrap()),
+        1e-4,
+    );
+    assert_close_to_its_scale(
+        "the table's gradient",
+        &gpu.read(&step.sdf_gradient().table).unwrap(),
+        &values(grads.get(field.grid().table()).unwrap()),
+        1e-4,
+    );
+}
+
+#[test]
+fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_cpu_model() {
+    use autorecon_neus::composite::RED;
+    use autorecon_neus::field::spherical_harmonics;
+    use autorecon_neus::{
+        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
+    };
+    use autorecon_neus_gpu::{ForegroundStep, SdfField, SdfStep};
+    use nalgebra::Vector3;
+
+    let gpu = gpu();
+    let grid = HashGridConfig {
+        levels: 6,
+        log2_table_size: 13,
+        finest_resolution: 128,
+        ..HashGridConfig::default()
+    };
+    let config = FieldConfig {
+        grid: grid.clone(),
+        background_grid: grid,
+        ground: None,
+        ..FieldConfig::default()
+    };
+    let render = RenderConfig {
+        foreground_samples: 24,
+        background_samples: 0,
+        ground_samples: 0,
+        ..RenderConfig::default()
+    };
+    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+    let model = SceneModel::new(&config, render, domain, &Device::Cpu, 9).unwrap();
+    let occupancy = OccupancyGrid::full(32, &domain);
+    let mut rng = StdRng::seed_from_u64(51);
+    let mut rays = RayBatch::default();
+    while rays.len() < 256 {
+        let origin: [f32; 3] = std::array::from_fn(|_| rng.random_range(-3f32..3.0));
+        let aim: [f32; 3] = std::array::from_fn(|k| rng.random_range(-0.3f32..0.3) - origin[k]);
+        let n = aim.iter().map(|v| v * v).sum::<f32>().sqrt();
+        rays.push(&domain, &occupancy, origin, aim.map(|v| v / n));
+    }
+    let r = rays.len();
+    // Every pixel one colour: the object is seen whole, so the colour network has to learn it.
+    let wanted: Vec<f32> = (0..r).flat_map(|_| [0.8, 0.25, 0.4]).collect();
+    let field = &model.foreground;
+    let sdf = SdfField::new(&gpu, field).unwrap();
+    let nf = model.render.foreground_samples;
+    let mut step = ForegroundStep::new(&gpu, &sdf, field, r, nf).unwrap();
+    let points = model.opacity_points(&rays);
+    let directions = spherical_harmonics(&rays.directions);
+    let settings = SdfStep {
+        rate: 1e-2,
+        table_rate_scale: 10.0,
+    };
+    let mut losses = Vec::new();
+    for _ in 0..30 {
+        losses.push(
+            step.step(&gpu, &sdf, &points, &directions, &wanted, settings)
+                .unwrap(),
+        );
+    }
+    let (first, last) = (losses[0], *losses.last().unwrap());
+    eprintln!(
+        "l1 loss {first:.4} -> {last:.4} over {} steps",
+        losses.len()
+    );
+    assert!(last < 0.5 * first, "the loss went from {first} to {last}");
+
+    step.store(&gpu, &sdf, field).unwrap();
+    let rendered = model.render_with(&rays, None, None).unwrap();
+    let target = Tensor::from_vec(wanted.clone(), (r, 3), &Device::Cpu).unwrap();
+    let cpu_loss: f32 = (rendered.composite.narrow(1, RED, 3).unwrap() - target)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .mean_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    let gpu_loss = step
+        .accumulate(&gpu, &sdf, &points, &directions, &wanted)
+        .unwrap();
+    assert_close("the stored model's loss", &[cpu_loss], &[gpu_loss], 1e-5);
+    assert!(
+        step.accumulate(&gpu, &sdf, &points, &directions[1..], &wanted)
+            .is_err(),
+        "a batch of the wrong size is refused"
+    );
+}

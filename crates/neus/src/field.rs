@@ -346,6 +346,22 @@ impl ForegroundField {
         &self.sdf_layers
     }
 
+    /// The colour network's layers, input first: `[feature, direction encoding]` in, the
+    /// colour before its sigmoid out.
+    pub fn color_layers(&self) -> &[Dense] {
+        &self.color_layers
+    }
+
+    /// The learned variance, `(1,)`: `inv_s = exp(10 · variance)`.
+    pub fn variance(&self) -> &Tensor {
+        &self.variance
+    }
+
+    /// The cap [`Self::set_inv_s_cap`] holds the inverse deviation under.
+    pub fn inv_s_cap(&self) -> Option<f32> {
+        self.inv_s_cap
+    }
+
     /// Encoding levels switched on, when coarse to fine holds some off.
     pub fn active_levels(&self) -> Option<usize> {
         self.active_levels

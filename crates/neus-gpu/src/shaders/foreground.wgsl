@@ -1,0 +1,259 @@
+// The foreground's rendering of autorecon_neus::SceneModel on the device, forward and backward:
+// NeuS's opacity of each ray's `samples` intervals from the SDF at their `samples + 1` ends,
+// the colour network's input (the geometry feature at each interval's start and the ray's
+// direction encoding), the colour's sigmoid, and the L1 photometric loss of the composite.
+// SDF rows are the SDF network's output rows, `stride` values each: the SDF, then the feature.
+
+#ifdef ALPHA
+struct Params {
+    rays: u32,
+    samples: u32,
+    stride: u32,
+    cap: f32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> sdf_rows: array<f32>;
+@group(0) @binding(2) var<storage, read> variance: array<f32>;
+@group(0) @binding(3) var<storage, read_write> alpha: array<f32>;
+// 1 for the samples in front of a transmittance of MIN_TRANSMITTANCE, whose colour counts;
+// 0 behind it, where the CPU model does not evaluate the colour.
+@group(0) @binding(4) var<storage, read_write> visible: array<f32>;
+
+const MIN_TRANSMITTANCE: f32 = 1e-3;
+
+@compute @workgroup_size(64)
+fn neus_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let ray = invocation(id, groups);
+    if (ray >= params.rays) {
+        return;
+    }
+    let inv_s = clamp(exp(variance[0] * 10.0), 1.0, params.cap);
+    let first = ray * (params.samples + 1u);
+    var previous = 1.0 / (1.0 + exp(-(sdf_rows[first * params.stride] * inv_s)));
+    var transmittance = 1.0;
+    for (var k = 0u; k < params.samples; k++) {
+        let next = 1.0 / (1.0 + exp(-(sdf_rows[(first + k + 1u) * params.stride] * inv_s)));
+        let a = clamp((previous - next) / (previous + 1e-5), 0.0, 1.0);
+        alpha[ray * params.samples + k] = a;
+        visible[ray * params.samples + k] = select(0.0, 1.0, transmittance >= MIN_TRANSMITTANCE);
+        if (transmittance >= MIN_TRANSMITTANCE) {
+            transmittance = transmittance * (1.0 - a);
+        }
+        previous = next;
+    }
+}
+#endif
+#ifdef ALPHA_BACKWARD
+// From alpha's gradient (the first value of each sample's four in `grad_samples`, rows of
+// `row_samples` samples whose first `samples` are the foreground's): the SDF's gradient into
+// column 0 of `grad_rows`, and each ray's share of the variance's gradient. A clamp passes
+// half the gradient where its input equals a bound, as candle's does.
+
+struct Params {
+    rays: u32,
+    samples: u32,
+    stride: u32,
+    cap: f32,
+    row_samples: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> sdf_rows: array<f32>;
+@group(0) @binding(2) var<storage, read> variance: array<f32>;
+@group(0) @binding(3) var<storage, read> grad_samples: array<f32>;
+@group(0) @binding(4) var<storage, read_write> grad_rows: array<f32>;
+@group(0) @binding(5) var<storage, read_write> grad_variance_shares: array<f32>;
+
+fn pass_through(x: f32, low: f32, high: f32) -> f32 {
+    if (x == low || x == high) {
+        return 0.5;
+    }
+    return select(0.0, 1.0, x > low && x < high);
+}
+
+@compute @workgroup_size(64)
+fn neus_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let ray = invocation(id, groups);
+    if (ray >= params.rays) {
+        return;
+    }
+    let raw = exp(variance[0] * 10.0);
+    let inv_s = clamp(raw, 1.0, params.cap);
+    let first = ray * (params.samples + 1u);
+    var s_prev = sdf_rows[first * params.stride];
+    var c_prev = 1.0 / (1.0 + exp(-(s_prev * inv_s)));
+    // The gradient reaching the SDF at the interval's start from the interval before it.
+    var carried = 0.0;
+    var grad_inv_s = 0.0;
+    for (var k = 0u; k < params.samples; k++) {
+        let s_next = sdf_rows[(first + k + 1u) * params.stride];
+        let c_next = 1.0 / (1.0 + exp(-(s_next * inv_s)));
+        let u = (c_prev - c_next) / (c_prev + 1e-5);
+        let g = grad_samples[4u * (ray * params.row_samples + k)] * pass_through(u, 0.0, 1.0);
+        let d_prev = g * (1e-5 + c_next) / ((c_prev + 1e-5) * (c_prev + 1e-5));
+        let d_next = -g / (c_prev + 1e-5);
+        let slope_prev = c_prev * (1.0 - c_prev);
+        let slope_next = c_next * (1.0 - c_next);
+        grad_rows[(first + k) * params.stride] = carried + d_prev * inv_s * slope_prev;
+        carried = d_next * inv_s * slope_next;
+        grad_inv_s += d_prev * s_prev * slope_prev + d_next * s_next * slope_next;
+        s_prev = s_next;
+        c_prev = c_next;
+    }
+    grad_rows[(first + params.samples) * params.stride] = carried;
+    grad_variance_shares[ray] = grad_inv_s * pass_through(raw, 1.0, params.cap) * raw * 10.0;
+}
+#endif
+#ifdef COLOUR_INPUT
+struct Params {
+    rays: u32,
+    samples: u32,
+    stride: u32,
+    features: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> sdf_rows: array<f32>;
+@group(0) @binding(2) var<storage, read> directions: array<f32>;
+@group(0) @binding(3) var<storage, read_write> colour_input: array<f32>;
+
+@compute @workgroup_size(64)
+fn colour_input_rows(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = invocation(id, groups);
+    let columns = params.features + 16u;
+    if (i >= params.rays * params.samples * columns) {
+        return;
+    }
+    let row = i / columns;
+    let c = i % columns;
+    let ray = row / params.samples;
+    let k = row % params.samples;
+    if (c < params.features) {
+        colour_input[i] = sdf_rows[(ray * (params.samples + 1u) + k) * params.stride + 1u + c];
+    } else {
+        colour_input[i] = directions[ray * 16u + c - params.features];
+    }
+}
+#endif
+#ifdef COLOUR_INPUT_BACKWARD
+// The feature's gradient into columns 1.. of `grad_rows` (zero at each ray's last end).
+
+struct Params {
+    rays: u32,
+    samples: u32,
+    stride: u32,
+    features: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> grad_colour_input: array<f32>;
+@group(0) @binding(2) var<storage, read_write> grad_rows: array<f32>;
+
+@compute @workgroup_size(64)
+fn colour_input_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = invocation(id, groups);
+    let ends = params.samples + 1u;
+    if (i >= params.rays * ends * params.features) {
+        return;
+    }
+    let row = i / params.features;
+    let c = i % params.features;
+    let ray = row / ends;
+    let k = row % ends;
+    var value = 0.0;
+    if (k < params.samples) {
+        value = grad_colour_input[(ray * params.samples + k) * (params.features + 16u) + c];
+    }
+    grad_rows[row * params.stride + 1u + c] = value;
+}
+#endif
+#ifdef SIGMOID
+struct Params {
+    len: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> logits: array<f32>;
+@group(0) @binding(2) var<storage, read> visible: array<f32>;
+@group(0) @binding(3) var<storage, read_write> rgb: array<f32>;
+
+// The colour of the visible samples, zero behind them.
+@compute @workgroup_size(64)
+fn sigmoid(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = invocation(id, groups);
+    if (i >= params.len) {
+        return;
+    }
+    rgb[i] = visible[i / 3u] / (1.0 + exp(-logits[i]));
+}
+#endif
+#ifdef SIGMOID_BACKWARD
+// The logits' gradient from the colour's (values 1 to 3 of each sample's four in
+// `grad_samples`).
+
+struct Params {
+    len: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> rgb: array<f32>;
+@group(0) @binding(2) var<storage, read> grad_samples: array<f32>;
+@group(0) @binding(3) var<storage, read_write> grad_logits: array<f32>;
+
+@compute @workgroup_size(64)
+fn sigmoid_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = invocation(id, groups);
+    if (i >= params.len) {
+        return;
+    }
+    let sample = i / 3u;
+    let c = i % 3u;
+    let y = rgb[i];
+    grad_logits[i] = grad_samples[4u * sample + 1u + c] * y * (1.0 - y);
+}
+#endif
+#ifdef L1
+// mean |colour - wanted| over the rays' three channels: its gradient for the composite's rows
+// (colour, opacity, foreground opacity) and each ray's sum of absolute differences.
+
+struct Params {
+    rays: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> composited: array<f32>;
+@group(0) @binding(2) var<storage, read> wanted: array<f32>;
+@group(0) @binding(3) var<storage, read_write> grad_composited: array<f32>;
+@group(0) @binding(4) var<storage, read_write> terms: array<f32>;
+
+@compute @workgroup_size(64)
+fn l1_loss(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let ray = invocation(id, groups);
+    if (ray >= params.rays) {
+        return;
+    }
+    let scale = 1.0 / f32(3u * params.rays);
+    var total = 0.0;
+    for (var c = 0u; c < 3u; c++) {
+        let d = composited[5u * ray + c] - wanted[3u * ray + c];
+        grad_composited[5u * ray + c] = select(-scale, scale, d >= 0.0);
+        total += abs(d);
+    }
+    grad_composited[5u * ray + 3u] = 0.0;
+    grad_composited[5u * ray + 4u] = 0.0;
+    terms[ray] = total;
+}
+#endif
