@@ -3,7 +3,9 @@
 //! beside the CPU ops they stand for: foreground hash grid forward + backward (65 samples
 //! of 512 rays), the SDF and colour MLPs forward + backward, compositing forward + backward
 //! (512 x 88) and an Adam step over the foreground table; and, apart from the step, the SDF
-//! network alone over the step's points and one batch of the masks' rays. Medians of `RUNS`
+//! network alone over the step's points, one batch of the masks' rays and the foreground's
+//! photometric pass (the CPU model without background against the device's step, its rays'
+//! points, directions and pixels uploaded and its loss read back). Medians of `RUNS`
 //! after one untimed run; a GPU time includes its submission and the wait for it, not the
 //! upload of its inputs, except for the masks' rays, whose points go up and opacities come
 //! back as in the extract stage.
@@ -11,13 +13,14 @@
 use std::time::{Duration, Instant};
 
 use autorecon_neus::composite::composite;
+use autorecon_neus::field::spherical_harmonics;
 use autorecon_neus::hashgrid::{GridLayout, HashGrid, HashGridConfig};
 use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
 use autorecon_neus::{Domain, FieldConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel};
 use autorecon_neus_gpu::{
-    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, HashEncoding, Mlp,
-    SampleRows, SdfField,
+    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, ForegroundStep,
+    HashEncoding, Mlp, SampleRows, SdfField,
 };
 use candle_core::{DType, Device, Tensor, Var};
 use nalgebra::Vector3;
@@ -378,6 +381,69 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ),
         cpu_masks,
         gpu_masks,
+    ));
+
+    // The foreground's photometric pass, forward and backward, at the step's rays: the CPU
+    // model without background or ground samples against the device's step.
+    let foreground_only = SceneModel::new(
+        &FieldConfig {
+            ground: None,
+            ..field_config.clone()
+        },
+        RenderConfig {
+            background_samples: 0,
+            ground_samples: 0,
+            ..RenderConfig::default()
+        },
+        domain,
+        &Device::Cpu,
+        2,
+    )?;
+    let mut step_rays = RayBatch::default();
+    for i in 0..RAYS {
+        let (u, v) = ((i % 32) as f32 / 32.0 - 0.5, (i / 32) as f32 / 16.0 - 0.5);
+        let d = [0.6 * u, 0.6 * v, 1.0f32];
+        let n = d.iter().map(|x| x * x).sum::<f32>().sqrt();
+        step_rays.push(&domain, &occupancy, [0.0, 0.0, -3.0], d.map(|x| x / n));
+    }
+    let wanted: Vec<f32> = (0..step_rays.len() * 3)
+        .map(|i| (i % 7) as f32 / 7.0)
+        .collect();
+    let target = Tensor::from_vec(wanted.clone(), (step_rays.len(), 3), &Device::Cpu)?;
+    let cpu_foreground = time(|| {
+        let rendered = foreground_only.render_with(&step_rays, None, None).unwrap();
+        (rendered.composite.narrow(1, 0, 3).unwrap() - &target)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .mean_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+    });
+    let nf = foreground_only.render.foreground_samples;
+    let step_sdf = SdfField::new(&gpu, &foreground_only.foreground)?;
+    let mut foreground_step = ForegroundStep::new(
+        &gpu,
+        &step_sdf,
+        &foreground_only.foreground,
+        step_rays.len(),
+        nf,
+    )?;
+    let step_points = foreground_only.opacity_points(&step_rays);
+    let step_directions = spherical_harmonics(&step_rays.directions);
+    let gpu_foreground = time(|| {
+        foreground_step
+            .accumulate(&gpu, &step_sdf, &step_points, &step_directions, &wanted)
+            .unwrap()
+    });
+    rows.push((
+        format!(
+            "foreground photometric pass fwd + bwd alone ({} rays x {nf})",
+            step_rays.len()
+        ),
+        cpu_foreground,
+        gpu_foreground,
     ));
 
     println!(
