@@ -19,8 +19,8 @@ use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
 use autorecon_neus::{Domain, FieldConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel};
 use autorecon_neus_gpu::{
-    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, ForegroundStep,
-    HashEncoding, Mlp, SampleRows, SdfField,
+    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, HashEncoding, Mlp,
+    PhotometricStep, RayInputs, SampleRows, SdfField,
 };
 use candle_core::{DType, Device, Tensor, Var};
 use nalgebra::Vector3;
@@ -423,18 +423,23 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     });
     let nf = foreground_only.render.foreground_samples;
     let step_sdf = SdfField::new(&gpu, &foreground_only.foreground)?;
-    let mut foreground_step = ForegroundStep::new(
-        &gpu,
-        &step_sdf,
-        &foreground_only.foreground,
-        step_rays.len(),
-        nf,
-    )?;
+    let mut foreground_step =
+        PhotometricStep::new(&gpu, &step_sdf, &foreground_only, step_rays.len())?;
     let step_points = foreground_only.opacity_points(&step_rays);
     let step_directions = spherical_harmonics(&step_rays.directions);
     let gpu_foreground = time(|| {
         foreground_step
-            .accumulate(&gpu, &step_sdf, &step_points, &step_directions, &wanted)
+            .accumulate(
+                &gpu,
+                &step_sdf,
+                RayInputs {
+                    points: &step_points,
+                    directions: &step_directions,
+                    wanted: &wanted,
+                    background_points: &[],
+                    background_deltas: &[],
+                },
+            )
             .unwrap()
     });
     rows.push((

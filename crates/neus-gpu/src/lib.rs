@@ -21,10 +21,10 @@ pub mod composite;
 pub mod device;
 pub mod error;
 pub mod fit;
-pub mod foreground;
 pub mod hashgrid;
 mod kernel;
 pub mod mlp;
+pub mod photometric;
 pub mod sdf;
 
 pub use adam::{Adam, AdamState, AdamStep};
@@ -32,10 +32,10 @@ pub use composite::{Compositor, Foreground, SampleRows};
 pub use device::{AdapterInfo, Compute, DeviceChoice, DeviceReport, Gpu};
 pub use error::GpuError;
 pub use fit::{FitLosses, SurfaceFit};
-pub use foreground::ForegroundStep;
 pub use hashgrid::HashEncoding;
 pub use kernel::Buffer;
 pub use mlp::{Mlp, Workspace};
+pub use photometric::{PhotometricStep, RayInputs};
 pub use sdf::{SdfBatch, SdfField, SdfGradient, SdfMoments, SdfStep};
 pub use wgpu::CommandEncoder;
 
@@ -90,35 +90,45 @@ mod tests {
             ("fit loss", include_str!("shaders/fit.wgsl"), "FIT"),
             (
                 "neus alpha",
-                include_str!("shaders/foreground.wgsl"),
+                include_str!("shaders/photometric.wgsl"),
                 "ALPHA",
             ),
             (
                 "neus alpha backward",
-                include_str!("shaders/foreground.wgsl"),
+                include_str!("shaders/photometric.wgsl"),
                 "ALPHA_BACKWARD",
             ),
             (
                 "colour input",
-                include_str!("shaders/foreground.wgsl"),
+                include_str!("shaders/photometric.wgsl"),
                 "COLOUR_INPUT",
             ),
             (
                 "colour input backward",
-                include_str!("shaders/foreground.wgsl"),
+                include_str!("shaders/photometric.wgsl"),
                 "COLOUR_INPUT_BACKWARD",
             ),
             (
                 "sigmoid",
-                include_str!("shaders/foreground.wgsl"),
+                include_str!("shaders/photometric.wgsl"),
                 "SIGMOID",
             ),
             (
                 "sigmoid backward",
-                include_str!("shaders/foreground.wgsl"),
+                include_str!("shaders/photometric.wgsl"),
                 "SIGMOID_BACKWARD",
             ),
-            ("l1 loss", include_str!("shaders/foreground.wgsl"), "L1"),
+            (
+                "background alpha",
+                include_str!("shaders/photometric.wgsl"),
+                "BACKGROUND_ALPHA",
+            ),
+            (
+                "background alpha backward",
+                include_str!("shaders/photometric.wgsl"),
+                "BACKGROUND_ALPHA_BACKWARD",
+            ),
+            ("l1 loss", include_str!("shaders/photometric.wgsl"), "L1"),
             ("block sums", include_str!("shaders/fit.wgsl"), "BLOCK_SUMS"),
             ("ray opacity", include_str!("shaders/sdf.wgsl"), "OPACITY"),
         ] {

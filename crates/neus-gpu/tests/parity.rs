@@ -833,13 +833,13 @@ fn the_surface_fit_follows_the_cpu_s_steps_and_its_weights_go_back_to_the_cpu_fi
 }
 
 #[test]
-fn the_foreground_step_s_loss_and_gradients_match_the_cpu_model_s() {
+fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_background() {
     use autorecon_neus::composite::RED;
     use autorecon_neus::field::spherical_harmonics;
     use autorecon_neus::{
         Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
     };
-    use autorecon_neus_gpu::{ForegroundStep, SdfField};
+    use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField};
     use candle_core::DType;
     use nalgebra::Vector3;
 
@@ -858,7 +858,7 @@ fn the_foreground_step_s_loss_and_gradients_match_the_cpu_model_s() {
     };
     let render = RenderConfig {
         foreground_samples: 32,
-        background_samples: 0,
+        background_samples: 12,
         ground_samples: 0,
         ..RenderConfig::default()
     };
@@ -867,7 +867,7 @@ fn the_foreground_step_s_loss_and_gradients_match_the_cpu_model_s() {
     let mut rng = StdRng::seed_from_u64(41);
     {
         let data = model.varmap.data().lock().unwrap();
-        let mut names: Vec<&String> = data.keys().filter(|n| n.starts_with("fg.")).collect();
+        let mut names: Vec<&String> = data.keys().collect();
         names.sort();
         for name in names {
             if name.as_str() == "fg.variance" {
@@ -909,24 +909,40 @@ fn the_foreground_step_s_loss_and_gradients_match_the_cpu_model_s() {
         .mean_all()
         .unwrap();
     let grads = loss.backward().unwrap();
-    let opacity = values(&rendered.composite.narrow(1, 3, 1).unwrap());
-    let partial = opacity.iter().filter(|o| **o > 0.05 && **o < 0.95).count();
+    // Rays the foreground covers in part, and rays that reach the background.
+    let foreground = values(&rendered.composite.narrow(1, 4, 1).unwrap());
+    let partial = foreground
+        .iter()
+        .filter(|o| **o > 0.05 && **o < 0.95)
+        .count();
     assert!(
         partial * 10 >= r,
         "only {partial} of {r} rays are partly opaque"
     );
+    let open = foreground.iter().filter(|o| **o < 0.999).count();
+    let closed = r - open;
+    assert!(
+        open * 4 >= r && closed > 0,
+        "{open} of {r} rays see the background"
+    );
     let field = &model.foreground;
 
     let sdf = SdfField::new(&gpu, field).unwrap();
-    let nf = model.render.foreground_samples;
-    let mut step = ForegroundStep::new(&gpu, &sdf, field, r, nf).unwrap();
+    let mut step = PhotometricStep::new(&gpu, &sdf, &model, r).unwrap();
+    let points = model.opacity_points(&rays);
+    let directions = spherical_harmonics(&rays.directions);
+    let (background_points, background_deltas) = model.background_sample_points(&rays);
     let got = step
         .accumulate(
             &gpu,
             &sdf,
-            &model.opacity_points(&rays),
-            &spherical_harmonics(&rays.directions),
-            &wanted,
+            RayInputs {
+                points: &points,
+                directions: &directions,
+                wanted: &wanted,
+                background_points: &background_points,
+                background_deltas: &background_deltas,
+            },
         )
         .unwrap();
     assert_close("l1 loss", &[got], &[loss.to_scalar().unwrap()], 1e-5);
@@ -953,19 +969,38 @@ fn the_foreground_step_s_loss_and_gradients_match_the_cpu_model_s() {
         &packed(field.sdf_layers(), &sdf_mlp),
         1e-4,
     );
-    let (colour, variance) = step.appearance_gradient(&gpu).unwrap();
-    assert_close_to_its_scale(
-        "the colour network's gradient",
-        &colour,
-        &packed(field.color_layers(), step.colour_network()),
-        1e-4,
-    );
-    assert_close_to_its_scale(
-        "the variance's gradient",
-        &[variance],
-        &values(grads.get(field.variance()).unwrap()),
-        1e-4,
-    );
+    let gradients = step.gradients(&gpu).unwrap();
+    let networks = step.networks();
+    let background = &model.background;
+    for (what, got, want) in [
+        (
+            "the colour network's gradient",
+            &gradients[0],
+            packed(field.color_layers(), networks[0]),
+        ),
+        (
+            "the variance's gradient",
+            &gradients[1],
+            values(grads.get(field.variance()).unwrap()),
+        ),
+        (
+            "the background table's gradient",
+            &gradients[2],
+            values(grads.get(background.grid().table()).unwrap()),
+        ),
+        (
+            "the background density network's gradient",
+            &gradients[3],
+            packed(background.density_layers(), networks[1]),
+        ),
+        (
+            "the background colour network's gradient",
+            &gradients[4],
+            packed(background.color_layers(), networks[2]),
+        ),
+    ] {
+        assert_close_to_its_scale(what, got, &want, 1e-4);
+    }
     assert_close_to_its_scale(
         "the table's gradient",
         &gpu.read(&step.sdf_gradient().table).unwrap(),
@@ -981,7 +1016,7 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
     use autorecon_neus::{
         Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
     };
-    use autorecon_neus_gpu::{ForegroundStep, SdfField, SdfStep};
+    use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField, SdfStep};
     use nalgebra::Vector3;
 
     let gpu = gpu();
@@ -1019,20 +1054,23 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
     let wanted: Vec<f32> = (0..r).flat_map(|_| [0.8, 0.25, 0.4]).collect();
     let field = &model.foreground;
     let sdf = SdfField::new(&gpu, field).unwrap();
-    let nf = model.render.foreground_samples;
-    let mut step = ForegroundStep::new(&gpu, &sdf, field, r, nf).unwrap();
+    let mut step = PhotometricStep::new(&gpu, &sdf, &model, r).unwrap();
     let points = model.opacity_points(&rays);
     let directions = spherical_harmonics(&rays.directions);
+    let inputs = RayInputs {
+        points: &points,
+        directions: &directions,
+        wanted: &wanted,
+        background_points: &[],
+        background_deltas: &[],
+    };
     let settings = SdfStep {
         rate: 1e-2,
         table_rate_scale: 10.0,
     };
     let mut losses = Vec::new();
     for _ in 0..30 {
-        losses.push(
-            step.step(&gpu, &sdf, &points, &directions, &wanted, settings)
-                .unwrap(),
-        );
+        losses.push(step.step(&gpu, &sdf, inputs, settings).unwrap());
     }
     let (first, last) = (losses[0], *losses.last().unwrap());
     eprintln!(
@@ -1041,7 +1079,7 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
     );
     assert!(last < 0.5 * first, "the loss went from {first} to {last}");
 
-    step.store(&gpu, &sdf, field).unwrap();
+    step.store(&gpu, &sdf, &model).unwrap();
     let rendered = model.render_with(&rays, None, None).unwrap();
     let target = Tensor::from_vec(wanted.clone(), (r, 3), &Device::Cpu).unwrap();
     let cpu_loss: f32 = (rendered.composite.narrow(1, RED, 3).unwrap() - target)
@@ -1052,13 +1090,18 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
         .unwrap()
         .to_scalar()
         .unwrap();
-    let gpu_loss = step
-        .accumulate(&gpu, &sdf, &points, &directions, &wanted)
-        .unwrap();
+    let gpu_loss = step.accumulate(&gpu, &sdf, inputs).unwrap();
     assert_close("the stored model's loss", &[cpu_loss], &[gpu_loss], 1e-5);
     assert!(
-        step.accumulate(&gpu, &sdf, &points, &directions[1..], &wanted)
-            .is_err(),
+        step.accumulate(
+            &gpu,
+            &sdf,
+            RayInputs {
+                directions: &directions[1..],
+                ..inputs
+            }
+        )
+        .is_err(),
         "a batch of the wrong size is refused"
     );
 }

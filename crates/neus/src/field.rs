@@ -569,6 +569,23 @@ impl BackgroundField {
         &mut self.0.grid
     }
 
+    /// The hash grid over `contracted / 4 + 1/2`.
+    pub fn grid(&self) -> &HashGrid {
+        &self.0.grid
+    }
+
+    /// The density network's layers: the encoding in, `[density before its activation,
+    /// feature]` out.
+    pub fn density_layers(&self) -> &[Dense] {
+        &self.0.density_layers
+    }
+
+    /// The colour network's layers: `[feature, direction encoding]` in, the colour before its
+    /// sigmoid out.
+    pub fn color_layers(&self) -> &[Dense] {
+        &self.0.color_layers
+    }
+
     pub fn new(
         config: &FieldConfig,
         varmap: &VarMap,

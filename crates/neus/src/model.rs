@@ -526,6 +526,17 @@ impl SceneModel {
         Ok(Some((1.0 - (density * step)?.neg()?.exp()?)?))
     }
 
+    /// The background samples of every ray of `rays` without jitter, as a rendering places
+    /// them: `background_samples` contracted points per ray (flat) and their intervals'
+    /// lengths.
+    pub fn background_sample_points(&self, rays: &RayBatch) -> (Vec<f32>, Vec<f32>) {
+        let open: Vec<u32> = (0..rays.len() as u32).collect();
+        let stride = 1 + self.render.background_samples;
+        let (points, deltas, _) =
+            self.background_samples(rays, &open, &vec![0.5; rays.len() * stride], stride);
+        (points, deltas)
+    }
+
     /// The points [`SceneModel::foreground_opacity`] evaluates the SDF at: `nf + 1` per ray,
     /// front to back, flat (`foreground_samples` is `nf`).
     pub fn opacity_points(&self, rays: &RayBatch) -> Vec<f32> {

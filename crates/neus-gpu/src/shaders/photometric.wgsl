@@ -5,11 +5,17 @@
 // SDF rows are the SDF network's output rows, `stride` values each: the SDF, then the feature.
 
 #ifdef ALPHA
+// Alpha goes to the first `samples` of each composite row of `row_samples`.
+
 struct Params {
     rays: u32,
     samples: u32,
     stride: u32,
     cap: f32,
+    row_samples: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -19,6 +25,8 @@ struct Params {
 // 1 for the samples in front of a transmittance of MIN_TRANSMITTANCE, whose colour counts;
 // 0 behind it, where the CPU model does not evaluate the colour.
 @group(0) @binding(4) var<storage, read_write> visible: array<f32>;
+// 1 for the rays still open behind their foreground, whose background counts.
+@group(0) @binding(5) var<storage, read_write> open: array<f32>;
 
 const MIN_TRANSMITTANCE: f32 = 1e-3;
 
@@ -35,13 +43,14 @@ fn neus_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgro
     for (var k = 0u; k < params.samples; k++) {
         let next = 1.0 / (1.0 + exp(-(sdf_rows[(first + k + 1u) * params.stride] * inv_s)));
         let a = clamp((previous - next) / (previous + 1e-5), 0.0, 1.0);
-        alpha[ray * params.samples + k] = a;
+        alpha[ray * params.row_samples + k] = a;
         visible[ray * params.samples + k] = select(0.0, 1.0, transmittance >= MIN_TRANSMITTANCE);
         if (transmittance >= MIN_TRANSMITTANCE) {
             transmittance = transmittance * (1.0 - a);
         }
         previous = next;
     }
+    open[ray] = select(0.0, 1.0, transmittance >= MIN_TRANSMITTANCE);
 }
 #endif
 #ifdef ALPHA_BACKWARD
@@ -109,11 +118,17 @@ fn neus_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(nu
 }
 #endif
 #ifdef COLOUR_INPUT
+// Row `k` of ray `ray` reads the feature of row `ray * ends + k` of `sdf_rows`.
+
 struct Params {
     rays: u32,
     samples: u32,
     stride: u32,
     features: u32,
+    ends: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -133,20 +148,25 @@ fn colour_input_rows(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_
     let ray = row / params.samples;
     let k = row % params.samples;
     if (c < params.features) {
-        colour_input[i] = sdf_rows[(ray * (params.samples + 1u) + k) * params.stride + 1u + c];
+        colour_input[i] = sdf_rows[(ray * params.ends + k) * params.stride + 1u + c];
     } else {
         colour_input[i] = directions[ray * 16u + c - params.features];
     }
 }
 #endif
 #ifdef COLOUR_INPUT_BACKWARD
-// The feature's gradient into columns 1.. of `grad_rows` (zero at each ray's last end).
+// The feature's gradient into columns 1.. of `grad_rows` (zero at rows past a ray's
+// `samples`, such as the last end of a foreground ray).
 
 struct Params {
     rays: u32,
     samples: u32,
     stride: u32,
     features: u32,
+    ends: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -156,7 +176,7 @@ struct Params {
 @compute @workgroup_size(64)
 fn colour_input_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = invocation(id, groups);
-    let ends = params.samples + 1u;
+    let ends = params.ends;
     if (i >= params.rays * ends * params.features) {
         return;
     }
@@ -172,8 +192,15 @@ fn colour_input_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(
 }
 #endif
 #ifdef SIGMOID
+// The colour of `rays` x `samples` samples into their places in the composite rows of
+// `row_samples` (from sample `offset` on), times their gate: per sample, or per ray.
+
 struct Params {
-    len: u32,
+    rays: u32,
+    samples: u32,
+    row_samples: u32,
+    offset: u32,
+    gate_per_ray: u32,
     pad0: u32,
     pad1: u32,
     pad2: u32,
@@ -181,25 +208,32 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> logits: array<f32>;
-@group(0) @binding(2) var<storage, read> visible: array<f32>;
+@group(0) @binding(2) var<storage, read> gate: array<f32>;
 @group(0) @binding(3) var<storage, read_write> rgb: array<f32>;
 
-// The colour of the visible samples, zero behind them.
 @compute @workgroup_size(64)
 fn sigmoid(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = invocation(id, groups);
-    if (i >= params.len) {
+    if (i >= params.rays * params.samples * 3u) {
         return;
     }
-    rgb[i] = visible[i / 3u] / (1.0 + exp(-logits[i]));
+    let q = i / 3u;
+    let ray = q / params.samples;
+    let k = q % params.samples;
+    let g = gate[select(q, ray, params.gate_per_ray == 1u)];
+    rgb[(ray * params.row_samples + params.offset + k) * 3u + i % 3u] = g / (1.0 + exp(-logits[i]));
 }
 #endif
 #ifdef SIGMOID_BACKWARD
 // The logits' gradient from the colour's (values 1 to 3 of each sample's four in
-// `grad_samples`).
+// `grad_samples`), the samples placed as the forward placed them.
 
 struct Params {
-    len: u32,
+    rays: u32,
+    samples: u32,
+    row_samples: u32,
+    offset: u32,
+    gate_per_ray: u32,
     pad0: u32,
     pad1: u32,
     pad2: u32,
@@ -213,13 +247,92 @@ struct Params {
 @compute @workgroup_size(64)
 fn sigmoid_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = invocation(id, groups);
-    if (i >= params.len) {
+    if (i >= params.rays * params.samples * 3u) {
         return;
     }
-    let sample = i / 3u;
+    let q = i / 3u;
+    let ray = q / params.samples;
+    let sample = ray * params.row_samples + params.offset + q % params.samples;
     let c = i % 3u;
-    let y = rgb[i];
+    let y = rgb[3u * sample + c];
     grad_logits[i] = grad_samples[4u * sample + 1u + c] * y * (1.0 - y);
+}
+#endif
+#ifdef BACKGROUND_ALPHA
+// The background's opacity of its `samples` intervals per ray from its density rows (the
+// activation before the density in column 0: exp of it less 1, clamped to ±15), into the
+// composite rows after the foreground's `offset` samples; zero for the rays not open.
+
+struct Params {
+    rays: u32,
+    samples: u32,
+    stride: u32,
+    row_samples: u32,
+    offset: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> density_rows: array<f32>;
+@group(0) @binding(2) var<storage, read> deltas: array<f32>;
+@group(0) @binding(3) var<storage, read> open: array<f32>;
+@group(0) @binding(4) var<storage, read_write> alpha: array<f32>;
+
+@compute @workgroup_size(64)
+fn background_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let q = invocation(id, groups);
+    if (q >= params.rays * params.samples) {
+        return;
+    }
+    let ray = q / params.samples;
+    let density = exp(clamp(density_rows[q * params.stride] - 1.0, -15.0, 15.0));
+    let a = 1.0 - exp(-(density * deltas[q]));
+    alpha[ray * params.row_samples + params.offset + q % params.samples] = open[ray] * a;
+}
+#endif
+#ifdef BACKGROUND_ALPHA_BACKWARD
+// The density rows' gradient in column 0 from alpha's.
+
+struct Params {
+    rays: u32,
+    samples: u32,
+    stride: u32,
+    row_samples: u32,
+    offset: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> density_rows: array<f32>;
+@group(0) @binding(2) var<storage, read> deltas: array<f32>;
+@group(0) @binding(3) var<storage, read> open: array<f32>;
+@group(0) @binding(4) var<storage, read> grad_samples: array<f32>;
+@group(0) @binding(5) var<storage, read_write> grad_density_rows: array<f32>;
+
+fn pass_through(x: f32, low: f32, high: f32) -> f32 {
+    if (x == low || x == high) {
+        return 0.5;
+    }
+    return select(0.0, 1.0, x > low && x < high);
+}
+
+@compute @workgroup_size(64)
+fn background_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let q = invocation(id, groups);
+    if (q >= params.rays * params.samples) {
+        return;
+    }
+    let ray = q / params.samples;
+    let sample = ray * params.row_samples + params.offset + q % params.samples;
+    let x = density_rows[q * params.stride] - 1.0;
+    let density = exp(clamp(x, -15.0, 15.0));
+    let g = grad_samples[4u * sample] * open[ray];
+    grad_density_rows[q * params.stride] =
+        g * deltas[q] * exp(-(density * deltas[q])) * density * pass_through(x, -15.0, 15.0);
 }
 #endif
 #ifdef L1
