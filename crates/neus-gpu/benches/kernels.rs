@@ -438,6 +438,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     wanted: &wanted,
                     background_points: &[],
                     background_deltas: &[],
+                    ground: None,
                 },
             )
             .unwrap()

@@ -83,6 +83,20 @@ impl Gpu {
         Ok(())
     }
 
+    /// Overwrites the start of `buffer` with `values` as u32.
+    pub fn write_u32(&self, buffer: &Buffer, values: &[u32]) -> Result<(), GpuError> {
+        if values.len() > buffer.len {
+            return Err(GpuError::Shape(format!(
+                "writing {} values into a buffer of {}",
+                values.len(),
+                buffer.len
+            )));
+        }
+        self.queue
+            .write_buffer(&buffer.raw, 0, bytemuck::cast_slice(values));
+        Ok(())
+    }
+
     /// Sets every value of `buffer` to 0.
     pub fn clear(&self, buffer: &Buffer) {
         let mut encoder = self.device.create_command_encoder(&Default::default());

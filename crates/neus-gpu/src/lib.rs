@@ -35,7 +35,7 @@ pub use fit::{FitLosses, SurfaceFit};
 pub use hashgrid::HashEncoding;
 pub use kernel::Buffer;
 pub use mlp::{Mlp, Workspace};
-pub use photometric::{PhotometricStep, RayInputs};
+pub use photometric::{GroundInputs, PhotometricStep, RayInputs};
 pub use sdf::{SdfBatch, SdfField, SdfGradient, SdfMoments, SdfStep};
 pub use wgpu::CommandEncoder;
 

@@ -1,12 +1,14 @@
 //! A photometric training step of the scene on the device, as `autorecon_neus::SceneModel`
-//! renders a batch of a model without a ground field: the SDF and the geometry feature at
-//! each ray's foreground sample ends ([`SdfField`]), NeuS's opacity of the intervals from the
-//! learned variance, the colour network at each interval's start, the samples behind a
-//! transmittance of `MIN_TRANSMITTANCE` left dark as the CPU model leaves them; the
-//! background NeRF at each open ray's contracted samples (its hash grid, density and colour
-//! networks); compositing, the L1 loss against the pixels' colours, the backward through all
-//! of it, and Adam for every parameter. A step uploads its rays' points, direction encodings
-//! and pixels and reads back only its loss.
+//! renders a batch without jitter: the SDF and the geometry feature at each ray's foreground
+//! sample ends ([`SdfField`]), NeuS's opacity of the intervals from the learned variance, the
+//! colour network at each interval's start, the samples behind a transmittance of
+//! `MIN_TRANSMITTANCE` left dark as the CPU model leaves them; the background NeRF at each
+//! open ray's contracted samples (its hash grid, density and colour networks); the ground
+//! NeRF at the samples of the rays that cross its slab, merged with the foreground's by depth
+//! (the order, which depends on the rays alone, comes from the host); compositing, the L1
+//! loss against the pixels' colours, the backward through all of it, and Adam for every
+//! parameter. A step uploads its rays' points, direction encodings and pixels and reads back
+//! only its loss.
 
 use autorecon_neus::SceneModel;
 use autorecon_neus::field::Dense;
@@ -34,7 +36,9 @@ struct AlphaParams {
     stride: u32,
     cap: f32,
     row_samples: u32,
-    pad: [u32; 3],
+    per_ray: u32,
+    use_columns: u32,
+    pad: u32,
 }
 
 #[repr(C)]
@@ -56,18 +60,22 @@ struct PlaceParams {
     row_samples: u32,
     offset: u32,
     gate_per_ray: u32,
-    pad: [u32; 3],
+    per_ray: u32,
+    first: u32,
+    use_columns: u32,
 }
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct BackgroundParams {
+struct NerfParams {
     rays: u32,
     samples: u32,
     stride: u32,
     row_samples: u32,
     offset: u32,
-    pad: [u32; 3],
+    per_ray: u32,
+    first: u32,
+    use_columns: u32,
 }
 
 #[repr(C)]
@@ -207,9 +215,9 @@ struct Appearance {
     features: usize,
 }
 
-/// The background NeRF: its table, density and colour networks.
+/// A NeRF (the background, the ground): its table, density and colour networks.
 #[derive(Debug)]
-struct Background {
+struct Nerf {
     encoding: HashEncoding,
     table: Trained,
     density: Mlp,
@@ -219,9 +227,87 @@ struct Background {
     features: usize,
 }
 
-/// A batch's buffers for the background's `rays × samples` points.
+impl Nerf {
+    fn new(
+        gpu: &Gpu,
+        grid: &autorecon_neus::HashGrid,
+        density_layers: &[Dense],
+        color_layers: &[Dense],
+        what: &str,
+    ) -> Result<Self, GpuError> {
+        let encoding = HashEncoding::new(gpu, grid.layout())?;
+        let table = Trained::new(gpu, &host(grid.table())?);
+        let (density, density_parameters) = network(gpu, density_layers, what)?;
+        let (colour, colour_parameters) = network(gpu, color_layers, what)?;
+        let features = density.outputs().saturating_sub(1);
+        if density.inputs() != encoding.output_dim()
+            || colour.inputs() != features + DIRECTION_VALUES
+            || colour.outputs() != 3
+        {
+            return Err(GpuError::Shape(format!(
+                "the {what}'s networks ({} to {}, {} to {}) do not fit its encoding of {}",
+                density.inputs(),
+                density.outputs(),
+                colour.inputs(),
+                colour.outputs(),
+                encoding.output_dim()
+            )));
+        }
+        Ok(Self {
+            encoding,
+            table,
+            density,
+            density_parameters,
+            colour,
+            colour_parameters,
+            features,
+        })
+    }
+
+    fn buffers(&self, gpu: &Gpu, n: usize) -> NerfBuffers {
+        NerfBuffers {
+            unit: gpu.zeros(n * 3),
+            deltas: gpu.zeros(n),
+            encoded: gpu.zeros(n * self.encoding.output_dim()),
+            rows: gpu.zeros(n * self.density.outputs()),
+            workspace: self.density.workspace(gpu, n),
+            colour_input: gpu.zeros(n * self.colour.inputs()),
+            logits: gpu.zeros(n * 3),
+            colour_workspace: self.colour.workspace(gpu, n),
+            grad_logits: gpu.zeros(n * 3),
+            grad_colour_input: gpu.zeros(n * self.colour.inputs()),
+            grad_rows: gpu.zeros(n * self.density.outputs()),
+            grad_encoded: gpu.zeros(n * self.encoding.output_dim()),
+        }
+    }
+
+    fn store(
+        &self,
+        gpu: &Gpu,
+        grid: &autorecon_neus::HashGrid,
+        density_layers: &[Dense],
+        color_layers: &[Dense],
+    ) -> Result<(), GpuError> {
+        store_values(grid.table(), gpu.read(&self.table.values)?)?;
+        store_network(gpu, &self.density, &self.density_parameters, density_layers)?;
+        store_network(gpu, &self.colour, &self.colour_parameters, color_layers)
+    }
+}
+
+/// Where a NeRF's samples go in the composite rows: after `offset` columns, or to the
+/// columns of the ray's entries from `first` on; and the per-ray gate on them.
+#[derive(Clone, Copy)]
+struct Placement<'a> {
+    samples: usize,
+    offset: usize,
+    first: usize,
+    use_columns: bool,
+    gate: &'a Buffer,
+}
+
+/// A batch's buffers for a NeRF's `rays × samples` points.
 #[derive(Debug)]
-struct BackgroundBuffers {
+struct NerfBuffers {
     unit: Buffer,
     deltas: Buffer,
     encoded: Buffer,
@@ -258,13 +344,20 @@ struct RayBuffers {
     variance_shares: Buffer,
     terms: Buffer,
     total: Buffer,
-    background: Option<BackgroundBuffers>,
+    /// The ground's: each ray's column of each of its foreground then ground samples, which
+    /// columns are the foreground's, and which rays cross the slab.
+    columns: Buffer,
+    marks: Buffer,
+    crosses: Buffer,
+    background: Option<NerfBuffers>,
+    ground: Option<NerfBuffers>,
 }
 
 /// One batch's inputs: each ray's `foreground_samples + 1` sample ends (flat, normalised,
 /// front to back), its direction encoding and its pixel's colour; with a background, its
 /// `background_samples` contracted points and their intervals' lengths
-/// (`SceneModel::background_sample_points`).
+/// (`SceneModel::background_sample_points`); with a ground field, where its ground samples
+/// are and go (`SceneModel::ground_layout`).
 #[derive(Debug, Clone, Copy)]
 pub struct RayInputs<'a> {
     pub points: &'a [f32],
@@ -272,30 +365,44 @@ pub struct RayInputs<'a> {
     pub wanted: &'a [f32],
     pub background_points: &'a [f32],
     pub background_deltas: &'a [f32],
+    pub ground: Option<GroundInputs<'a>>,
 }
 
-/// The photometric step for batches of `rays` rays of a model's foreground and background
-/// samples.
+/// A batch's ground samples, as `autorecon_neus::GroundLayout` holds them (its foreground
+/// columns as u32, the background's columns after them 0).
+#[derive(Debug, Clone, Copy)]
+pub struct GroundInputs<'a> {
+    pub crosses: &'a [f32],
+    pub unit_points: &'a [f32],
+    pub deltas: &'a [f32],
+    pub columns: &'a [u32],
+    pub marks: &'a [u32],
+}
+
+/// The photometric step for batches of `rays` rays of a model's foreground, ground and
+/// background samples.
 #[derive(Debug)]
 pub struct PhotometricStep {
     kernels: Kernels,
     compositor: Compositor,
     adam: Adam,
     appearance: Appearance,
-    background: Option<Background>,
+    background: Option<Nerf>,
+    ground: Option<Nerf>,
     buffers: RayBuffers,
     gradient: SdfGradient,
     moments: SdfMoments,
     rays: usize,
     samples: usize,
     background_samples: usize,
+    ground_samples: usize,
     cap: f32,
 }
 
 impl PhotometricStep {
     /// The step for `model` (whose foreground's SDF is `sdf`, made from the same field): its
-    /// colour networks, variance and background go to the device beside the SDF's weights.
-    /// A model with a ground field is refused: the ground is not on the device yet.
+    /// colour networks, variance, background and ground go to the device beside the SDF's
+    /// weights.
     pub fn new(
         gpu: &Gpu,
         sdf: &SdfField,
@@ -304,15 +411,15 @@ impl PhotometricStep {
     ) -> Result<Self, GpuError> {
         let samples = model.render.foreground_samples;
         let background_samples = model.render.background_samples;
+        let ground_samples = if model.ground.is_some() {
+            model.render.ground_samples
+        } else {
+            0
+        };
         if rays == 0 || samples == 0 {
             return Err(GpuError::Shape(format!(
                 "a step needs rays and foreground samples, got {rays} and {samples}"
             )));
-        }
-        if model.ground.is_some() {
-            return Err(GpuError::Shape(
-                "the ground field does not train on the gpu yet".into(),
-            ));
         }
         let field = &model.foreground;
         let (colour, parameters) = network(gpu, field.color_layers(), "colour network")?;
@@ -333,59 +440,30 @@ impl PhotometricStep {
         };
         let background = if background_samples > 0 {
             let bg = &model.background;
-            let encoding = HashEncoding::new(gpu, bg.grid().layout())?;
-            let table = Trained::new(gpu, &host(bg.grid().table())?);
-            let (density, density_parameters) =
-                network(gpu, bg.density_layers(), "background's density network")?;
-            let (bg_colour, colour_parameters) =
-                network(gpu, bg.color_layers(), "background's colour network")?;
-            let features = density.outputs() - 1;
-            if density.inputs() != encoding.output_dim()
-                || bg_colour.inputs() != features + DIRECTION_VALUES
-                || bg_colour.outputs() != 3
-            {
-                return Err(GpuError::Shape(format!(
-                    "the background's networks ({} to {}, {} to {}) do not fit its encoding of {}",
-                    density.inputs(),
-                    density.outputs(),
-                    bg_colour.inputs(),
-                    bg_colour.outputs(),
-                    encoding.output_dim()
-                )));
-            }
-            Some(Background {
-                encoding,
-                table,
-                density,
-                density_parameters,
-                colour: bg_colour,
-                colour_parameters,
-                features,
-            })
+            Some(Nerf::new(
+                gpu,
+                bg.grid(),
+                bg.density_layers(),
+                bg.color_layers(),
+                "background",
+            )?)
         } else {
             None
         };
-        let row = samples + background_samples;
+        let ground = match &model.ground {
+            Some((g, _)) if ground_samples > 0 => Some(Nerf::new(
+                gpu,
+                g.grid(),
+                g.density_layers(),
+                g.color_layers(),
+                "ground",
+            )?),
+            _ => None,
+        };
+        let row = samples + ground_samples + background_samples;
         let intervals = rays * samples;
         let ends = rays * (samples + 1);
         let colour_inputs = appearance.colour.inputs();
-        let background_buffers = background.as_ref().map(|bg| {
-            let n = rays * background_samples;
-            BackgroundBuffers {
-                unit: gpu.zeros(n * 3),
-                deltas: gpu.zeros(n),
-                encoded: gpu.zeros(n * bg.encoding.output_dim()),
-                rows: gpu.zeros(n * bg.density.outputs()),
-                workspace: bg.density.workspace(gpu, n),
-                colour_input: gpu.zeros(n * bg.colour.inputs()),
-                logits: gpu.zeros(n * 3),
-                colour_workspace: bg.colour.workspace(gpu, n),
-                grad_logits: gpu.zeros(n * 3),
-                grad_colour_input: gpu.zeros(n * bg.colour.inputs()),
-                grad_rows: gpu.zeros(n * bg.density.outputs()),
-                grad_encoded: gpu.zeros(n * bg.encoding.output_dim()),
-            }
-        });
         let buffers = RayBuffers {
             sdf: sdf.batch(gpu, ends),
             directions: gpu.zeros(rays * DIRECTION_VALUES),
@@ -406,7 +484,15 @@ impl PhotometricStep {
             variance_shares: gpu.zeros(rays),
             terms: gpu.zeros(rays),
             total: gpu.zeros(1),
-            background: background_buffers,
+            columns: gpu.zeros(rays * (samples + ground_samples)),
+            marks: gpu.zeros(rays * row),
+            crosses: gpu.zeros(rays),
+            background: background
+                .as_ref()
+                .map(|bg| bg.buffers(gpu, rays * background_samples)),
+            ground: ground
+                .as_ref()
+                .map(|g| g.buffers(gpu, rays * ground_samples)),
         };
         Ok(Self {
             kernels: Kernels::new(gpu),
@@ -416,10 +502,12 @@ impl PhotometricStep {
             moments: sdf.moments(gpu),
             appearance,
             background,
+            ground,
             buffers,
             rays,
             samples,
             background_samples,
+            ground_samples,
             cap: field.inv_s_cap().unwrap_or(1e5).min(1e5),
         })
     }
@@ -438,19 +526,37 @@ impl PhotometricStep {
         sdf: &SdfField,
         inputs: RayInputs<'_>,
     ) -> Result<f32, GpuError> {
-        let (r, nf, nb) = (self.rays, self.samples, self.background_samples);
-        let row = nf + nb;
+        let (r, nf, nb, ng) = (
+            self.rays,
+            self.samples,
+            self.background_samples,
+            self.ground_samples,
+        );
+        let row = nf + ng + nb;
+        let ground_fits = match (&inputs.ground, ng) {
+            (None, 0) => true,
+            (Some(g), ng) if ng > 0 => {
+                g.crosses.len() == r
+                    && g.unit_points.len() == r * ng * 3
+                    && g.deltas.len() == r * ng
+                    && g.columns.len() == r * (nf + ng)
+                    && g.marks.len() == r * row
+            }
+            _ => false,
+        };
         if inputs.directions.len() != r * DIRECTION_VALUES
             || inputs.wanted.len() != r * 3
             || inputs.background_points.len() != r * nb * 3
             || inputs.background_deltas.len() != r * nb
+            || !ground_fits
         {
             return Err(GpuError::Shape(format!(
-                "a batch of {r} rays of {nb} background samples got {} direction values, {} colour values, {} background coordinates and {} intervals",
+                "a batch of {r} rays of {nb} background and {ng} ground samples got {} direction values, {} colour values, {} background coordinates, {} intervals and {} ground inputs",
                 inputs.directions.len(),
                 inputs.wanted.len(),
                 inputs.background_points.len(),
-                inputs.background_deltas.len()
+                inputs.background_deltas.len(),
+                if inputs.ground.is_some() { "its" } else { "no" }
             )));
         }
         let b = &self.buffers;
@@ -468,6 +574,14 @@ impl PhotometricStep {
             gpu.write(&bb.unit, &unit)?;
             gpu.write(&bb.deltas, inputs.background_deltas)?;
         }
+        if let (Some(gb), Some(g)) = (&b.ground, &inputs.ground) {
+            gpu.write(&gb.unit, g.unit_points)?;
+            gpu.write(&gb.deltas, g.deltas)?;
+            gpu.write(&b.crosses, g.crosses)?;
+            gpu.write_u32(&b.columns, g.columns)?;
+            gpu.write_u32(&b.marks, g.marks)?;
+        }
+        let with_ground = ng > 0;
         let stride = sdf.outputs();
         let intervals = r * nf;
         let alpha_params = gpu.uniform(&AlphaParams {
@@ -476,7 +590,9 @@ impl PhotometricStep {
             stride: stride as u32,
             cap: self.cap,
             row_samples: row as u32,
-            pad: [0; 3],
+            per_ray: (nf + ng) as u32,
+            use_columns: u32::from(with_ground),
+            pad: 0,
         });
         let colour_params = gpu.uniform(&ColourParams {
             rays: r as u32,
@@ -492,13 +608,19 @@ impl PhotometricStep {
             row_samples: row as u32,
             offset: 0,
             gate_per_ray: 0,
-            pad: [0; 3],
+            per_ray: (nf + ng) as u32,
+            first: 0,
+            use_columns: u32::from(with_ground),
         });
         let rows = SampleRows {
             alpha: &b.alpha,
             rgb: &b.rgb,
             samples: row,
-            foreground: Foreground::Leading(nf),
+            foreground: if with_ground {
+                Foreground::Marked(&b.marks)
+            } else {
+                Foreground::Leading(nf)
+            },
         };
         let mut encoder = gpu.begin();
         sdf.forward(gpu, &mut encoder, &b.sdf)?;
@@ -512,6 +634,7 @@ impl PhotometricStep {
                 &b.alpha,
                 &b.visible,
                 &b.open,
+                &b.columns,
             ],
             r,
         );
@@ -534,15 +657,40 @@ impl PhotometricStep {
             gpu,
             &mut encoder,
             &place,
-            &[&b.logits, &b.visible, &b.rgb],
+            &[&b.logits, &b.visible, &b.rgb, &b.columns],
             intervals * 3,
         );
-        let background = match (&self.background, &b.background) {
-            (Some(bg), Some(bb)) => {
-                Some((bg, bb, self.record_background(gpu, &mut encoder, bg, bb)?))
-            }
-            _ => None,
-        };
+        let mut nerfs = Vec::new();
+        if let (Some(g), Some(gb)) = (&self.ground, &b.ground) {
+            let placement = Placement {
+                samples: ng,
+                offset: 0,
+                first: nf,
+                use_columns: true,
+                gate: &b.crosses,
+            };
+            nerfs.push((
+                g,
+                gb,
+                self.record_nerf(gpu, &mut encoder, g, gb, placement)?,
+                placement,
+            ));
+        }
+        if let (Some(bg), Some(bb)) = (&self.background, &b.background) {
+            let placement = Placement {
+                samples: nb,
+                offset: nf + ng,
+                first: 0,
+                use_columns: false,
+                gate: &b.open,
+            };
+            nerfs.push((
+                bg,
+                bb,
+                self.record_nerf(gpu, &mut encoder, bg, bb, placement)?,
+                placement,
+            ));
+        }
         self.compositor
             .forward(gpu, &mut encoder, rows, &b.composited)?;
         let loss_params = gpu.uniform(&LenParams {
@@ -565,14 +713,14 @@ impl PhotometricStep {
             .dispatch(gpu, &mut encoder, &ray_sums, &[&b.terms, &b.total], 64);
         self.compositor
             .backward(gpu, &mut encoder, rows, &b.grad_composited, &b.grad_samples)?;
-        if let Some((bg, bb, params)) = background {
-            self.record_background_backward(gpu, &mut encoder, bg, bb, &params)?;
+        for (nerf, nb_buffers, uniforms, placement) in &nerfs {
+            self.record_nerf_backward(gpu, &mut encoder, nerf, nb_buffers, uniforms, *placement)?;
         }
         k.sigmoid_backward.dispatch(
             gpu,
             &mut encoder,
             &place,
-            &[&b.rgb, &b.grad_samples, &b.grad_logits],
+            &[&b.rgb, &b.grad_samples, &b.grad_logits, &b.columns],
             intervals * 3,
         );
         a.colour.backward(
@@ -602,6 +750,7 @@ impl PhotometricStep {
                 &b.grad_samples,
                 &b.grad_rows,
                 &b.variance_shares,
+                &b.columns,
             ],
             r,
         );
@@ -618,146 +767,160 @@ impl PhotometricStep {
         Ok(total[0] / (3 * r) as f32)
     }
 
-    /// The background's forward: alpha and colour into the composite rows after the
-    /// foreground's samples. Returns the uniforms its backward reuses.
-    fn record_background(
+    /// A NeRF's forward: alpha and colour into their columns of the composite rows. Returns
+    /// the uniforms its backward reuses.
+    fn record_nerf(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        bg: &Background,
-        bb: &BackgroundBuffers,
-    ) -> Result<BackgroundUniforms, GpuError> {
+        nerf: &Nerf,
+        nb: &NerfBuffers,
+        placement: Placement<'_>,
+    ) -> Result<NerfUniforms, GpuError> {
         let b = &self.buffers;
-        let (r, nf, nb) = (self.rays, self.samples, self.background_samples);
-        let n = r * nb;
-        let stride = bg.density.outputs();
-        let uniforms = BackgroundUniforms {
-            alpha: gpu.uniform(&BackgroundParams {
+        let r = self.rays;
+        let n = r * placement.samples;
+        let row = self.samples + self.ground_samples + self.background_samples;
+        let per_ray = self.samples + self.ground_samples;
+        let stride = nerf.density.outputs();
+        let uniforms = NerfUniforms {
+            alpha: gpu.uniform(&NerfParams {
                 rays: r as u32,
-                samples: nb as u32,
+                samples: placement.samples as u32,
                 stride: stride as u32,
-                row_samples: (nf + nb) as u32,
-                offset: nf as u32,
-                pad: [0; 3],
+                row_samples: row as u32,
+                offset: placement.offset as u32,
+                per_ray: per_ray as u32,
+                first: placement.first as u32,
+                use_columns: u32::from(placement.use_columns),
             }),
             colour: gpu.uniform(&ColourParams {
                 rays: r as u32,
-                samples: nb as u32,
+                samples: placement.samples as u32,
                 stride: stride as u32,
-                features: bg.features as u32,
-                ends: nb as u32,
+                features: nerf.features as u32,
+                ends: placement.samples as u32,
                 pad: [0; 3],
             }),
             place: gpu.uniform(&PlaceParams {
                 rays: r as u32,
-                samples: nb as u32,
-                row_samples: (nf + nb) as u32,
-                offset: nf as u32,
+                samples: placement.samples as u32,
+                row_samples: row as u32,
+                offset: placement.offset as u32,
                 gate_per_ray: 1,
-                pad: [0; 3],
+                per_ray: per_ray as u32,
+                first: placement.first as u32,
+                use_columns: u32::from(placement.use_columns),
             }),
         };
-        bg.encoding
-            .encode(gpu, encoder, &bb.unit, &bg.table.values, &bb.encoded)?;
-        bg.density.forward(
+        nerf.encoding
+            .encode(gpu, encoder, &nb.unit, &nerf.table.values, &nb.encoded)?;
+        nerf.density.forward(
             gpu,
             encoder,
-            &bg.density_parameters.values,
-            &bb.encoded,
-            &bb.rows,
-            &bb.workspace,
+            &nerf.density_parameters.values,
+            &nb.encoded,
+            &nb.rows,
+            &nb.workspace,
         )?;
         self.kernels.background_alpha.dispatch(
             gpu,
             encoder,
             &uniforms.alpha,
-            &[&bb.rows, &bb.deltas, &b.open, &b.alpha],
+            &[&nb.rows, &nb.deltas, placement.gate, &b.alpha, &b.columns],
             n,
         );
         self.kernels.colour_input.dispatch(
             gpu,
             encoder,
             &uniforms.colour,
-            &[&bb.rows, &b.directions, &bb.colour_input],
-            n * bg.colour.inputs(),
+            &[&nb.rows, &b.directions, &nb.colour_input],
+            n * nerf.colour.inputs(),
         );
-        bg.colour.forward(
+        nerf.colour.forward(
             gpu,
             encoder,
-            &bg.colour_parameters.values,
-            &bb.colour_input,
-            &bb.logits,
-            &bb.colour_workspace,
+            &nerf.colour_parameters.values,
+            &nb.colour_input,
+            &nb.logits,
+            &nb.colour_workspace,
         )?;
         self.kernels.sigmoid.dispatch(
             gpu,
             encoder,
             &uniforms.place,
-            &[&bb.logits, &b.open, &b.rgb],
+            &[&nb.logits, placement.gate, &b.rgb, &b.columns],
             n * 3,
         );
         Ok(uniforms)
     }
 
-    fn record_background_backward(
+    fn record_nerf_backward(
         &self,
         gpu: &Gpu,
         encoder: &mut wgpu::CommandEncoder,
-        bg: &Background,
-        bb: &BackgroundBuffers,
-        uniforms: &BackgroundUniforms,
+        nerf: &Nerf,
+        nb: &NerfBuffers,
+        uniforms: &NerfUniforms,
+        placement: Placement<'_>,
     ) -> Result<(), GpuError> {
         let b = &self.buffers;
-        let n = self.rays * self.background_samples;
+        let n = self.rays * placement.samples;
         self.kernels.sigmoid_backward.dispatch(
             gpu,
             encoder,
             &uniforms.place,
-            &[&b.rgb, &b.grad_samples, &bb.grad_logits],
+            &[&b.rgb, &b.grad_samples, &nb.grad_logits, &b.columns],
             n * 3,
         );
-        bg.colour.backward(
+        nerf.colour.backward(
             gpu,
             encoder,
-            &bg.colour_parameters.values,
-            &bb.colour_input,
-            &bb.grad_logits,
-            &bb.grad_colour_input,
-            &bg.colour_parameters.gradient,
-            &bb.colour_workspace,
+            &nerf.colour_parameters.values,
+            &nb.colour_input,
+            &nb.grad_logits,
+            &nb.grad_colour_input,
+            &nerf.colour_parameters.gradient,
+            &nb.colour_workspace,
         )?;
         self.kernels.colour_input_backward.dispatch(
             gpu,
             encoder,
             &uniforms.colour,
-            &[&bb.grad_colour_input, &bb.grad_rows],
-            n * bg.features,
+            &[&nb.grad_colour_input, &nb.grad_rows],
+            n * nerf.features,
         );
         self.kernels.background_alpha_backward.dispatch(
             gpu,
             encoder,
             &uniforms.alpha,
             &[
-                &bb.rows,
-                &bb.deltas,
-                &b.open,
+                &nb.rows,
+                &nb.deltas,
+                placement.gate,
                 &b.grad_samples,
-                &bb.grad_rows,
+                &nb.grad_rows,
+                &b.columns,
             ],
             n,
         );
-        bg.density.backward(
+        nerf.density.backward(
             gpu,
             encoder,
-            &bg.density_parameters.values,
-            &bb.encoded,
-            &bb.grad_rows,
-            &bb.grad_encoded,
-            &bg.density_parameters.gradient,
-            &bb.workspace,
+            &nerf.density_parameters.values,
+            &nb.encoded,
+            &nb.grad_rows,
+            &nb.grad_encoded,
+            &nerf.density_parameters.gradient,
+            &nb.workspace,
         )?;
-        bg.encoding
-            .backward(gpu, encoder, &bb.unit, &bb.grad_encoded, &bg.table.gradient)
+        nerf.encoding.backward(
+            gpu,
+            encoder,
+            &nb.unit,
+            &nb.grad_encoded,
+            &nerf.table.gradient,
+        )
     }
 
     /// [`PhotometricStep::accumulate`], then one Adam step of every parameter (the tables'
@@ -791,11 +954,11 @@ impl PhotometricStep {
             (&self.appearance.parameters, false),
             (&self.appearance.variance, false),
         ];
-        if let Some(bg) = &self.background {
+        for nerf in [&self.background, &self.ground].into_iter().flatten() {
             trained.extend([
-                (&bg.table, true),
-                (&bg.density_parameters, false),
-                (&bg.colour_parameters, false),
+                (&nerf.table, true),
+                (&nerf.density_parameters, false),
+                (&nerf.colour_parameters, false),
             ]);
         }
         for (t, sparse) in trained {
@@ -823,17 +986,17 @@ impl PhotometricStep {
     }
 
     /// Every other gradient accumulated since the last step, read back: the foreground's
-    /// colour network (packed as [`Mlp::pack`] packs its layers), its variance, and with a
-    /// background its table, density and colour networks.
+    /// colour network (packed as [`Mlp::pack`] packs its layers), its variance, then with a
+    /// background and with a ground field each one's table, density and colour networks.
     pub fn gradients(&self, gpu: &Gpu) -> Result<Vec<Vec<f32>>, GpuError> {
         let mut out = vec![
             gpu.read(&self.appearance.parameters.gradient)?,
             gpu.read(&self.appearance.variance.gradient)?,
         ];
-        if let Some(bg) = &self.background {
-            out.push(gpu.read(&bg.table.gradient)?);
-            out.push(gpu.read(&bg.density_parameters.gradient)?);
-            out.push(gpu.read(&bg.colour_parameters.gradient)?);
+        for nerf in [&self.background, &self.ground].into_iter().flatten() {
+            out.push(gpu.read(&nerf.table.gradient)?);
+            out.push(gpu.read(&nerf.density_parameters.gradient)?);
+            out.push(gpu.read(&nerf.colour_parameters.gradient)?);
         }
         Ok(out)
     }
@@ -841,9 +1004,9 @@ impl PhotometricStep {
     /// The networks of [`PhotometricStep::gradients`] in the same order, for packing.
     pub fn networks(&self) -> Vec<&Mlp> {
         let mut out = vec![&self.appearance.colour];
-        if let Some(bg) = &self.background {
-            out.push(&bg.density);
-            out.push(&bg.colour);
+        for nerf in [&self.background, &self.ground].into_iter().flatten() {
+            out.push(&nerf.density);
+            out.push(&nerf.colour);
         }
         out
     }
@@ -858,21 +1021,17 @@ impl PhotometricStep {
         store_values(field.variance(), gpu.read(&a.variance.values)?)?;
         if let Some(bg) = &self.background {
             let cpu = &model.background;
-            store_values(cpu.grid().table(), gpu.read(&bg.table.values)?)?;
-            store_network(
-                gpu,
-                &bg.density,
-                &bg.density_parameters,
-                cpu.density_layers(),
-            )?;
-            store_network(gpu, &bg.colour, &bg.colour_parameters, cpu.color_layers())?;
+            bg.store(gpu, cpu.grid(), cpu.density_layers(), cpu.color_layers())?;
+        }
+        if let (Some(g), Some((cpu, _))) = (&self.ground, &model.ground) {
+            g.store(gpu, cpu.grid(), cpu.density_layers(), cpu.color_layers())?;
         }
         Ok(())
     }
 }
 
-/// The background kernels' uniforms, shared by its forward and backward.
-struct BackgroundUniforms {
+/// A NeRF's kernels' uniforms, shared by its forward and backward.
+struct NerfUniforms {
     alpha: wgpu::Buffer,
     colour: wgpu::Buffer,
     place: wgpu::Buffer,

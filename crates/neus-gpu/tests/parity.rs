@@ -834,12 +834,24 @@ fn the_surface_fit_follows_the_cpu_s_steps_and_its_weights_go_back_to_the_cpu_fi
 
 #[test]
 fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_background() {
+    photometric_step_parity(false);
+}
+
+#[test]
+fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_the_ground_too() {
+    photometric_step_parity(true);
+}
+
+/// The step's loss and every gradient against the CPU model's on one batch without jitter,
+/// with a background and, with `ground`, the ground field merged by depth.
+fn photometric_step_parity(ground: bool) {
     use autorecon_neus::composite::RED;
+    use autorecon_neus::field::GroundConfig;
     use autorecon_neus::field::spherical_harmonics;
     use autorecon_neus::{
         Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
     };
-    use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField};
+    use autorecon_neus_gpu::{GroundInputs, PhotometricStep, RayInputs, SdfField};
     use candle_core::DType;
     use nalgebra::Vector3;
 
@@ -853,13 +865,13 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_backgr
     let config = FieldConfig {
         grid: grid.clone(),
         background_grid: grid,
-        ground: None,
+        ground: ground.then(GroundConfig::default),
         ..FieldConfig::default()
     };
     let render = RenderConfig {
         foreground_samples: 32,
         background_samples: 12,
-        ground_samples: 0,
+        ground_samples: if ground { 8 } else { 0 },
         ..RenderConfig::default()
     };
     let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
@@ -887,7 +899,15 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_backgr
     let mut cast = Vec::new();
     while cast.len() < 600 {
         let origin: [f32; 3] = std::array::from_fn(|_| rng.random_range(-3f32..3.0));
-        let aim: [f32; 3] = std::array::from_fn(|k| rng.random_range(-0.5f32..0.5) - origin[k]);
+        let low = if ground { -0.95 } else { -0.5 };
+        let aim: [f32; 3] = std::array::from_fn(|k| {
+            let at = if k == 2 {
+                rng.random_range(low..0.5f32)
+            } else {
+                rng.random_range(-0.5f32..0.5)
+            };
+            at - origin[k]
+        });
         let n = aim.iter().map(|v| v * v).sum::<f32>().sqrt();
         if domain.intersect(origin, aim.map(|v| v / n)).is_some() {
             cast.push((origin, aim.map(|v| v / n), random(&mut rng, 3, 0.0, 1.0)));
@@ -932,6 +952,38 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_backgr
     let points = model.opacity_points(&rays);
     let directions = spherical_harmonics(&rays.directions);
     let (background_points, background_deltas) = model.background_sample_points(&rays);
+    let layout = model.ground_layout(&rays);
+    let marks: Vec<u32> = layout.as_ref().map_or_else(Vec::new, |l| {
+        l.foreground_columns
+            .chunks(l.foreground_columns.len() / r)
+            .flat_map(|row| {
+                row.iter()
+                    .map(|m| u32::from(*m))
+                    .chain(std::iter::repeat_n(0, model.render.background_samples))
+            })
+            .collect()
+    });
+    if let Some(l) = &layout {
+        let crossing = l.crosses.iter().filter(|c| **c > 0.0).count();
+        assert!(
+            crossing * 10 >= r,
+            "only {crossing} of {r} rays cross the ground's slab"
+        );
+        let merged = l
+            .columns
+            .chunks(32 + 8)
+            .filter(|c| {
+                c[..32]
+                    .iter()
+                    .enumerate()
+                    .any(|(k, col)| *col as usize != k)
+            })
+            .count();
+        assert!(
+            merged > 0,
+            "no ray's ground samples fall among its foreground's"
+        );
+    }
     let got = step
         .accumulate(
             &gpu,
@@ -942,6 +994,13 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_backgr
                 wanted: &wanted,
                 background_points: &background_points,
                 background_deltas: &background_deltas,
+                ground: layout.as_ref().map(|l| GroundInputs {
+                    crosses: &l.crosses,
+                    unit_points: &l.unit_points,
+                    deltas: &l.deltas,
+                    columns: &l.columns,
+                    marks: &marks,
+                }),
             },
         )
         .unwrap();
@@ -1000,6 +1059,27 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_a_backgr
         ),
     ] {
         assert_close_to_its_scale(what, got, &want, 1e-4);
+    }
+    if let Some((ground_field, _)) = &model.ground {
+        for (what, got, want) in [
+            (
+                "the ground table's gradient",
+                &gradients[5],
+                values(grads.get(ground_field.grid().table()).unwrap()),
+            ),
+            (
+                "the ground density network's gradient",
+                &gradients[6],
+                packed(ground_field.density_layers(), networks[3]),
+            ),
+            (
+                "the ground colour network's gradient",
+                &gradients[7],
+                packed(ground_field.color_layers(), networks[4]),
+            ),
+        ] {
+            assert_close_to_its_scale(what, got, &want, 1e-4);
+        }
     }
     assert_close_to_its_scale(
         "the table's gradient",
@@ -1063,6 +1143,7 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
         wanted: &wanted,
         background_points: &[],
         background_deltas: &[],
+        ground: None,
     };
     let settings = SdfStep {
         rate: 1e-2,

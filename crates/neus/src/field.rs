@@ -625,6 +625,23 @@ impl GroundField {
         &mut self.0.grid
     }
 
+    /// The hash grid over the slab's unit cube.
+    pub fn grid(&self) -> &HashGrid {
+        &self.0.grid
+    }
+
+    /// The density network's layers: the encoding in, `[density before its activation,
+    /// feature]` out.
+    pub fn density_layers(&self) -> &[Dense] {
+        &self.0.density_layers
+    }
+
+    /// The colour network's layers: `[feature, direction encoding]` in, the colour before its
+    /// sigmoid out.
+    pub fn color_layers(&self) -> &[Dense] {
+        &self.0.color_layers
+    }
+
     pub fn new(
         config: &GroundConfig,
         varmap: &VarMap,

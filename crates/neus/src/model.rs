@@ -25,6 +25,7 @@ use crate::scene::{Domain, GroundSlab, OccupancyGrid};
 
 mod ground;
 
+pub use ground::GroundLayout;
 use ground::GroundSampling;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -13,9 +13,9 @@ struct Params {
     stride: u32,
     cap: f32,
     row_samples: u32,
+    per_ray: u32,
+    use_columns: u32,
     pad0: u32,
-    pad1: u32,
-    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -27,6 +27,15 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> visible: array<f32>;
 // 1 for the rays still open behind their foreground, whose background counts.
 @group(0) @binding(5) var<storage, read_write> open: array<f32>;
+@group(0) @binding(6) var<storage, read> columns: array<u32>;
+
+// The column of a ray's row that its foreground sample `k` goes to.
+fn column(ray: u32, k: u32) -> u32 {
+    if (params.use_columns == 1u) {
+        return columns[ray * params.per_ray + k];
+    }
+    return k;
+}
 
 const MIN_TRANSMITTANCE: f32 = 1e-3;
 
@@ -43,7 +52,7 @@ fn neus_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgro
     for (var k = 0u; k < params.samples; k++) {
         let next = 1.0 / (1.0 + exp(-(sdf_rows[(first + k + 1u) * params.stride] * inv_s)));
         let a = clamp((previous - next) / (previous + 1e-5), 0.0, 1.0);
-        alpha[ray * params.row_samples + k] = a;
+        alpha[ray * params.row_samples + column(ray, k)] = a;
         visible[ray * params.samples + k] = select(0.0, 1.0, transmittance >= MIN_TRANSMITTANCE);
         if (transmittance >= MIN_TRANSMITTANCE) {
             transmittance = transmittance * (1.0 - a);
@@ -65,9 +74,9 @@ struct Params {
     stride: u32,
     cap: f32,
     row_samples: u32,
+    per_ray: u32,
+    use_columns: u32,
     pad0: u32,
-    pad1: u32,
-    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -76,6 +85,15 @@ struct Params {
 @group(0) @binding(3) var<storage, read> grad_samples: array<f32>;
 @group(0) @binding(4) var<storage, read_write> grad_rows: array<f32>;
 @group(0) @binding(5) var<storage, read_write> grad_variance_shares: array<f32>;
+@group(0) @binding(6) var<storage, read> columns: array<u32>;
+
+// The column of a ray's row that its foreground sample `k` goes to.
+fn column(ray: u32, k: u32) -> u32 {
+    if (params.use_columns == 1u) {
+        return columns[ray * params.per_ray + k];
+    }
+    return k;
+}
 
 fn pass_through(x: f32, low: f32, high: f32) -> f32 {
     if (x == low || x == high) {
@@ -102,7 +120,7 @@ fn neus_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(nu
         let s_next = sdf_rows[(first + k + 1u) * params.stride];
         let c_next = 1.0 / (1.0 + exp(-(s_next * inv_s)));
         let u = (c_prev - c_next) / (c_prev + 1e-5);
-        let g = grad_samples[4u * (ray * params.row_samples + k)] * pass_through(u, 0.0, 1.0);
+        let g = grad_samples[4u * (ray * params.row_samples + column(ray, k))] * pass_through(u, 0.0, 1.0);
         let d_prev = g * (1e-5 + c_next) / ((c_prev + 1e-5) * (c_prev + 1e-5));
         let d_next = -g / (c_prev + 1e-5);
         let slope_prev = c_prev * (1.0 - c_prev);
@@ -201,15 +219,25 @@ struct Params {
     row_samples: u32,
     offset: u32,
     gate_per_ray: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
+    per_ray: u32,
+    first: u32,
+    use_columns: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> logits: array<f32>;
 @group(0) @binding(2) var<storage, read> gate: array<f32>;
 @group(0) @binding(3) var<storage, read_write> rgb: array<f32>;
+@group(0) @binding(4) var<storage, read> columns: array<u32>;
+
+// The column of a ray's row that its sample `k` goes to: from `columns` (the ray's entries
+// from `first` on), or `offset + k`.
+fn column(ray: u32, k: u32) -> u32 {
+    if (params.use_columns == 1u) {
+        return columns[ray * params.per_ray + params.first + k];
+    }
+    return params.offset + k;
+}
 
 @compute @workgroup_size(64)
 fn sigmoid(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -221,7 +249,7 @@ fn sigmoid(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups
     let ray = q / params.samples;
     let k = q % params.samples;
     let g = gate[select(q, ray, params.gate_per_ray == 1u)];
-    rgb[(ray * params.row_samples + params.offset + k) * 3u + i % 3u] = g / (1.0 + exp(-logits[i]));
+    rgb[(ray * params.row_samples + column(ray, k)) * 3u + i % 3u] = g / (1.0 + exp(-logits[i]));
 }
 #endif
 #ifdef SIGMOID_BACKWARD
@@ -234,15 +262,25 @@ struct Params {
     row_samples: u32,
     offset: u32,
     gate_per_ray: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
+    per_ray: u32,
+    first: u32,
+    use_columns: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
 @group(0) @binding(1) var<storage, read> rgb: array<f32>;
 @group(0) @binding(2) var<storage, read> grad_samples: array<f32>;
 @group(0) @binding(3) var<storage, read_write> grad_logits: array<f32>;
+@group(0) @binding(4) var<storage, read> columns: array<u32>;
+
+// The column of a ray's row that its sample `k` goes to: from `columns` (the ray's entries
+// from `first` on), or `offset + k`.
+fn column(ray: u32, k: u32) -> u32 {
+    if (params.use_columns == 1u) {
+        return columns[ray * params.per_ray + params.first + k];
+    }
+    return params.offset + k;
+}
 
 @compute @workgroup_size(64)
 fn sigmoid_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -252,16 +290,18 @@ fn sigmoid_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_w
     }
     let q = i / 3u;
     let ray = q / params.samples;
-    let sample = ray * params.row_samples + params.offset + q % params.samples;
+    let sample = ray * params.row_samples + column(ray, q % params.samples);
     let c = i % 3u;
     let y = rgb[3u * sample + c];
     grad_logits[i] = grad_samples[4u * sample + 1u + c] * y * (1.0 - y);
 }
 #endif
 #ifdef BACKGROUND_ALPHA
-// The background's opacity of its `samples` intervals per ray from its density rows (the
-// activation before the density in column 0: exp of it less 1, clamped to ±15), into the
-// composite rows after the foreground's `offset` samples; zero for the rays not open.
+// A NeRF's (the background's or the ground's) opacity of its `samples` intervals per ray from
+// its density rows (the activation before the density in column 0: exp of it less 1,
+// clamped to ±15), into their columns of the composite rows; zero for the rays whose `open`
+// gate is 0 (the background behind a saturated foreground, the ground off a ray that misses
+// its slab).
 
 struct Params {
     rays: u32,
@@ -269,9 +309,9 @@ struct Params {
     stride: u32,
     row_samples: u32,
     offset: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
+    per_ray: u32,
+    first: u32,
+    use_columns: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -279,6 +319,16 @@ struct Params {
 @group(0) @binding(2) var<storage, read> deltas: array<f32>;
 @group(0) @binding(3) var<storage, read> open: array<f32>;
 @group(0) @binding(4) var<storage, read_write> alpha: array<f32>;
+@group(0) @binding(5) var<storage, read> columns: array<u32>;
+
+// The column of a ray's row that its sample `k` goes to: from `columns` (the ray's entries
+// from `first` on), or `offset + k`.
+fn column(ray: u32, k: u32) -> u32 {
+    if (params.use_columns == 1u) {
+        return columns[ray * params.per_ray + params.first + k];
+    }
+    return params.offset + k;
+}
 
 @compute @workgroup_size(64)
 fn background_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -289,7 +339,7 @@ fn background_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_w
     let ray = q / params.samples;
     let density = exp(clamp(density_rows[q * params.stride] - 1.0, -15.0, 15.0));
     let a = 1.0 - exp(-(density * deltas[q]));
-    alpha[ray * params.row_samples + params.offset + q % params.samples] = open[ray] * a;
+    alpha[ray * params.row_samples + column(ray, q % params.samples)] = open[ray] * a;
 }
 #endif
 #ifdef BACKGROUND_ALPHA_BACKWARD
@@ -301,9 +351,9 @@ struct Params {
     stride: u32,
     row_samples: u32,
     offset: u32,
-    pad0: u32,
-    pad1: u32,
-    pad2: u32,
+    per_ray: u32,
+    first: u32,
+    use_columns: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -312,6 +362,16 @@ struct Params {
 @group(0) @binding(3) var<storage, read> open: array<f32>;
 @group(0) @binding(4) var<storage, read> grad_samples: array<f32>;
 @group(0) @binding(5) var<storage, read_write> grad_density_rows: array<f32>;
+@group(0) @binding(6) var<storage, read> columns: array<u32>;
+
+// The column of a ray's row that its sample `k` goes to: from `columns` (the ray's entries
+// from `first` on), or `offset + k`.
+fn column(ray: u32, k: u32) -> u32 {
+    if (params.use_columns == 1u) {
+        return columns[ray * params.per_ray + params.first + k];
+    }
+    return params.offset + k;
+}
 
 fn pass_through(x: f32, low: f32, high: f32) -> f32 {
     if (x == low || x == high) {
@@ -327,7 +387,7 @@ fn background_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @buil
         return;
     }
     let ray = q / params.samples;
-    let sample = ray * params.row_samples + params.offset + q % params.samples;
+    let sample = ray * params.row_samples + column(ray, q % params.samples);
     let x = density_rows[q * params.stride] - 1.0;
     let density = exp(clamp(x, -15.0, 15.0));
     let g = grad_samples[4u * sample] * open[ray];

@@ -32,7 +32,64 @@ struct GroundSamples {
     deltas: Vec<f32>,
 }
 
+/// Where the ground's samples of a batch go when it is rendered without jitter, as inputs for
+/// a renderer elsewhere (such as the GPU's): per ray, `ng` sample points in the slab's unit
+/// cube and their intervals' lengths (zeros for a ray that misses the slab, which `crosses`
+/// marks 0), the column of its merged row of `nf + ng` that each of its `nf` foreground then
+/// `ng` ground samples goes to, and which columns are the foreground's.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroundLayout {
+    pub crosses: Vec<f32>,
+    pub unit_points: Vec<f32>,
+    pub deltas: Vec<f32>,
+    pub columns: Vec<u32>,
+    pub foreground_columns: Vec<bool>,
+}
+
 impl SceneModel {
+    /// The [`GroundLayout`] of `rays`; None without a ground field.
+    pub fn ground_layout(&self, rays: &RayBatch) -> Option<GroundLayout> {
+        let (_, slab) = self.ground.as_ref()?;
+        let (nf, ng) = (self.render.foreground_samples, self.render.ground_samples);
+        let r = rays.len();
+        let offsets = vec![0.5; r * ng];
+        let shifts = vec![0.0; r];
+        let sampling = GroundSampling {
+            shifts: &shifts,
+            offsets: &offsets,
+            stride: ng,
+            first_offset: 0,
+        };
+        let samples = ground_samples(rays, slab, &sampling, ng);
+        let (order, marks) = depth_order(rays, &shifts, &samples, nf, ng);
+        let mut layout = GroundLayout {
+            crosses: vec![0.0; r],
+            unit_points: vec![0.0; r * ng * 3],
+            deltas: vec![0.0; r * ng],
+            columns: vec![0; r * (nf + ng)],
+            foreground_columns: marks,
+        };
+        for (g, &i) in samples.rays.iter().enumerate() {
+            let i = i as usize;
+            layout.crosses[i] = 1.0;
+            layout.unit_points[i * ng * 3..(i + 1) * ng * 3]
+                .copy_from_slice(&samples.unit_points[g * ng * 3..(g + 1) * ng * 3]);
+            layout.deltas[i * ng..(i + 1) * ng]
+                .copy_from_slice(&samples.deltas[g * ng..(g + 1) * ng]);
+        }
+        for (slot, &source) in order.iter().enumerate() {
+            let (i, column) = (slot / (nf + ng), (slot % (nf + ng)) as u32);
+            let source = source as usize;
+            let sample = if source < r * nf {
+                source - i * nf
+            } else {
+                nf + source - r * nf - i * ng
+            };
+            layout.columns[i * (nf + ng) + sample] = column;
+        }
+        Some(layout)
+    }
+
     /// The ground field's samples of the rays that cross its slab, merged by depth with the
     /// foreground's: alpha `(r, nf + ng)`, colour `(r, nf + ng, 3)` and which samples are the
     /// foreground's. A ray that misses the slab keeps its foreground samples first, then
