@@ -3,9 +3,9 @@
 //! beside the CPU ops they stand for: foreground hash grid forward + backward (65 samples
 //! of 512 rays), the SDF and colour MLPs forward + backward, compositing forward + backward
 //! (512 x 88) and an Adam step over the foreground table; and, apart from the step, the SDF
-//! network alone over the step's points, one batch of the masks' rays and the foreground's
-//! photometric pass (the CPU model without background against the device's step, its rays'
-//! points, directions and pixels uploaded and its loss read back). Medians of `RUNS`
+//! network alone over the step's points, one batch of the masks' rays and the photometric pass
+//! of the whole model (the CPU model against the device's step, the host's work for the batch
+//! and the uploads included, its loss read back). Medians of `RUNS`
 //! after one untimed run; a GPU time includes its submission and the wait for it, not the
 //! upload of its inputs, except for the masks' rays, whose points go up and opacities come
 //! back as in the extract stage.
@@ -19,8 +19,8 @@ use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
 use autorecon_neus::{Domain, FieldConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel};
 use autorecon_neus_gpu::{
-    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, HashEncoding, Mlp,
-    PhotometricStep, RayInputs, SampleRows, SdfField,
+    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, GroundInputs,
+    HashEncoding, Mlp, PhotometricStep, RayInputs, SampleRows, SdfField,
 };
 use candle_core::{DType, Device, Tensor, Var};
 use nalgebra::Vector3;
@@ -383,18 +383,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         gpu_masks,
     ));
 
-    // The foreground's photometric pass, forward and backward, at the step's rays: the CPU
-    // model without background or ground samples against the device's step.
-    let foreground_only = SceneModel::new(
-        &FieldConfig {
-            ground: None,
-            ..field_config.clone()
-        },
-        RenderConfig {
-            background_samples: 0,
-            ground_samples: 0,
-            ..RenderConfig::default()
-        },
+    // The photometric pass of the whole model (foreground, ground, background), forward and
+    // backward, at the step's rays: the CPU model against the device's step, whose time holds
+    // the host's work for the batch (sample points, the ground's layout, the uploads).
+    let scene = SceneModel::new(
+        &field_config,
+        RenderConfig::default(),
         domain,
         &Device::Cpu,
         2,
@@ -410,8 +404,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .map(|i| (i % 7) as f32 / 7.0)
         .collect();
     let target = Tensor::from_vec(wanted.clone(), (step_rays.len(), 3), &Device::Cpu)?;
-    let cpu_foreground = time(|| {
-        let rendered = foreground_only.render_with(&step_rays, None, None).unwrap();
+    let cpu_photometric = time(|| {
+        let rendered = scene.render_with(&step_rays, None, None).unwrap();
         (rendered.composite.narrow(1, 0, 3).unwrap() - &target)
             .unwrap()
             .abs()
@@ -421,35 +415,58 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             .backward()
             .unwrap()
     });
-    let nf = foreground_only.render.foreground_samples;
-    let step_sdf = SdfField::new(&gpu, &foreground_only.foreground)?;
-    let mut foreground_step =
-        PhotometricStep::new(&gpu, &step_sdf, &foreground_only, step_rays.len())?;
-    let step_points = foreground_only.opacity_points(&step_rays);
-    let step_directions = spherical_harmonics(&step_rays.directions);
-    let gpu_foreground = time(|| {
-        foreground_step
+    let step_sdf = SdfField::new(&gpu, &scene.foreground)?;
+    let mut photometric = PhotometricStep::new(&gpu, &step_sdf, &scene, step_rays.len())?;
+    let nb = scene.render.background_samples;
+    let gpu_photometric = time(|| {
+        let points = scene.opacity_points(&step_rays);
+        let directions = spherical_harmonics(&step_rays.directions);
+        let (background_points, background_deltas) = scene.background_sample_points(&step_rays);
+        let layout = scene
+            .ground_layout(&step_rays)
+            .expect("the preset has a ground field");
+        let per_ray = layout.foreground_columns.len() / step_rays.len();
+        let marks: Vec<u32> = layout
+            .foreground_columns
+            .chunks(per_ray)
+            .flat_map(|row| {
+                row.iter()
+                    .map(|m| u32::from(*m))
+                    .chain(std::iter::repeat_n(0, nb))
+            })
+            .collect();
+        photometric
             .accumulate(
                 &gpu,
                 &step_sdf,
                 RayInputs {
-                    points: &step_points,
-                    directions: &step_directions,
+                    points: &points,
+                    directions: &directions,
                     wanted: &wanted,
-                    background_points: &[],
-                    background_deltas: &[],
-                    ground: None,
+                    background_points: &background_points,
+                    background_deltas: &background_deltas,
+                    ground: Some(GroundInputs {
+                        crosses: &layout.crosses,
+                        unit_points: &layout.unit_points,
+                        deltas: &layout.deltas,
+                        columns: &layout.columns,
+                        marks: &marks,
+                    }),
                 },
             )
             .unwrap()
     });
+    let render = &scene.render;
     rows.push((
         format!(
-            "foreground photometric pass fwd + bwd alone ({} rays x {nf})",
-            step_rays.len()
+            "photometric pass fwd + bwd alone ({} rays x {}+{}+{})",
+            step_rays.len(),
+            render.foreground_samples,
+            render.ground_samples,
+            nb
         ),
-        cpu_foreground,
-        gpu_foreground,
+        cpu_photometric,
+        gpu_photometric,
     ));
 
     println!(
