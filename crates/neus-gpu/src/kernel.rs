@@ -97,6 +97,11 @@ impl Gpu {
         Ok(())
     }
 
+    /// Records setting every value of `buffer` to 0 into `encoder`.
+    pub fn record_clear(&self, encoder: &mut wgpu::CommandEncoder, buffer: &Buffer) {
+        encoder.clear_buffer(&buffer.raw, 0, None);
+    }
+
     /// Sets every value of `buffer` to 0.
     pub fn clear(&self, buffer: &Buffer) {
         let mut encoder = self.device.create_command_encoder(&Default::default());

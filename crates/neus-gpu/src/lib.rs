@@ -31,11 +31,11 @@ pub use adam::{Adam, AdamState, AdamStep};
 pub use composite::{Compositor, Foreground, SampleRows};
 pub use device::{AdapterInfo, Compute, DeviceChoice, DeviceReport, Gpu};
 pub use error::GpuError;
-pub use fit::{FitLosses, SurfaceFit};
+pub use fit::{FitLosses, PriorPoints, RegulariserLosses, Regularisers, SurfaceFit};
 pub use hashgrid::HashEncoding;
 pub use kernel::Buffer;
 pub use mlp::{Mlp, Workspace};
-pub use photometric::{GroundInputs, PhotometricStep, RayInputs};
+pub use photometric::{GroundInputs, PhotometricLosses, PhotometricStep, RayInputs};
 pub use sdf::{SdfBatch, SdfField, SdfGradient, SdfMoments, SdfStep};
 pub use wgpu::CommandEncoder;
 
@@ -88,6 +88,11 @@ mod tests {
                 "ASSEMBLE_BACKWARD",
             ),
             ("fit loss", include_str!("shaders/fit.wgsl"), "FIT"),
+            (
+                "regularisers",
+                include_str!("shaders/fit.wgsl"),
+                "REGULARISERS",
+            ),
             (
                 "neus alpha",
                 include_str!("shaders/photometric.wgsl"),

@@ -6,7 +6,8 @@
 //! open ray's contracted samples (its hash grid, density and colour networks); the ground
 //! NeRF at the samples of the rays that cross its slab, merged with the foreground's by depth
 //! (the order, which depends on the rays alone, comes from the host); compositing, the L1
-//! loss against the pixels' colours, the backward through all of it, and Adam for every
+//! loss against the pixels' colours and the beta prior on the foreground's opacity (the
+//! trainer's `opacity_weight`), the backward through all of it, and Adam for every
 //! parameter. A step uploads its rays' points, direction encodings and pixels and reads back
 //! only its loss.
 
@@ -80,9 +81,10 @@ struct NerfParams {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
-struct LenParams {
-    len: u32,
-    pad: [u32; 3],
+struct LossParams {
+    rays: u32,
+    opacity_weight: f32,
+    pad: [u32; 2],
 }
 
 #[repr(C)]
@@ -353,6 +355,14 @@ struct RayBuffers {
     ground: Option<NerfBuffers>,
 }
 
+/// A batch's losses before their weights: the mean absolute colour error and the mean beta
+/// prior term on the foreground opacity.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PhotometricLosses {
+    pub color_l1: f32,
+    pub opacity_prior: f32,
+}
+
 /// One batch's inputs: each ray's `foreground_samples + 1` sample ends (flat, normalised,
 /// front to back), its direction encoding and its pixel's colour; with a background, its
 /// `background_samples` contracted points and their intervals' lengths
@@ -397,6 +407,7 @@ pub struct PhotometricStep {
     background_samples: usize,
     ground_samples: usize,
     cap: f32,
+    opacity_weight: f32,
 }
 
 impl PhotometricStep {
@@ -482,8 +493,8 @@ impl PhotometricStep {
             grad_colour_input: gpu.zeros(intervals * colour_inputs),
             grad_rows: gpu.zeros(ends * stride),
             variance_shares: gpu.zeros(rays),
-            terms: gpu.zeros(rays),
-            total: gpu.zeros(1),
+            terms: gpu.zeros(2 * rays),
+            total: gpu.zeros(2),
             columns: gpu.zeros(rays * (samples + ground_samples)),
             marks: gpu.zeros(rays * row),
             crosses: gpu.zeros(rays),
@@ -509,7 +520,14 @@ impl PhotometricStep {
             background_samples,
             ground_samples,
             cap: field.inv_s_cap().unwrap_or(1e5).min(1e5),
+            opacity_weight: 0.0,
         })
+    }
+
+    /// The weight of the beta prior on the rays' foreground opacity (`TrainConfig`'s
+    /// `opacity_weight`; 0 at first).
+    pub fn set_opacity_weight(&mut self, weight: f32) {
+        self.opacity_weight = weight;
     }
 
     /// Holds NeuS's inverse deviation at or below `cap` (`None`: only the fixed bound), as
@@ -518,14 +536,15 @@ impl PhotometricStep {
         self.cap = cap.unwrap_or(1e5).min(1e5);
     }
 
-    /// The L1 loss of a batch and its gradient added into the parameters' gradients, without
-    /// a step.
+    /// The losses of a batch (the L1 loss, and the opacity prior at the weight
+    /// [`PhotometricStep::set_opacity_weight`] gives it) and their gradient added into the
+    /// parameters' gradients, without a step.
     pub fn accumulate(
         &mut self,
         gpu: &Gpu,
         sdf: &SdfField,
         inputs: RayInputs<'_>,
-    ) -> Result<f32, GpuError> {
+    ) -> Result<PhotometricLosses, GpuError> {
         let (r, nf, nb, ng) = (
             self.rays,
             self.samples,
@@ -693,9 +712,10 @@ impl PhotometricStep {
         }
         self.compositor
             .forward(gpu, &mut encoder, rows, &b.composited)?;
-        let loss_params = gpu.uniform(&LenParams {
-            len: r as u32,
-            pad: [0; 3],
+        let loss_params = gpu.uniform(&LossParams {
+            rays: r as u32,
+            opacity_weight: self.opacity_weight,
+            pad: [0; 2],
         });
         k.l1.dispatch(
             gpu,
@@ -709,8 +729,13 @@ impl PhotometricStep {
             blocks: 1,
             pad: [0; 2],
         });
+        let loss_sums = gpu.uniform(&SumParams {
+            len: r as u32,
+            blocks: 2,
+            pad: [0; 2],
+        });
         k.sums
-            .dispatch(gpu, &mut encoder, &ray_sums, &[&b.terms, &b.total], 64);
+            .dispatch(gpu, &mut encoder, &loss_sums, &[&b.terms, &b.total], 2 * 64);
         self.compositor
             .backward(gpu, &mut encoder, rows, &b.grad_composited, &b.grad_samples)?;
         for (nerf, nb_buffers, uniforms, placement) in &nerfs {
@@ -764,7 +789,10 @@ impl PhotometricStep {
         sdf.backward(gpu, &mut encoder, &b.sdf, &b.grad_rows, &self.gradient)?;
         gpu.finish(encoder);
         let total = gpu.read(&b.total)?;
-        Ok(total[0] / (3 * r) as f32)
+        Ok(PhotometricLosses {
+            color_l1: total[0] / (3 * r) as f32,
+            opacity_prior: total[1] / r as f32,
+        })
     }
 
     /// A NeRF's forward: alpha and colour into their columns of the composite rows. Returns
@@ -931,7 +959,7 @@ impl PhotometricStep {
         sdf: &SdfField,
         inputs: RayInputs<'_>,
         settings: SdfStep,
-    ) -> Result<f32, GpuError> {
+    ) -> Result<PhotometricLosses, GpuError> {
         let loss = self.accumulate(gpu, sdf, inputs)?;
         let mut encoder = gpu.begin();
         sdf.step(

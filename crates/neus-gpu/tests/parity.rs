@@ -845,7 +845,8 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_the_grou
 /// The step's loss and every gradient against the CPU model's on one batch without jitter,
 /// with a background and, with `ground`, the ground field merged by depth.
 fn photometric_step_parity(ground: bool) {
-    use autorecon_neus::composite::RED;
+    use autorecon_neus::composite::{FOREGROUND_OPACITY, RED};
+    const OPACITY_WEIGHT: f32 = 0.05;
     use autorecon_neus::field::GroundConfig;
     use autorecon_neus::field::spherical_harmonics;
     use autorecon_neus::{
@@ -922,12 +923,25 @@ fn photometric_step_parity(ground: bool) {
     }
     let target = Tensor::from_vec(wanted.clone(), (r, 3), &Device::Cpu).unwrap();
     let rendered = model.render_with(&rays, None, None).unwrap();
-    let loss = (rendered.composite.narrow(1, RED, 3).unwrap() - target)
+    let color_l1 = (rendered.composite.narrow(1, RED, 3).unwrap() - target)
         .unwrap()
         .abs()
         .unwrap()
         .mean_all()
         .unwrap();
+    // The trainer's beta prior on the foreground opacity.
+    let o = rendered
+        .composite
+        .narrow(1, FOREGROUND_OPACITY, 1)
+        .unwrap()
+        .clamp(0.0, 1.0)
+        .unwrap();
+    let opacity_prior = ((&o + 1e-2).unwrap().log().unwrap()
+        + ((1.0 - &o).unwrap() + 1e-2).unwrap().log().unwrap())
+    .unwrap()
+    .mean_all()
+    .unwrap();
+    let loss = (&color_l1 + (&opacity_prior * f64::from(OPACITY_WEIGHT)).unwrap()).unwrap();
     let grads = loss.backward().unwrap();
     // Rays the foreground covers in part, and rays that reach the background.
     let foreground = values(&rendered.composite.narrow(1, 4, 1).unwrap());
@@ -949,6 +963,7 @@ fn photometric_step_parity(ground: bool) {
 
     let sdf = SdfField::new(&gpu, field).unwrap();
     let mut step = PhotometricStep::new(&gpu, &sdf, &model, r).unwrap();
+    step.set_opacity_weight(OPACITY_WEIGHT);
     let points = model.opacity_points(&rays);
     let directions = spherical_harmonics(&rays.directions);
     let (background_points, background_deltas) = model.background_sample_points(&rays);
@@ -1004,7 +1019,15 @@ fn photometric_step_parity(ground: bool) {
             },
         )
         .unwrap();
-    assert_close("l1 loss", &[got], &[loss.to_scalar().unwrap()], 1e-5);
+    assert_close(
+        "the losses",
+        &[got.color_l1, got.opacity_prior],
+        &[
+            color_l1.to_scalar().unwrap(),
+            opacity_prior.to_scalar().unwrap(),
+        ],
+        1e-5,
+    );
     let packed = |layers: &[autorecon_neus::field::Dense], mlp: &Mlp| {
         let grads: Vec<(Vec<f32>, Vec<f32>)> = layers
             .iter()
@@ -1151,7 +1174,7 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
     };
     let mut losses = Vec::new();
     for _ in 0..30 {
-        losses.push(step.step(&gpu, &sdf, inputs, settings).unwrap());
+        losses.push(step.step(&gpu, &sdf, inputs, settings).unwrap().color_l1);
     }
     let (first, last) = (losses[0], *losses.last().unwrap());
     eprintln!(
@@ -1171,7 +1194,7 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
         .unwrap()
         .to_scalar()
         .unwrap();
-    let gpu_loss = step.accumulate(&gpu, &sdf, inputs).unwrap();
+    let gpu_loss = step.accumulate(&gpu, &sdf, inputs).unwrap().color_l1;
     assert_close("the stored model's loss", &[cpu_loss], &[gpu_loss], 1e-5);
     assert!(
         step.accumulate(
@@ -1185,4 +1208,118 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
         .is_err(),
         "a batch of the wrong size is refused"
     );
+}
+
+#[test]
+fn the_regularisers_losses_and_gradient_match_the_cpu_field_s() {
+    use autorecon_neus::field::{derivatives_from, difference_points};
+    use autorecon_neus_gpu::{PriorPoints, Regularisers, SdfField};
+
+    let gpu = gpu();
+    let (_varmap, field) = noisy_foreground(61);
+    let mut rng = StdRng::seed_from_u64(62);
+    let (n, prior_points) = (700, 500);
+    let (eikonal_weight, prior_weight) = (0.1f32, 0.07f32);
+    let sdf = SdfField::new(&gpu, &field).unwrap();
+    let mut regularisers = Regularisers::new(&gpu, &sdf, n, prior_points, FIT_STEP_H).unwrap();
+    // A second step with fewer priors than the first: rows the first used pass nothing back.
+    for (nf, ng) in [(500, 500), (300, 120)] {
+        let centres = random(&mut rng, 3 * n, -0.9, 0.9);
+        let fg = random(&mut rng, 3 * nf, -0.6, 0.6);
+        let fg_thresholds = random(&mut rng, nf, 0.0, 0.2);
+        let ground = random(&mut rng, 3 * ng, -0.9, 0.9);
+        let ground_thresholds = random(&mut rng, ng, 0.0, 0.5);
+
+        let tensor =
+            |v: &[f32], rows: usize| Tensor::from_vec(v.to_vec(), (rows, 3), &Device::Cpu).unwrap();
+        let shifted = difference_points(&tensor(&centres, n), FIT_STEP_H, false).unwrap();
+        let sdf_of = |t: &Tensor| field.sdf(t).unwrap();
+        let (grad, _) = derivatives_from(&sdf_of(&shifted), n, FIT_STEP_H, false).unwrap();
+        let eikonal = ((grad.sqr().unwrap().sum(1).unwrap() + 1e-10)
+            .unwrap()
+            .sqrt()
+            .unwrap()
+            - 1.0)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        let threshold = |v: &[f32]| Tensor::from_vec(v.to_vec(), v.len(), &Device::Cpu).unwrap();
+        let fg_term = (sdf_of(&tensor(&fg, nf)).abs().unwrap() - threshold(&fg_thresholds))
+            .unwrap()
+            .relu()
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        let ground_term = (threshold(&ground_thresholds)
+            - sdf_of(&tensor(&ground, ng)).abs().unwrap())
+        .unwrap()
+        .relu()
+        .unwrap()
+        .mean_all()
+        .unwrap();
+        let loss = ((&eikonal * f64::from(eikonal_weight)).unwrap()
+            + ((&fg_term + &ground_term).unwrap() * f64::from(prior_weight)).unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+
+        let gradient = sdf.gradient(&gpu);
+        let losses = regularisers
+            .accumulate(
+                &gpu,
+                &sdf,
+                &centres,
+                PriorPoints {
+                    positions: &fg,
+                    thresholds: &fg_thresholds,
+                },
+                PriorPoints {
+                    positions: &ground,
+                    thresholds: &ground_thresholds,
+                },
+                (eikonal_weight, prior_weight),
+                &gradient,
+            )
+            .unwrap();
+        let want = [
+            eikonal.to_scalar::<f32>().unwrap(),
+            fg_term.to_scalar().unwrap(),
+            ground_term.to_scalar().unwrap(),
+        ];
+        assert!(want[1] > 0.0 && want[2] > 0.0, "both priors act: {want:?}");
+        assert_close(
+            &format!("the regularisers ({nf} and {ng} priors)"),
+            &[losses.eikonal, losses.foreground_prior, losses.ground_prior],
+            &want,
+            1e-5,
+        );
+        assert_close_to_its_scale(
+            "the table's gradient",
+            &gpu.read(&gradient.table).unwrap(),
+            &values(grads.get(field.grid().table()).unwrap()),
+            1e-4,
+        );
+        let mlp = Mlp::new(&gpu, &[3 + field.grid().output_dim(), 64, 16]).unwrap();
+        let layer_grads: Vec<(Vec<f32>, Vec<f32>)> = field
+            .sdf_layers()
+            .iter()
+            .map(|d| {
+                (
+                    values(grads.get(d.weight()).unwrap()),
+                    values(grads.get(d.bias()).unwrap()),
+                )
+            })
+            .collect();
+        let pairs: Vec<(&[f32], &[f32])> = layer_grads
+            .iter()
+            .map(|(w, b)| (w.as_slice(), b.as_slice()))
+            .collect();
+        assert_close_to_its_scale(
+            "the network's gradient",
+            &gpu.read(&gradient.parameters).unwrap(),
+            &mlp.pack(&pairs).unwrap(),
+            1e-4,
+        );
+    }
 }

@@ -396,14 +396,16 @@ fn background_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @buil
 }
 #endif
 #ifdef L1
-// mean |colour - wanted| over the rays' three channels: its gradient for the composite's rows
-// (colour, opacity, foreground opacity) and each ray's sum of absolute differences.
+// mean |colour - wanted| over the rays' three channels, and `opacity_weight` times the beta
+// prior on each ray's foreground opacity o (clamped to [0, 1]): mean log(o + 0.01) +
+// log(1 - o + 0.01). Writes their gradient for the composite's rows (colour, opacity,
+// foreground opacity) and each ray's two terms (the L1 sum, then the prior) in two blocks.
 
 struct Params {
     rays: u32,
+    opacity_weight: f32,
     pad0: u32,
     pad1: u32,
-    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> params: Params;
@@ -411,6 +413,13 @@ struct Params {
 @group(0) @binding(2) var<storage, read> wanted: array<f32>;
 @group(0) @binding(3) var<storage, read_write> grad_composited: array<f32>;
 @group(0) @binding(4) var<storage, read_write> terms: array<f32>;
+
+fn pass_through(x: f32, low: f32, high: f32) -> f32 {
+    if (x == low || x == high) {
+        return 0.5;
+    }
+    return select(0.0, 1.0, x > low && x < high);
+}
 
 @compute @workgroup_size(64)
 fn l1_loss(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -426,7 +435,12 @@ fn l1_loss(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups
         total += abs(d);
     }
     grad_composited[5u * ray + 3u] = 0.0;
-    grad_composited[5u * ray + 4u] = 0.0;
+    let raw = composited[5u * ray + 4u];
+    let o = clamp(raw, 0.0, 1.0);
+    let eps = 1e-2;
+    grad_composited[5u * ray + 4u] = params.opacity_weight / f32(params.rays)
+        * (1.0 / (o + eps) - 1.0 / (1.0 - o + eps)) * pass_through(raw, 0.0, 1.0);
     terms[ray] = total;
+    terms[params.rays + ray] = log(o + eps) + log(1.0 - o + eps);
 }
 #endif
