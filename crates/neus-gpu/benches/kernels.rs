@@ -19,8 +19,8 @@ use autorecon_neus::ops::{linear, linear_relu};
 use autorecon_neus::optim::Adam as CpuAdam;
 use autorecon_neus::{Domain, FieldConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel};
 use autorecon_neus_gpu::{
-    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, GroundInputs,
-    HashEncoding, Mlp, PhotometricStep, RayInputs, SampleRows, SdfField,
+    Adam, AdamState, AdamStep, Compositor, Compute, DeviceChoice, Foreground, HashEncoding, Mlp,
+    PhotometricStep, RayInputs, SampleRows, SdfField,
 };
 use candle_core::{DType, Device, Tensor, Var};
 use nalgebra::Vector3;
@@ -419,39 +419,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut photometric = PhotometricStep::new(&gpu, &step_sdf, &scene, step_rays.len())?;
     let nb = scene.render.background_samples;
     let gpu_photometric = time(|| {
-        let points = scene.opacity_points(&step_rays);
+        let samples = scene.sample_layout(&step_rays, None);
         let directions = spherical_harmonics(&step_rays.directions);
-        let (background_points, background_deltas) = scene.background_sample_points(&step_rays);
-        let layout = scene
-            .ground_layout(&step_rays)
-            .expect("the preset has a ground field");
-        let per_ray = layout.foreground_columns.len() / step_rays.len();
-        let marks: Vec<u32> = layout
-            .foreground_columns
-            .chunks(per_ray)
-            .flat_map(|row| {
-                row.iter()
-                    .map(|m| u32::from(*m))
-                    .chain(std::iter::repeat_n(0, nb))
-            })
-            .collect();
         photometric
             .accumulate(
                 &gpu,
                 &step_sdf,
                 RayInputs {
-                    points: &points,
+                    samples: &samples,
                     directions: &directions,
                     wanted: &wanted,
-                    background_points: &background_points,
-                    background_deltas: &background_deltas,
-                    ground: Some(GroundInputs {
-                        crosses: &layout.crosses,
-                        unit_points: &layout.unit_points,
-                        deltas: &layout.deltas,
-                        columns: &layout.columns,
-                        marks: &marks,
-                    }),
                 },
             )
             .unwrap()

@@ -35,7 +35,7 @@ pub use fit::{FitLosses, PriorPoints, RegulariserLosses, Regularisers, SurfaceFi
 pub use hashgrid::HashEncoding;
 pub use kernel::Buffer;
 pub use mlp::{Mlp, Workspace};
-pub use photometric::{GroundInputs, PhotometricLosses, PhotometricStep, RayInputs};
+pub use photometric::{PhotometricLosses, PhotometricStep, RayInputs};
 pub use sdf::{SdfBatch, SdfField, SdfGradient, SdfMoments, SdfStep};
 pub use wgpu::CommandEncoder;
 

@@ -11,8 +11,8 @@
 //! parameter. A step uploads its rays' points, direction encodings and pixels and reads back
 //! only its loss.
 
-use autorecon_neus::SceneModel;
 use autorecon_neus::field::Dense;
+use autorecon_neus::{SampleLayout, SceneModel};
 
 use crate::adam::{Adam, AdamState, AdamStep};
 use crate::composite::{Compositor, Foreground, SampleRows};
@@ -363,30 +363,13 @@ pub struct PhotometricLosses {
     pub opacity_prior: f32,
 }
 
-/// One batch's inputs: each ray's `foreground_samples + 1` sample ends (flat, normalised,
-/// front to back), its direction encoding and its pixel's colour; with a background, its
-/// `background_samples` contracted points and their intervals' lengths
-/// (`SceneModel::background_sample_points`); with a ground field, where its ground samples
-/// are and go (`SceneModel::ground_layout`).
+/// One batch's inputs: where its samples are (`SceneModel::sample_layout`), each ray's
+/// direction encoding and its pixel's colour.
 #[derive(Debug, Clone, Copy)]
 pub struct RayInputs<'a> {
-    pub points: &'a [f32],
+    pub samples: &'a SampleLayout,
     pub directions: &'a [f32],
     pub wanted: &'a [f32],
-    pub background_points: &'a [f32],
-    pub background_deltas: &'a [f32],
-    pub ground: Option<GroundInputs<'a>>,
-}
-
-/// A batch's ground samples, as `autorecon_neus::GroundLayout` holds them (its foreground
-/// columns as u32, the background's columns after them 0).
-#[derive(Debug, Clone, Copy)]
-pub struct GroundInputs<'a> {
-    pub crosses: &'a [f32],
-    pub unit_points: &'a [f32],
-    pub deltas: &'a [f32],
-    pub columns: &'a [u32],
-    pub marks: &'a [u32],
 }
 
 /// The photometric step for batches of `rays` rays of a model's foreground, ground and
@@ -552,53 +535,69 @@ impl PhotometricStep {
             self.ground_samples,
         );
         let row = nf + ng + nb;
-        let ground_fits = match (&inputs.ground, ng) {
+        let samples = inputs.samples;
+        let ground_fits = match (&samples.ground, ng) {
             (None, 0) => true,
             (Some(g), ng) if ng > 0 => {
                 g.crosses.len() == r
                     && g.unit_points.len() == r * ng * 3
                     && g.deltas.len() == r * ng
                     && g.columns.len() == r * (nf + ng)
-                    && g.marks.len() == r * row
+                    && g.foreground_columns.len() == r * (nf + ng)
             }
             _ => false,
         };
         if inputs.directions.len() != r * DIRECTION_VALUES
             || inputs.wanted.len() != r * 3
-            || inputs.background_points.len() != r * nb * 3
-            || inputs.background_deltas.len() != r * nb
+            || samples.background_points.len() != r * nb * 3
+            || samples.background_deltas.len() != r * nb
             || !ground_fits
         {
             return Err(GpuError::Shape(format!(
-                "a batch of {r} rays of {nb} background and {ng} ground samples got {} direction values, {} colour values, {} background coordinates, {} intervals and {} ground inputs",
+                "a batch of {r} rays of {nb} background and {ng} ground samples got {} direction values, {} colour values, {} background coordinates, {} intervals and {} ground samples",
                 inputs.directions.len(),
                 inputs.wanted.len(),
-                inputs.background_points.len(),
-                inputs.background_deltas.len(),
-                if inputs.ground.is_some() { "its" } else { "no" }
+                samples.background_points.len(),
+                samples.background_deltas.len(),
+                if samples.ground.is_some() {
+                    "its"
+                } else {
+                    "no"
+                }
             )));
         }
         let b = &self.buffers;
         let a = &self.appearance;
         let k = &self.kernels;
-        sdf.load(gpu, &b.sdf, inputs.points)?;
+        sdf.load(gpu, &b.sdf, &samples.foreground_points)?;
         gpu.write(&b.directions, inputs.directions)?;
         gpu.write(&b.wanted, inputs.wanted)?;
         if let Some(bb) = &b.background {
-            let unit: Vec<f32> = inputs
+            let unit: Vec<f32> = samples
                 .background_points
                 .iter()
                 .map(|p| p * 0.25 + 0.5)
                 .collect();
             gpu.write(&bb.unit, &unit)?;
-            gpu.write(&bb.deltas, inputs.background_deltas)?;
+            gpu.write(&bb.deltas, &samples.background_deltas)?;
         }
-        if let (Some(gb), Some(g)) = (&b.ground, &inputs.ground) {
-            gpu.write(&gb.unit, g.unit_points)?;
-            gpu.write(&gb.deltas, g.deltas)?;
-            gpu.write(&b.crosses, g.crosses)?;
-            gpu.write_u32(&b.columns, g.columns)?;
-            gpu.write_u32(&b.marks, g.marks)?;
+        if let (Some(gb), Some(g)) = (&b.ground, &samples.ground) {
+            gpu.write(&gb.unit, &g.unit_points)?;
+            gpu.write(&gb.deltas, &g.deltas)?;
+            gpu.write(&b.crosses, &g.crosses)?;
+            gpu.write_u32(&b.columns, &g.columns)?;
+            // The background's samples after the merged ones are not the foreground's.
+            let marks: Vec<u32> = g
+                .foreground_columns
+                .chunks(nf + ng)
+                .flat_map(|merged| {
+                    merged
+                        .iter()
+                        .map(|m| u32::from(*m))
+                        .chain(std::iter::repeat_n(0, nb))
+                })
+                .collect();
+            gpu.write_u32(&b.marks, &marks)?;
         }
         let with_ground = ng > 0;
         let stride = sdf.outputs();

@@ -852,7 +852,7 @@ fn photometric_step_parity(ground: bool) {
     use autorecon_neus::{
         Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
     };
-    use autorecon_neus_gpu::{GroundInputs, PhotometricStep, RayInputs, SdfField};
+    use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField};
     use candle_core::DType;
     use nalgebra::Vector3;
 
@@ -922,7 +922,11 @@ fn photometric_step_parity(ground: bool) {
         wanted.extend_from_slice(colour);
     }
     let target = Tensor::from_vec(wanted.clone(), (r, 3), &Device::Cpu).unwrap();
-    let rendered = model.render_with(&rays, None, None).unwrap();
+    // Jittered samples: the CPU's rendering and the GPU's layout draw the same offsets.
+    let jitter = || StdRng::seed_from_u64(77);
+    let rendered = model
+        .render_with(&rays, Some(&mut jitter() as &mut dyn rand::RngCore), None)
+        .unwrap();
     let color_l1 = (rendered.composite.narrow(1, RED, 3).unwrap() - target)
         .unwrap()
         .abs()
@@ -964,21 +968,9 @@ fn photometric_step_parity(ground: bool) {
     let sdf = SdfField::new(&gpu, field).unwrap();
     let mut step = PhotometricStep::new(&gpu, &sdf, &model, r).unwrap();
     step.set_opacity_weight(OPACITY_WEIGHT);
-    let points = model.opacity_points(&rays);
     let directions = spherical_harmonics(&rays.directions);
-    let (background_points, background_deltas) = model.background_sample_points(&rays);
-    let layout = model.ground_layout(&rays);
-    let marks: Vec<u32> = layout.as_ref().map_or_else(Vec::new, |l| {
-        l.foreground_columns
-            .chunks(l.foreground_columns.len() / r)
-            .flat_map(|row| {
-                row.iter()
-                    .map(|m| u32::from(*m))
-                    .chain(std::iter::repeat_n(0, model.render.background_samples))
-            })
-            .collect()
-    });
-    if let Some(l) = &layout {
+    let samples = model.sample_layout(&rays, Some(&mut jitter() as &mut dyn rand::RngCore));
+    if let Some(l) = &samples.ground {
         let crossing = l.crosses.iter().filter(|c| **c > 0.0).count();
         assert!(
             crossing * 10 >= r,
@@ -1004,18 +996,9 @@ fn photometric_step_parity(ground: bool) {
             &gpu,
             &sdf,
             RayInputs {
-                points: &points,
+                samples: &samples,
                 directions: &directions,
                 wanted: &wanted,
-                background_points: &background_points,
-                background_deltas: &background_deltas,
-                ground: layout.as_ref().map(|l| GroundInputs {
-                    crosses: &l.crosses,
-                    unit_points: &l.unit_points,
-                    deltas: &l.deltas,
-                    columns: &l.columns,
-                    marks: &marks,
-                }),
             },
         )
         .unwrap();
@@ -1158,15 +1141,12 @@ fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_c
     let field = &model.foreground;
     let sdf = SdfField::new(&gpu, field).unwrap();
     let mut step = PhotometricStep::new(&gpu, &sdf, &model, r).unwrap();
-    let points = model.opacity_points(&rays);
+    let samples = model.sample_layout(&rays, None);
     let directions = spherical_harmonics(&rays.directions);
     let inputs = RayInputs {
-        points: &points,
+        samples: &samples,
         directions: &directions,
         wanted: &wanted,
-        background_points: &[],
-        background_deltas: &[],
-        ground: None,
     };
     let settings = SdfStep {
         rate: 1e-2,

@@ -86,7 +86,7 @@ pub use extract::{
 };
 pub use field::FieldConfig;
 pub use hashgrid::{HashGrid, HashGridConfig};
-pub use model::{GroundLayout, RayBatch, RenderConfig, SceneModel};
+pub use model::{GroundLayout, RayBatch, RenderConfig, SampleLayout, SceneModel};
 pub use refine::MaskRefinement;
 pub use scene::{Domain, OccupancyGrid, View};
 pub use train::{

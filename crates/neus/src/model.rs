@@ -208,6 +208,17 @@ fn scatter_rows(values: &Tensor, idx: &Tensor, rows: usize) -> candle_core::Resu
     Tensor::zeros(shape, values.dtype(), values.device())?.index_add(idx, values, 0)
 }
 
+/// Where [`SceneModel::sample_layout`] puts a batch's samples: each ray's `nf + 1` foreground
+/// sample ends (flat, normalised), its `nb` contracted background points and their intervals'
+/// lengths, and with a ground field its ground samples.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SampleLayout {
+    pub foreground_points: Vec<f32>,
+    pub background_points: Vec<f32>,
+    pub background_deltas: Vec<f32>,
+    pub ground: Option<GroundLayout>,
+}
+
 /// What rendering a batch gives: `(rays, 5)` as the composite op's output, and the SDF at
 /// the extra points given to [`SceneModel::render_with`].
 pub struct Rendered {
@@ -527,15 +538,42 @@ impl SceneModel {
         Ok(Some((1.0 - (density * step)?.neg()?.exp()?)?))
     }
 
-    /// The background samples of every ray of `rays` without jitter, as a rendering places
-    /// them: `background_samples` contracted points per ray (flat) and their intervals'
-    /// lengths.
-    pub fn background_sample_points(&self, rays: &RayBatch) -> (Vec<f32>, Vec<f32>) {
-        let open: Vec<u32> = (0..rays.len() as u32).collect();
-        let stride = 1 + self.render.background_samples;
-        let (points, deltas, _) =
-            self.background_samples(rays, &open, &vec![0.5; rays.len() * stride], stride);
-        (points, deltas)
+    /// The samples [`SceneModel::render`] places for `rays` with `jitter` (drawn in the same
+    /// order, so that a renderer elsewhere given them renders what `render` renders with a
+    /// generator in the same state), with the background's for every ray, open or not.
+    pub fn sample_layout(
+        &self,
+        rays: &RayBatch,
+        jitter: Option<&mut dyn rand::RngCore>,
+    ) -> SampleLayout {
+        let r = rays.len();
+        let nb = self.render.background_samples;
+        let ng = if self.ground.is_some() {
+            self.render.ground_samples
+        } else {
+            0
+        };
+        let stride = 1 + nb + ng;
+        let offsets = sample_offsets(r * stride, jitter);
+        let shifts: Vec<f32> = (0..r).map(|i| offsets[i * stride] - 0.5).collect();
+        let all: Vec<u32> = (0..r as u32).collect();
+        let (background_points, background_deltas, _) =
+            self.background_samples(rays, &all, &offsets, stride);
+        let ground = self.ground_layout(
+            rays,
+            &GroundSampling {
+                shifts: &shifts,
+                offsets: &offsets,
+                stride,
+                first_offset: 1 + nb,
+            },
+        );
+        SampleLayout {
+            foreground_points: self.foreground_points(rays, &shifts),
+            background_points,
+            background_deltas,
+            ground,
+        }
     }
 
     /// The points [`SceneModel::foreground_opacity`] evaluates the SDF at: `nf + 1` per ray,

@@ -32,8 +32,8 @@ struct GroundSamples {
     deltas: Vec<f32>,
 }
 
-/// Where the ground's samples of a batch go when it is rendered without jitter, as inputs for
-/// a renderer elsewhere (such as the GPU's): per ray, `ng` sample points in the slab's unit
+/// Where the ground's samples of a batch go, as inputs for a renderer elsewhere (such as the
+/// GPU's): per ray, `ng` sample points in the slab's unit
 /// cube and their intervals' lengths (zeros for a ray that misses the slab, which `crosses`
 /// marks 0), the column of its merged row of `nf + ng` that each of its `nf` foreground then
 /// `ng` ground samples goes to, and which columns are the foreground's.
@@ -47,21 +47,18 @@ pub struct GroundLayout {
 }
 
 impl SceneModel {
-    /// The [`GroundLayout`] of `rays`; None without a ground field.
-    pub fn ground_layout(&self, rays: &RayBatch) -> Option<GroundLayout> {
+    /// The [`GroundLayout`] of `rays` sampled as `sampling` says; None without a ground
+    /// field.
+    pub(super) fn ground_layout(
+        &self,
+        rays: &RayBatch,
+        sampling: &GroundSampling<'_>,
+    ) -> Option<GroundLayout> {
         let (_, slab) = self.ground.as_ref()?;
         let (nf, ng) = (self.render.foreground_samples, self.render.ground_samples);
         let r = rays.len();
-        let offsets = vec![0.5; r * ng];
-        let shifts = vec![0.0; r];
-        let sampling = GroundSampling {
-            shifts: &shifts,
-            offsets: &offsets,
-            stride: ng,
-            first_offset: 0,
-        };
-        let samples = ground_samples(rays, slab, &sampling, ng);
-        let (order, marks) = depth_order(rays, &shifts, &samples, nf, ng);
+        let samples = ground_samples(rays, slab, sampling, ng);
+        let (order, marks) = depth_order(rays, sampling.shifts, &samples, nf, ng);
         let mut layout = GroundLayout {
             crosses: vec![0.0; r],
             unit_points: vec![0.0; r * ng * 3],
