@@ -134,6 +134,11 @@ mod tests {
                 "BACKGROUND_ALPHA_BACKWARD",
             ),
             ("l1 loss", include_str!("shaders/photometric.wgsl"), "L1"),
+            (
+                "keep out",
+                include_str!("shaders/photometric.wgsl"),
+                "KEEP_OUT",
+            ),
             ("block sums", include_str!("shaders/fit.wgsl"), "BLOCK_SUMS"),
             ("ray opacity", include_str!("shaders/sdf.wgsl"), "OPACITY"),
         ] {

@@ -89,6 +89,15 @@ struct LossParams {
 
 #[repr(C)]
 #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+struct KeepOutParams {
+    points: u32,
+    stride: u32,
+    step_len: f32,
+    weight: f32,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
 struct SumParams {
     len: u32,
     blocks: u32,
@@ -106,6 +115,7 @@ struct Kernels {
     background_alpha: Kernel,
     background_alpha_backward: Kernel,
     l1: Kernel,
+    keep_out: Kernel,
     sums: Kernel,
 }
 
@@ -135,6 +145,7 @@ impl Kernels {
                 "background_alpha_backward",
             ),
             l1: kernel("l1-loss", "L1", "l1_loss"),
+            keep_out: kernel("keep-out", "KEEP_OUT", "keep_out"),
             sums: Kernel::new(
                 gpu,
                 "block-sums",
@@ -948,6 +959,87 @@ impl PhotometricStep {
             &nb.grad_encoded,
             &nerf.table.gradient,
         )
+    }
+
+    /// The ground keep-out: the mean opacity of the ground NeRF over one of its sample steps
+    /// (`step_len`, normalised units) at `unit_points` (flat, in its slab's unit cube, as
+    /// `SceneModel::ground_unit_points` gives them), its gradient at `weight` added into the
+    /// ground's; 0 without a ground field or points.
+    pub fn accumulate_keep_out(
+        &mut self,
+        gpu: &Gpu,
+        unit_points: &[f32],
+        step_len: f32,
+        weight: f32,
+    ) -> Result<f32, GpuError> {
+        let Some(ground) = &self.ground else {
+            return Ok(0.0);
+        };
+        let n = unit_points.len() / 3;
+        if n == 0 {
+            return Ok(0.0);
+        }
+        let stride = ground.density.outputs();
+        let buffers = ground.buffers(gpu, n);
+        gpu.write(&buffers.unit, unit_points)?;
+        let terms = gpu.zeros(n);
+        let total = gpu.zeros(1);
+        let mut encoder = gpu.begin();
+        ground.encoding.encode(
+            gpu,
+            &mut encoder,
+            &buffers.unit,
+            &ground.table.values,
+            &buffers.encoded,
+        )?;
+        ground.density.forward(
+            gpu,
+            &mut encoder,
+            &ground.density_parameters.values,
+            &buffers.encoded,
+            &buffers.rows,
+            &buffers.workspace,
+        )?;
+        let params = gpu.uniform(&KeepOutParams {
+            points: n as u32,
+            stride: stride as u32,
+            step_len,
+            weight,
+        });
+        self.kernels.keep_out.dispatch(
+            gpu,
+            &mut encoder,
+            &params,
+            &[&buffers.rows, &buffers.grad_rows, &terms],
+            n,
+        );
+        let sums = gpu.uniform(&SumParams {
+            len: n as u32,
+            blocks: 1,
+            pad: [0; 2],
+        });
+        self.kernels
+            .sums
+            .dispatch(gpu, &mut encoder, &sums, &[&terms, &total], 64);
+        ground.density.backward(
+            gpu,
+            &mut encoder,
+            &ground.density_parameters.values,
+            &buffers.encoded,
+            &buffers.grad_rows,
+            &buffers.grad_encoded,
+            &ground.density_parameters.gradient,
+            &buffers.workspace,
+        )?;
+        ground.encoding.backward(
+            gpu,
+            &mut encoder,
+            &buffers.unit,
+            &buffers.grad_encoded,
+            &ground.table.gradient,
+        )?;
+        gpu.finish(encoder);
+        Ok(gpu.read(&total)?[0] / n as f32)
     }
 
     /// [`PhotometricStep::accumulate`], then one Adam step of every parameter (the tables'

@@ -847,6 +847,7 @@ fn the_photometric_step_s_loss_and_gradients_match_the_cpu_model_s_with_the_grou
 fn photometric_step_parity(ground: bool) {
     use autorecon_neus::composite::{FOREGROUND_OPACITY, RED};
     const OPACITY_WEIGHT: f32 = 0.05;
+    const KEEP_OUT_WEIGHT: f32 = 0.1;
     use autorecon_neus::field::GroundConfig;
     use autorecon_neus::field::spherical_harmonics;
     use autorecon_neus::{
@@ -945,7 +946,25 @@ fn photometric_step_parity(ground: bool) {
     .unwrap()
     .mean_all()
     .unwrap();
-    let loss = (&color_l1 + (&opacity_prior * f64::from(OPACITY_WEIGHT)).unwrap()).unwrap();
+    let mut loss = (&color_l1 + (&opacity_prior * f64::from(OPACITY_WEIGHT)).unwrap()).unwrap();
+    // The ground keep-out at points near the floor, some of them in its slab.
+    let near_floor: Vec<[f32; 3]> = (0..400)
+        .map(|_| {
+            [
+                rng.random_range(-0.9f32..0.9),
+                rng.random_range(-0.9f32..0.9),
+                rng.random_range(-1.0f32..-0.8),
+            ]
+        })
+        .collect();
+    let keep_out = model
+        .ground_opacity(&near_floor)
+        .unwrap()
+        .map(|o| o.mean_all().unwrap());
+    assert_eq!(keep_out.is_some(), ground);
+    if let Some(term) = &keep_out {
+        loss = (loss + (term * f64::from(KEEP_OUT_WEIGHT)).unwrap()).unwrap();
+    }
     let grads = loss.backward().unwrap();
     // Rays the foreground covers in part, and rays that reach the background.
     let foreground = values(&rendered.composite.narrow(1, 4, 1).unwrap());
@@ -1002,6 +1021,14 @@ fn photometric_step_parity(ground: bool) {
             },
         )
         .unwrap();
+    if let Some(term) = &keep_out {
+        let (unit, step_len) = model.ground_unit_points(&near_floor).unwrap();
+        assert!(unit.len() / 3 > 50 && unit.len() / 3 < near_floor.len());
+        let got = step
+            .accumulate_keep_out(&gpu, &unit, step_len, KEEP_OUT_WEIGHT)
+            .unwrap();
+        assert_close("the keep-out", &[got], &[term.to_scalar().unwrap()], 1e-5);
+    }
     assert_close(
         "the losses",
         &[got.color_l1, got.opacity_prior],

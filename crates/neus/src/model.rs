@@ -520,22 +520,17 @@ impl SceneModel {
     /// The ground field's opacity over one of its sample steps at normalised `points`, those
     /// outside its slab left out; None without a ground field or when none is inside.
     pub fn ground_opacity(&self, points: &[[f32; 3]]) -> candle_core::Result<Option<Tensor>> {
-        let Some((field, slab)) = &self.ground else {
+        let (Some((field, _)), Some((unit, step))) =
+            (&self.ground, self.ground_unit_points(points))
+        else {
             return Ok(None);
         };
-        let unit: Vec<f32> = points
-            .iter()
-            .map(|p| slab.to_unit(*p))
-            .filter(|u| u.iter().all(|v| (0.0..=1.0).contains(v)))
-            .flatten()
-            .collect();
         if unit.is_empty() {
             return Ok(None);
         }
         let n = unit.len() / 3;
         let density = field.density(&Tensor::from_vec(unit, (n, 3), &self.device)?)?;
-        let step = (slab.height() / self.render.ground_samples.max(1) as f32) as f64;
-        Ok(Some((1.0 - (density * step)?.neg()?.exp()?)?))
+        Ok(Some((1.0 - (density * f64::from(step))?.neg()?.exp()?)?))
     }
 
     /// The samples [`SceneModel::render`] places for `rays` with `jitter` (drawn in the same
@@ -580,6 +575,23 @@ impl SceneModel {
     /// front to back, flat (`foreground_samples` is `nf`).
     pub fn opacity_points(&self, rays: &RayBatch) -> Vec<f32> {
         self.foreground_points(rays, &vec![0.0; rays.len()])
+    }
+
+    /// The normalised `points` inside the ground's slab, in its unit cube (flat), as
+    /// [`SceneModel::ground_opacity`] evaluates them, and the length of one of its sample
+    /// steps; None without a ground field.
+    pub fn ground_unit_points(&self, points: &[[f32; 3]]) -> Option<(Vec<f32>, f32)> {
+        let (_, slab) = self.ground.as_ref()?;
+        let unit = points
+            .iter()
+            .map(|p| slab.to_unit(*p))
+            .filter(|u| u.iter().all(|v| (0.0..=1.0).contains(v)))
+            .flatten()
+            .collect();
+        Some((
+            unit,
+            slab.height() / self.render.ground_samples.max(1) as f32,
+        ))
     }
 
     /// Foreground opacity of each ray, without gradients: the SDF network alone.

@@ -444,3 +444,41 @@ fn l1_loss(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups
     terms[params.rays + ray] = log(o + eps) + log(1.0 - o + eps);
 }
 #endif
+#ifdef KEEP_OUT
+// The ground keep-out: `weight` times the mean opacity of the ground NeRF over one of its
+// sample steps (`step_len`) at `points` points of its slab, from its density rows. Writes the
+// rows' gradient in column 0 and each point's opacity.
+
+struct Params {
+    points: u32,
+    stride: u32,
+    step_len: f32,
+    weight: f32,
+}
+
+@group(0) @binding(0) var<uniform> params: Params;
+@group(0) @binding(1) var<storage, read> density_rows: array<f32>;
+@group(0) @binding(2) var<storage, read_write> grad_density_rows: array<f32>;
+@group(0) @binding(3) var<storage, read_write> terms: array<f32>;
+
+fn pass_through(x: f32, low: f32, high: f32) -> f32 {
+    if (x == low || x == high) {
+        return 0.5;
+    }
+    return select(0.0, 1.0, x > low && x < high);
+}
+
+@compute @workgroup_size(64)
+fn keep_out(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = invocation(id, groups);
+    if (i >= params.points) {
+        return;
+    }
+    let x = density_rows[i * params.stride] - 1.0;
+    let density = exp(clamp(x, -15.0, 15.0));
+    let clear = exp(-(density * params.step_len));
+    terms[i] = 1.0 - clear;
+    grad_density_rows[i * params.stride] = params.weight / f32(params.points) * params.step_len
+        * clear * density * pass_through(x, -15.0, 15.0);
+}
+#endif
