@@ -1042,8 +1042,8 @@ impl PhotometricStep {
         Ok(gpu.read(&total)?[0] / n as f32)
     }
 
-    /// [`PhotometricStep::accumulate`], then one Adam step of every parameter (the tables'
-    /// rate `settings.table_rate_scale` times the others'); the loss before the step.
+    /// [`PhotometricStep::accumulate`], then [`PhotometricStep::apply`]; the losses before
+    /// the step.
     pub fn step(
         &mut self,
         gpu: &Gpu,
@@ -1051,7 +1051,15 @@ impl PhotometricStep {
         inputs: RayInputs<'_>,
         settings: SdfStep,
     ) -> Result<PhotometricLosses, GpuError> {
-        let loss = self.accumulate(gpu, sdf, inputs)?;
+        let losses = self.accumulate(gpu, sdf, inputs)?;
+        self.apply(gpu, sdf, settings)?;
+        Ok(losses)
+    }
+
+    /// One Adam step of every parameter from the gradients accumulated since the last (this
+    /// step's and the regularisers' and keep-out's), which it clears: the tables' rate
+    /// `settings.table_rate_scale` times the others'.
+    pub fn apply(&mut self, gpu: &Gpu, sdf: &SdfField, settings: SdfStep) -> Result<(), GpuError> {
         let mut encoder = gpu.begin();
         sdf.step(
             gpu,
@@ -1096,7 +1104,7 @@ impl PhotometricStep {
             )?;
         }
         gpu.finish(encoder);
-        Ok(loss)
+        Ok(())
     }
 
     /// The foreground SDF's parameters' gradient accumulated since the last step.
