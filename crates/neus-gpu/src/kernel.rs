@@ -71,29 +71,22 @@ impl Gpu {
 
     /// Overwrites the start of `buffer` with `values`.
     pub fn write(&self, buffer: &Buffer, values: &[f32]) -> Result<(), GpuError> {
-        if values.len() > buffer.len {
-            return Err(GpuError::Shape(format!(
-                "writing {} values into a buffer of {}",
-                values.len(),
-                buffer.len
-            )));
-        }
-        self.queue
-            .write_buffer(&buffer.raw, 0, bytemuck::cast_slice(values));
-        Ok(())
+        self.write_bytes(buffer, bytemuck::cast_slice(values), values.len())
     }
 
     /// Overwrites the start of `buffer` with `values` as u32.
     pub fn write_u32(&self, buffer: &Buffer, values: &[u32]) -> Result<(), GpuError> {
-        if values.len() > buffer.len {
+        self.write_bytes(buffer, bytemuck::cast_slice(values), values.len())
+    }
+
+    fn write_bytes(&self, buffer: &Buffer, bytes: &[u8], len: usize) -> Result<(), GpuError> {
+        if len > buffer.len {
             return Err(GpuError::Shape(format!(
-                "writing {} values into a buffer of {}",
-                values.len(),
+                "writing {len} values into a buffer of {}",
                 buffer.len
             )));
         }
-        self.queue
-            .write_buffer(&buffer.raw, 0, bytemuck::cast_slice(values));
+        self.queue.write_buffer(&buffer.raw, 0, bytes);
         Ok(())
     }
 

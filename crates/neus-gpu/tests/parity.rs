@@ -580,6 +580,28 @@ fn the_rays_opacity_for_the_masks_matches_the_cpu_model() {
     );
 }
 
+/// The CPU's gradients of `layers`, packed as `mlp` packs its parameters.
+fn packed_gradients(
+    grads: &candle_core::backprop::GradStore,
+    layers: &[autorecon_neus::field::Dense],
+    mlp: &Mlp,
+) -> Vec<f32> {
+    let layer_grads: Vec<(Vec<f32>, Vec<f32>)> = layers
+        .iter()
+        .map(|d| {
+            (
+                values(grads.get(d.weight()).unwrap()),
+                values(grads.get(d.bias()).unwrap()),
+            )
+        })
+        .collect();
+    let pairs: Vec<(&[f32], &[f32])> = layer_grads
+        .iter()
+        .map(|(w, b)| (w.as_slice(), b.as_slice()))
+        .collect();
+    mlp.pack(&pairs).unwrap()
+}
+
 /// [`assert_close`] relative to the reference's largest magnitude however small it is.
 fn assert_close_to_its_scale(what: &str, got: &[f32], want: &[f32], tolerance: f32) {
     let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -715,24 +737,10 @@ fn the_surface_fit_s_losses_and_gradient_match_the_cpu_field_s() {
         1e-4,
     );
     let mlp = Mlp::new(&gpu, &[3 + field.grid().output_dim(), 64, 16]).unwrap();
-    let layer_grads: Vec<(Vec<f32>, Vec<f32>)> = field
-        .sdf_layers()
-        .iter()
-        .map(|d| {
-            (
-                values(grads.get(d.weight()).unwrap()),
-                values(grads.get(d.bias()).unwrap()),
-            )
-        })
-        .collect();
-    let pairs: Vec<(&[f32], &[f32])> = layer_grads
-        .iter()
-        .map(|(w, b)| (w.as_slice(), b.as_slice()))
-        .collect();
     assert_close_to_its_scale(
         "the network's gradient",
         &gpu.read(&gradient.parameters).unwrap(),
-        &mlp.pack(&pairs).unwrap(),
+        &packed_gradients(&grads, field.sdf_layers(), &mlp),
         1e-4,
     );
     let err = surface_fit
@@ -1038,27 +1046,11 @@ fn photometric_step_parity(ground: bool) {
         ],
         1e-5,
     );
-    let packed = |layers: &[autorecon_neus::field::Dense], mlp: &Mlp| {
-        let grads: Vec<(Vec<f32>, Vec<f32>)> = layers
-            .iter()
-            .map(|d| {
-                (
-                    values(grads.get(d.weight()).unwrap()),
-                    values(grads.get(d.bias()).unwrap()),
-                )
-            })
-            .collect();
-        let pairs: Vec<(&[f32], &[f32])> = grads
-            .iter()
-            .map(|(w, b)| (w.as_slice(), b.as_slice()))
-            .collect();
-        mlp.pack(&pairs).unwrap()
-    };
     let sdf_mlp = Mlp::new(&gpu, &[3 + field.grid().output_dim(), 64, 16]).unwrap();
     assert_close_to_its_scale(
         "the sdf network's gradient",
         &gpu.read(&step.sdf_gradient().parameters).unwrap(),
-        &packed(field.sdf_layers(), &sdf_mlp),
+        &packed_gradients(&grads, field.sdf_layers(), &sdf_mlp),
         1e-4,
     );
     let gradients = step.gradients(&gpu).unwrap();
@@ -1068,7 +1060,7 @@ fn photometric_step_parity(ground: bool) {
         (
             "the colour network's gradient",
             &gradients[0],
-            packed(field.color_layers(), networks[0]),
+            packed_gradients(&grads, field.color_layers(), networks[0]),
         ),
         (
             "the variance's gradient",
@@ -1083,12 +1075,12 @@ fn photometric_step_parity(ground: bool) {
         (
             "the background density network's gradient",
             &gradients[3],
-            packed(background.density_layers(), networks[1]),
+            packed_gradients(&grads, background.density_layers(), networks[1]),
         ),
         (
             "the background colour network's gradient",
             &gradients[4],
-            packed(background.color_layers(), networks[2]),
+            packed_gradients(&grads, background.color_layers(), networks[2]),
         ),
     ] {
         assert_close_to_its_scale(what, got, &want, 1e-4);
@@ -1103,12 +1095,12 @@ fn photometric_step_parity(ground: bool) {
             (
                 "the ground density network's gradient",
                 &gradients[6],
-                packed(ground_field.density_layers(), networks[3]),
+                packed_gradients(&grads, ground_field.density_layers(), networks[3]),
             ),
             (
                 "the ground colour network's gradient",
                 &gradients[7],
-                packed(ground_field.color_layers(), networks[4]),
+                packed_gradients(&grads, ground_field.color_layers(), networks[4]),
             ),
         ] {
             assert_close_to_its_scale(what, got, &want, 1e-4);
@@ -1308,24 +1300,10 @@ fn the_regularisers_losses_and_gradient_match_the_cpu_field_s() {
             1e-4,
         );
         let mlp = Mlp::new(&gpu, &[3 + field.grid().output_dim(), 64, 16]).unwrap();
-        let layer_grads: Vec<(Vec<f32>, Vec<f32>)> = field
-            .sdf_layers()
-            .iter()
-            .map(|d| {
-                (
-                    values(grads.get(d.weight()).unwrap()),
-                    values(grads.get(d.bias()).unwrap()),
-                )
-            })
-            .collect();
-        let pairs: Vec<(&[f32], &[f32])> = layer_grads
-            .iter()
-            .map(|(w, b)| (w.as_slice(), b.as_slice()))
-            .collect();
         assert_close_to_its_scale(
             "the network's gradient",
             &gpu.read(&gradient.parameters).unwrap(),
-            &mlp.pack(&pairs).unwrap(),
+            &packed_gradients(&grads, field.sdf_layers(), &mlp),
             1e-4,
         );
     }

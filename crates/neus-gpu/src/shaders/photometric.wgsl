@@ -4,6 +4,15 @@
 // direction encoding), the colour's sigmoid, and the L1 photometric loss of the composite.
 // SDF rows are the SDF network's output rows, `stride` values each: the SDF, then the feature.
 
+// What a clamp to [low, high] passes of its output's gradient: all inside, none outside,
+// half where its input equals a bound, as candle's does.
+fn pass_through(x: f32, low: f32, high: f32) -> f32 {
+    if (x == low || x == high) {
+        return 0.5;
+    }
+    return select(0.0, 1.0, x > low && x < high);
+}
+
 #ifdef ALPHA
 // Alpha goes to the first `samples` of each composite row of `row_samples`.
 
@@ -65,8 +74,7 @@ fn neus_alpha(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgro
 #ifdef ALPHA_BACKWARD
 // From alpha's gradient (the first value of each sample's four in `grad_samples`, rows of
 // `row_samples` samples whose first `samples` are the foreground's): the SDF's gradient into
-// column 0 of `grad_rows`, and each ray's share of the variance's gradient. A clamp passes
-// half the gradient where its input equals a bound, as candle's does.
+// column 0 of `grad_rows`, and each ray's share of the variance's gradient.
 
 struct Params {
     rays: u32,
@@ -93,13 +101,6 @@ fn column(ray: u32, k: u32) -> u32 {
         return columns[ray * params.per_ray + k];
     }
     return k;
-}
-
-fn pass_through(x: f32, low: f32, high: f32) -> f32 {
-    if (x == low || x == high) {
-        return 0.5;
-    }
-    return select(0.0, 1.0, x > low && x < high);
 }
 
 @compute @workgroup_size(64)
@@ -373,13 +374,6 @@ fn column(ray: u32, k: u32) -> u32 {
     return params.offset + k;
 }
 
-fn pass_through(x: f32, low: f32, high: f32) -> f32 {
-    if (x == low || x == high) {
-        return 0.5;
-    }
-    return select(0.0, 1.0, x > low && x < high);
-}
-
 @compute @workgroup_size(64)
 fn background_alpha_backward(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let q = invocation(id, groups);
@@ -413,13 +407,6 @@ struct Params {
 @group(0) @binding(2) var<storage, read> wanted: array<f32>;
 @group(0) @binding(3) var<storage, read_write> grad_composited: array<f32>;
 @group(0) @binding(4) var<storage, read_write> terms: array<f32>;
-
-fn pass_through(x: f32, low: f32, high: f32) -> f32 {
-    if (x == low || x == high) {
-        return 0.5;
-    }
-    return select(0.0, 1.0, x > low && x < high);
-}
 
 @compute @workgroup_size(64)
 fn l1_loss(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -460,13 +447,6 @@ struct Params {
 @group(0) @binding(1) var<storage, read> density_rows: array<f32>;
 @group(0) @binding(2) var<storage, read_write> grad_density_rows: array<f32>;
 @group(0) @binding(3) var<storage, read_write> terms: array<f32>;
-
-fn pass_through(x: f32, low: f32, high: f32) -> f32 {
-    if (x == low || x == high) {
-        return 0.5;
-    }
-    return select(0.0, 1.0, x > low && x < high);
-}
 
 @compute @workgroup_size(64)
 fn keep_out(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
