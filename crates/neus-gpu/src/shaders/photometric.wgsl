@@ -1,8 +1,10 @@
-// The foreground's rendering of autorecon_neus::SceneModel on the device, forward and backward:
+// The scene's rendering of autorecon_neus::SceneModel on the device, forward and backward:
 // NeuS's opacity of each ray's `samples` intervals from the SDF at their `samples + 1` ends,
-// the colour network's input (the geometry feature at each interval's start and the ray's
-// direction encoding), the colour's sigmoid, and the L1 photometric loss of the composite.
-// SDF rows are the SDF network's output rows, `stride` values each: the SDF, then the feature.
+// the colour networks' input (a geometry or density feature and the ray's direction
+// encoding), the colours' sigmoid, a NeRF's opacity from its density (the background, the
+// ground), every sample placed in its column of the composite rows, the L1 photometric loss
+// with the opacity prior, and the ground keep-out. SDF rows are the SDF network's output
+// rows, `stride` values each: the SDF, then the feature.
 
 // What a clamp to [low, high] passes of its output's gradient: all inside, none outside,
 // half where its input equals a bound, as candle's does.
