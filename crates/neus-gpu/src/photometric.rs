@@ -12,7 +12,10 @@
 //! only its loss.
 
 use autorecon_neus::field::Dense;
+use std::collections::HashMap;
+
 use autorecon_neus::{SampleLayout, SceneModel};
+use candle_core::{Device, Tensor};
 
 use crate::adam::{Adam, AdamState, AdamStep};
 use crate::composite::{Compositor, Foreground, SampleRows};
@@ -1138,6 +1141,165 @@ impl PhotometricStep {
         out
     }
 
+    fn moment_blocks<'a>(
+        &'a self,
+        sdf: &'a SdfField,
+        model: &'a SceneModel,
+    ) -> Vec<MomentBlock<'a>> {
+        let field = &model.foreground;
+        let a = &self.appearance;
+        let mut blocks = vec![
+            MomentBlock {
+                moments: &self.moments.table,
+                network: None,
+                variables: vec![field.grid().table()],
+            },
+            MomentBlock {
+                moments: &self.moments.parameters,
+                network: Some(&sdf.mlp),
+                variables: layer_tensors(field.sdf_layers()),
+            },
+            MomentBlock {
+                moments: &a.parameters.moments,
+                network: Some(&a.colour),
+                variables: layer_tensors(field.color_layers()),
+            },
+            MomentBlock {
+                moments: &a.variance.moments,
+                network: None,
+                variables: vec![field.variance()],
+            },
+        ];
+        let nerfs = [
+            self.background.as_ref().map(|n| {
+                let cpu = &model.background;
+                (n, cpu.grid(), cpu.density_layers(), cpu.color_layers())
+            }),
+            self.ground
+                .as_ref()
+                .zip(model.ground.as_ref())
+                .map(|(n, (cpu, _))| (n, cpu.grid(), cpu.density_layers(), cpu.color_layers())),
+        ];
+        for (nerf, grid, density, colour) in nerfs.into_iter().flatten() {
+            blocks.push(MomentBlock {
+                moments: &nerf.table.moments,
+                network: None,
+                variables: vec![grid.table()],
+            });
+            blocks.push(MomentBlock {
+                moments: &nerf.density_parameters.moments,
+                network: Some(&nerf.density),
+                variables: layer_tensors(density),
+            });
+            blocks.push(MomentBlock {
+                moments: &nerf.colour_parameters.moments,
+                network: Some(&nerf.colour),
+                variables: layer_tensors(colour),
+            });
+        }
+        blocks
+    }
+
+    /// Adam's moments and step count as `autorecon_neus::optim::Adam::state` gives them
+    /// (`<variable>.m`, `<variable>.v`, `steps`, under `model`'s variable names), so that a
+    /// CPU trainer resumes from a GPU run's checkpoint.
+    pub fn optimiser_state(
+        &self,
+        gpu: &Gpu,
+        sdf: &SdfField,
+        model: &SceneModel,
+    ) -> Result<HashMap<String, Tensor>, GpuError> {
+        let mut state = HashMap::new();
+        for block in self.moment_blocks(sdf, model) {
+            for (suffix, buffer) in [("m", &block.moments.first), ("v", &block.moments.second)] {
+                let values = gpu.read(buffer)?;
+                let parts: Vec<Vec<f32>> = match block.network {
+                    Some(mlp) => mlp
+                        .unpack(&values)
+                        .into_iter()
+                        .flat_map(|(w, b)| [w, b])
+                        .collect(),
+                    None => vec![values],
+                };
+                for (tensor, part) in block.variables.iter().zip(parts) {
+                    let name = variable_name(model, tensor)?;
+                    let n = part.len();
+                    let t = Tensor::from_vec(part, n, &Device::Cpu).map_err(GpuError::Store)?;
+                    state.insert(format!("{name}.{suffix}"), t);
+                }
+            }
+        }
+        let steps = Tensor::from_slice(&[self.moments.steps as u32], 1, &Device::Cpu)
+            .map_err(GpuError::Store)?;
+        state.insert("steps".into(), steps);
+        Ok(state)
+    }
+
+    /// Takes Adam's moments and step count from a state of
+    /// `autorecon_neus::optim::Adam::state`'s form, so that a GPU run resumes from a CPU
+    /// trainer's checkpoint; nothing changes unless every variable's moments are there.
+    pub fn restore_optimiser_state(
+        &mut self,
+        gpu: &Gpu,
+        sdf: &SdfField,
+        model: &SceneModel,
+        state: &HashMap<String, Tensor>,
+    ) -> Result<(), GpuError> {
+        let read = |key: &str| -> Result<Vec<f32>, GpuError> {
+            state
+                .get(key)
+                .ok_or_else(|| GpuError::Shape(format!("no optimiser state for {key}")))?
+                .flatten_all()
+                .and_then(|t| t.to_vec1())
+                .map_err(GpuError::Store)
+        };
+        let mut writes = Vec::new();
+        for block in self.moment_blocks(sdf, model) {
+            for (suffix, buffer) in [("m", &block.moments.first), ("v", &block.moments.second)] {
+                let mut parts = Vec::with_capacity(block.variables.len());
+                for tensor in &block.variables {
+                    let key = format!("{}.{suffix}", variable_name(model, tensor)?);
+                    let part = read(&key)?;
+                    if part.len() != tensor.elem_count() {
+                        return Err(GpuError::Shape(format!(
+                            "{key}: {} values for a weight of {}",
+                            part.len(),
+                            tensor.elem_count()
+                        )));
+                    }
+                    parts.push(part);
+                }
+                let values = match block.network {
+                    Some(mlp) => {
+                        let pairs: Vec<(&[f32], &[f32])> = parts
+                            .chunks(2)
+                            .map(|p| (p[0].as_slice(), p[1].as_slice()))
+                            .collect();
+                        mlp.pack(&pairs)?
+                    }
+                    None => parts.concat(),
+                };
+                writes.push((buffer, values));
+            }
+        }
+        let steps = state
+            .get("steps")
+            .and_then(|t| {
+                t.flatten_all()
+                    .ok()?
+                    .to_vec1::<u32>()
+                    .ok()?
+                    .first()
+                    .copied()
+            })
+            .ok_or_else(|| GpuError::Shape("no optimiser step count".into()))?;
+        for (buffer, values) in writes {
+            gpu.write(buffer, &values)?;
+        }
+        self.moments.steps = steps as i32;
+        Ok(())
+    }
+
     /// Writes the device's weights back into `model`'s variables, the model the step was
     /// made from.
     pub fn store(&self, gpu: &Gpu, sdf: &SdfField, model: &SceneModel) -> Result<(), GpuError> {
@@ -1155,6 +1317,32 @@ impl PhotometricStep {
         }
         Ok(())
     }
+}
+
+/// The name `tensor` has among `model`'s variables.
+fn variable_name(model: &SceneModel, tensor: &Tensor) -> Result<String, GpuError> {
+    let data = model.varmap.data().lock().expect("varmap lock poisoned");
+    data.iter()
+        .find(|(_, var)| var.as_tensor().id() == tensor.id())
+        .map(|(name, _)| name.clone())
+        .ok_or_else(|| {
+            GpuError::Shape(format!(
+                "a {:?} weight is none of the model's variables",
+                tensor.shape()
+            ))
+        })
+}
+
+/// One trained block of parameters: its moments on the device, the network it packs (none
+/// for a table or the variance) and the CPU variables it stands for, in packing order.
+struct MomentBlock<'a> {
+    moments: &'a AdamState,
+    network: Option<&'a Mlp>,
+    variables: Vec<&'a Tensor>,
+}
+
+fn layer_tensors(layers: &[Dense]) -> Vec<&Tensor> {
+    layers.iter().flat_map(|d| [d.weight(), d.bias()]).collect()
 }
 
 /// A NeRF's kernels' uniforms, shared by its forward and backward.

@@ -39,7 +39,7 @@ struct OpacityParams {
 pub struct SdfField {
     encoding: HashEncoding,
     table: Buffer,
-    mlp: Mlp,
+    pub(crate) mlp: Mlp,
     parameters: Buffer,
     assemble: Kernel,
     assemble_backward: Kernel,
@@ -85,9 +85,9 @@ pub struct SdfGradient {
 /// Adam's moments for the field's parameters and its step count.
 #[derive(Debug)]
 pub struct SdfMoments {
-    table: AdamState,
-    parameters: AdamState,
-    steps: i32,
+    pub(crate) table: AdamState,
+    pub(crate) parameters: AdamState,
+    pub(crate) steps: i32,
 }
 
 impl SdfMoments {

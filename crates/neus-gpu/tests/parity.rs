@@ -1308,3 +1308,157 @@ fn the_regularisers_losses_and_gradient_match_the_cpu_field_s() {
         );
     }
 }
+
+#[test]
+fn adam_s_state_crosses_between_the_cpu_and_the_gpu_and_the_next_step_agrees() {
+    use autorecon_neus::composite::RED;
+    use autorecon_neus::field::{GroundConfig, spherical_harmonics};
+    use autorecon_neus::{
+        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
+    };
+    use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField, SdfStep};
+    use nalgebra::Vector3;
+
+    let gpu = gpu();
+    let grid = HashGridConfig {
+        levels: 6,
+        log2_table_size: 13,
+        finest_resolution: 128,
+        ..HashGridConfig::default()
+    };
+    let config = FieldConfig {
+        grid: grid.clone(),
+        background_grid: grid,
+        ground: Some(GroundConfig::default()),
+        ..FieldConfig::default()
+    };
+    let render = RenderConfig {
+        foreground_samples: 24,
+        background_samples: 8,
+        ground_samples: 8,
+        ..RenderConfig::default()
+    };
+    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+    let model = SceneModel::new(&config, render, domain, &Device::Cpu, 12).unwrap();
+    // The trainer's optimiser: every variable, tables lazy at ten times the rate.
+    let mut adam = CpuAdam::new();
+    {
+        let data = model.varmap.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        for name in names {
+            let table = name.ends_with("grid.table");
+            adam.add(
+                name,
+                data[name].clone(),
+                table,
+                if table { 10.0 } else { 1.0 },
+            );
+        }
+    }
+    let occupancy = OccupancyGrid::full(32, &domain);
+    let mut rng = StdRng::seed_from_u64(71);
+    let mut rays = RayBatch::default();
+    while rays.len() < 300 {
+        let origin: [f32; 3] = std::array::from_fn(|_| rng.random_range(-3f32..3.0));
+        let aim: [f32; 3] = std::array::from_fn(|k| {
+            let at = if k == 2 {
+                rng.random_range(-0.95f32..0.5)
+            } else {
+                rng.random_range(-0.5f32..0.5)
+            };
+            at - origin[k]
+        });
+        let n = aim.iter().map(|v| v * v).sum::<f32>().sqrt();
+        rays.push(&domain, &occupancy, origin, aim.map(|v| v / n));
+    }
+    let r = rays.len();
+    let wanted = random(&mut rng, 3 * r, 0.0, 1.0);
+    let target = Tensor::from_vec(wanted.clone(), (r, 3), &Device::Cpu).unwrap();
+    let rate = 1e-3;
+    let cpu_step = |adam: &mut CpuAdam| {
+        let rendered = model.render_with(&rays, None, None).unwrap();
+        let loss = (rendered.composite.narrow(1, RED, 3).unwrap() - &target)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .mean_all()
+            .unwrap();
+        adam.step(&loss.backward().unwrap(), rate).unwrap();
+    };
+    for _ in 0..3 {
+        cpu_step(&mut adam);
+    }
+    // A GPU run takes over the CPU's weights and moments.
+    let cpu_state = adam.state().unwrap();
+    let sdf = SdfField::new(&gpu, &model.foreground).unwrap();
+    let mut step = PhotometricStep::new(&gpu, &sdf, &model, r).unwrap();
+    step.restore_optimiser_state(&gpu, &sdf, &model, &cpu_state)
+        .unwrap();
+    let crossed = step.optimiser_state(&gpu, &sdf, &model).unwrap();
+    let mut keys: Vec<&String> = cpu_state.keys().collect();
+    keys.sort();
+    assert_eq!(crossed.len(), cpu_state.len(), "{keys:?}");
+    for key in &keys {
+        assert_eq!(
+            values(&crossed[*key].to_dtype(candle_core::DType::F32).unwrap()),
+            values(&cpu_state[*key].to_dtype(candle_core::DType::F32).unwrap()),
+            "{key} after the crossing"
+        );
+    }
+    // The next step on both paths.
+    let samples = model.sample_layout(&rays, None);
+    let directions = spherical_harmonics(&rays.directions);
+    step.step(
+        &gpu,
+        &sdf,
+        RayInputs {
+            samples: &samples,
+            directions: &directions,
+            wanted: &wanted,
+        },
+        SdfStep {
+            rate: rate as f32,
+            table_rate_scale: 10.0,
+        },
+    )
+    .unwrap();
+    cpu_step(&mut adam);
+    let gpu_state = step.optimiser_state(&gpu, &sdf, &model).unwrap();
+    let cpu_state = adam.state().unwrap();
+    assert_eq!(
+        values(
+            &gpu_state["steps"]
+                .to_dtype(candle_core::DType::F32)
+                .unwrap()
+        ),
+        vec![4.0]
+    );
+    for key in keys.iter().filter(|k| k.ends_with(".m")) {
+        assert_close_to_its_scale(
+            &format!("{key} after the next step"),
+            &values(&gpu_state[*key]),
+            &values(&cpu_state[*key]),
+            1e-4,
+        );
+    }
+    let probe: Vec<[f32; 3]> = (0..2_000)
+        .map(|_| std::array::from_fn(|_| rng.random_range(-0.9f32..0.9)))
+        .collect();
+    let flat: Vec<f32> = probe.iter().flatten().copied().collect();
+    let positions = Tensor::from_vec(flat, (probe.len(), 3), &Device::Cpu).unwrap();
+    assert_close(
+        "the sdf after the next step",
+        &sdf.values(&gpu, &probe, 1_000).unwrap(),
+        &values(&model.foreground.sdf(&positions).unwrap()),
+        1e-4,
+    );
+    let mut missing = cpu_state.clone();
+    missing.remove(keys[0].as_str());
+    assert!(
+        step.restore_optimiser_state(&gpu, &sdf, &model, &missing)
+            .is_err(),
+        "a state without {} is refused",
+        keys[0]
+    );
+}
