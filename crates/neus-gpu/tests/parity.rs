@@ -602,6 +602,41 @@ fn packed_gradients(
     mlp.pack(&pairs).unwrap()
 }
 
+/// A scene model over `[-1, 1]³` with small hash grids, `nf` foreground, `nb` background and
+/// `ng` ground samples (a ground field when `ng > 0`), its weights as initialised from `seed`.
+fn small_scene(
+    nf: usize,
+    nb: usize,
+    ng: usize,
+    seed: u64,
+) -> (autorecon_neus::SceneModel, autorecon_neus::Domain) {
+    use autorecon_neus::field::GroundConfig;
+    use autorecon_neus::{Domain, FieldConfig, HashGridConfig, RenderConfig, SceneModel};
+    use nalgebra::Vector3;
+
+    let grid = HashGridConfig {
+        levels: 6,
+        log2_table_size: 13,
+        finest_resolution: 128,
+        ..HashGridConfig::default()
+    };
+    let config = FieldConfig {
+        grid: grid.clone(),
+        background_grid: grid,
+        ground: (ng > 0).then(GroundConfig::default),
+        ..FieldConfig::default()
+    };
+    let render = RenderConfig {
+        foreground_samples: nf,
+        background_samples: nb,
+        ground_samples: ng,
+        ..RenderConfig::default()
+    };
+    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
+    let model = SceneModel::new(&config, render, domain, &Device::Cpu, seed).unwrap();
+    (model, domain)
+}
+
 /// [`assert_close`] relative to the reference's largest magnitude however small it is.
 fn assert_close_to_its_scale(what: &str, got: &[f32], want: &[f32], tolerance: f32) {
     let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
@@ -856,36 +891,13 @@ fn photometric_step_parity(ground: bool) {
     use autorecon_neus::composite::{FOREGROUND_OPACITY, RED};
     const OPACITY_WEIGHT: f32 = 0.05;
     const KEEP_OUT_WEIGHT: f32 = 0.1;
-    use autorecon_neus::field::GroundConfig;
     use autorecon_neus::field::spherical_harmonics;
-    use autorecon_neus::{
-        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
-    };
+    use autorecon_neus::{OccupancyGrid, RayBatch};
     use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField};
     use candle_core::DType;
-    use nalgebra::Vector3;
 
     let gpu = gpu();
-    let grid = HashGridConfig {
-        levels: 6,
-        log2_table_size: 13,
-        finest_resolution: 128,
-        ..HashGridConfig::default()
-    };
-    let config = FieldConfig {
-        grid: grid.clone(),
-        background_grid: grid,
-        ground: ground.then(GroundConfig::default),
-        ..FieldConfig::default()
-    };
-    let render = RenderConfig {
-        foreground_samples: 32,
-        background_samples: 12,
-        ground_samples: if ground { 8 } else { 0 },
-        ..RenderConfig::default()
-    };
-    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
-    let model = SceneModel::new(&config, render, domain, &Device::Cpu, 8).unwrap();
+    let (model, domain) = small_scene(32, 12, if ground { 8 } else { 0 }, 8);
     let mut rng = StdRng::seed_from_u64(41);
     {
         let data = model.varmap.data().lock().unwrap();
@@ -1118,33 +1130,11 @@ fn photometric_step_parity(ground: bool) {
 fn foreground_steps_on_the_gpu_lower_the_loss_and_their_weights_go_back_to_the_cpu_model() {
     use autorecon_neus::composite::RED;
     use autorecon_neus::field::spherical_harmonics;
-    use autorecon_neus::{
-        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
-    };
+    use autorecon_neus::{OccupancyGrid, RayBatch};
     use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField, SdfStep};
-    use nalgebra::Vector3;
 
     let gpu = gpu();
-    let grid = HashGridConfig {
-        levels: 6,
-        log2_table_size: 13,
-        finest_resolution: 128,
-        ..HashGridConfig::default()
-    };
-    let config = FieldConfig {
-        grid: grid.clone(),
-        background_grid: grid,
-        ground: None,
-        ..FieldConfig::default()
-    };
-    let render = RenderConfig {
-        foreground_samples: 24,
-        background_samples: 0,
-        ground_samples: 0,
-        ..RenderConfig::default()
-    };
-    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
-    let model = SceneModel::new(&config, render, domain, &Device::Cpu, 9).unwrap();
+    let (model, domain) = small_scene(24, 0, 0, 9);
     let occupancy = OccupancyGrid::full(32, &domain);
     let mut rng = StdRng::seed_from_u64(51);
     let mut rays = RayBatch::default();
@@ -1312,34 +1302,12 @@ fn the_regularisers_losses_and_gradient_match_the_cpu_field_s() {
 #[test]
 fn adam_s_state_crosses_between_the_cpu_and_the_gpu_and_the_next_step_agrees() {
     use autorecon_neus::composite::RED;
-    use autorecon_neus::field::{GroundConfig, spherical_harmonics};
-    use autorecon_neus::{
-        Domain, FieldConfig, HashGridConfig, OccupancyGrid, RayBatch, RenderConfig, SceneModel,
-    };
+    use autorecon_neus::field::spherical_harmonics;
+    use autorecon_neus::{OccupancyGrid, RayBatch};
     use autorecon_neus_gpu::{PhotometricStep, RayInputs, SdfField, SdfStep};
-    use nalgebra::Vector3;
 
     let gpu = gpu();
-    let grid = HashGridConfig {
-        levels: 6,
-        log2_table_size: 13,
-        finest_resolution: 128,
-        ..HashGridConfig::default()
-    };
-    let config = FieldConfig {
-        grid: grid.clone(),
-        background_grid: grid,
-        ground: Some(GroundConfig::default()),
-        ..FieldConfig::default()
-    };
-    let render = RenderConfig {
-        foreground_samples: 24,
-        background_samples: 8,
-        ground_samples: 8,
-        ..RenderConfig::default()
-    };
-    let domain = Domain::from_bounds(Vector3::new(-1.0, -1.0, -1.0), Vector3::new(1.0, 1.0, 1.0));
-    let model = SceneModel::new(&config, render, domain, &Device::Cpu, 12).unwrap();
+    let (model, domain) = small_scene(24, 8, 8, 12);
     // The trainer's optimiser: every variable, tables lazy at ten times the rate.
     let mut adam = CpuAdam::new();
     {
