@@ -30,6 +30,20 @@ struct SumParams {
     pad: [u32; 2],
 }
 
+/// Appends the six blocks of `centres` shifted by `±step_h` along x, y and z (in that
+/// order, as `autorecon_neus::field::difference_points` gives them).
+fn push_difference_points(probes: &mut Vec<f32>, centres: &[f32], step_h: f32) {
+    for axis in 0..3 {
+        for sign in [1.0f32, -1.0] {
+            for c in centres.chunks_exact(3) {
+                let mut p = [c[0], c[1], c[2]];
+                p[axis] += sign * step_h;
+                probes.extend_from_slice(&p);
+            }
+        }
+    }
+}
+
 /// A step's loss terms, before their weights: mean |sdf − target| and the mean eikonal term.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FitLosses {
@@ -135,15 +149,7 @@ impl SurfaceFit {
         }
         let mut probes = Vec::with_capacity(21 * n);
         probes.extend_from_slice(centres);
-        for axis in 0..3 {
-            for sign in [1.0f32, -1.0] {
-                for c in centres.chunks_exact(3) {
-                    let mut p = [c[0], c[1], c[2]];
-                    p[axis] += sign * self.step_h;
-                    probes.extend_from_slice(&p);
-                }
-            }
-        }
+        push_difference_points(&mut probes, centres, self.step_h);
         field.load(gpu, &self.batch, &probes)?;
         gpu.write(&self.wanted, wanted)?;
         let stride = self.batch.output().len() / self.batch.rows();
@@ -319,20 +325,12 @@ impl Regularisers {
                 centres.len()
             )));
         }
-        let mut probes = vec![0f32; self.batch.rows() * 3];
-        for axis in 0..3 {
-            for (s, sign) in [1.0f32, -1.0].into_iter().enumerate() {
-                let block = 2 * axis + s;
-                for (i, c) in centres.chunks_exact(3).enumerate() {
-                    let at = 3 * (block * n + i);
-                    probes[at..at + 3].copy_from_slice(c);
-                    probes[at + axis] += sign * self.step_h;
-                }
-            }
-        }
-        let priors_at = 18 * n;
-        probes[priors_at..priors_at + 3 * nf].copy_from_slice(foreground.positions);
-        probes[priors_at + 3 * nf..priors_at + 3 * (nf + ng)].copy_from_slice(ground.positions);
+        let mut probes = Vec::with_capacity(self.batch.rows() * 3);
+        push_difference_points(&mut probes, centres, self.step_h);
+        probes.extend_from_slice(foreground.positions);
+        probes.extend_from_slice(ground.positions);
+        // Rows past this step's priors.
+        probes.resize(self.batch.rows() * 3, 0.0);
         field.load(gpu, &self.batch, &probes)?;
         let mut thresholds = foreground.thresholds.to_vec();
         thresholds.extend_from_slice(ground.thresholds);

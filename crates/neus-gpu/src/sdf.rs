@@ -3,6 +3,8 @@
 //! marching-cubes grid and the masks with one read back per batch (the SDF values, or only
 //! the rays' opacities), and trained with its gradient and Adam moments on the device.
 
+use std::sync::Mutex;
+
 use autorecon_neus::field::ForegroundField;
 
 use crate::adam::{Adam, AdamState, AdamStep};
@@ -47,6 +49,9 @@ pub struct SdfField {
     adam: Adam,
     /// Encoding columns switched on (coarse to fine).
     active: usize,
+    /// The last batch [`SdfField::values`] or [`SdfField::opacity`] used, kept for the next
+    /// call of the same size (a frame's masks come in batches of one size).
+    scratch: Mutex<Option<SdfBatch>>,
 }
 
 /// The buffers of one evaluation of `rows` points: the points, the network's output rows
@@ -178,6 +183,7 @@ impl SdfField {
                 "ray_opacity",
             ),
             adam: Adam::new(gpu),
+            scratch: Mutex::new(None),
             encoding,
             table,
             mlp,
@@ -196,12 +202,13 @@ impl SdfField {
         let mut out = Vec::with_capacity(points.len());
         for chunk in points.chunks(batch.max(1)) {
             let flat: Vec<f32> = chunk.iter().flatten().copied().collect();
-            let batch = self.batch(gpu, chunk.len());
-            self.load(gpu, &batch, &flat)?;
-            let mut encoder = gpu.begin();
-            self.forward(gpu, &mut encoder, &batch)?;
-            gpu.finish(encoder);
-            let rows = gpu.read(&batch.output)?;
+            let rows = self.with_scratch(gpu, chunk.len(), |batch| {
+                self.load(gpu, batch, &flat)?;
+                let mut encoder = gpu.begin();
+                self.forward(gpu, &mut encoder, batch)?;
+                gpu.finish(encoder);
+                gpu.read(&batch.output)
+            })?;
             out.extend(rows.chunks_exact(self.mlp.outputs()).map(|row| row[0]));
         }
         Ok(out)
@@ -229,23 +236,48 @@ impl SdfField {
         let mut out = Vec::with_capacity(points.len() / (3 * samples));
         for chunk in points.chunks(3 * samples * rays_per_dispatch) {
             let rays = chunk.len() / (3 * samples);
-            let batch = self.batch(gpu, chunk.len() / 3);
-            self.load(gpu, &batch, chunk)?;
-            let mut encoder = gpu.begin();
-            self.forward(gpu, &mut encoder, &batch)?;
-            let opacity = gpu.zeros(rays);
-            let params = gpu.uniform(&OpacityParams {
-                rays: rays as u32,
-                samples: samples as u32,
-                stride: self.mlp.outputs() as u32,
-                inv_s,
-            });
-            self.ray_opacity
-                .dispatch(gpu, &mut encoder, &params, &[&batch.output, &opacity], rays);
-            gpu.finish(encoder);
-            out.extend(gpu.read(&opacity)?);
+            let opacity = self.with_scratch(gpu, chunk.len() / 3, |batch| {
+                self.load(gpu, batch, chunk)?;
+                let mut encoder = gpu.begin();
+                self.forward(gpu, &mut encoder, batch)?;
+                let opacity = gpu.zeros(rays);
+                let params = gpu.uniform(&OpacityParams {
+                    rays: rays as u32,
+                    samples: samples as u32,
+                    stride: self.mlp.outputs() as u32,
+                    inv_s,
+                });
+                self.ray_opacity.dispatch(
+                    gpu,
+                    &mut encoder,
+                    &params,
+                    &[&batch.output, &opacity],
+                    rays,
+                );
+                gpu.finish(encoder);
+                gpu.read(&opacity)
+            })?;
+            out.extend(opacity);
         }
         Ok(out)
+    }
+
+    /// Runs `f` on the kept batch of `rows` points, made anew when the kept one has another
+    /// size.
+    fn with_scratch<T>(
+        &self,
+        gpu: &Gpu,
+        rows: usize,
+        f: impl FnOnce(&SdfBatch) -> Result<T, GpuError>,
+    ) -> Result<T, GpuError> {
+        let mut scratch = self
+            .scratch
+            .lock()
+            .expect("the sdf's scratch lock is poisoned");
+        if scratch.as_ref().is_none_or(|b| b.rows != rows) {
+            *scratch = Some(self.batch(gpu, rows));
+        }
+        f(scratch.as_ref().expect("a batch was just made"))
     }
 
     /// Values of each output row: the SDF, then the geometry feature.
